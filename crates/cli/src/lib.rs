@@ -1,0 +1,389 @@
+//! The `asor` command line: recording simulated datasets, viewing them in
+//! Rerun, checking the expert, importing the authors' data, and measuring the
+//! pasted-versus-rendered gap ASOR relies on.
+
+pub mod expert_check;
+pub mod frames;
+pub mod premise;
+pub mod record;
+pub mod rrd;
+
+use anyhow::{Context, Result, bail};
+use asor_proto::TaskSpec;
+use asor_world::Clutter;
+use clap::{Parser, Subcommand, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::ffi::OsString;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Sets up `tracing` once for the process (`RUST_LOG` overrides the level).
+pub fn init_tracing() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false).init();
+}
+
+#[derive(Debug, Parser)]
+#[command(name = "asor", version, about = "Accept Synthetic Objects as Real: simulator, datasets, tools")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// The main job on embedded defaults: record a few demonstrations of every
+    /// task (clean and cluttered), the O_E, cut-out and O_RC sets, and a Rerun
+    /// recording of the demonstrations.
+    Quickstart {
+        /// Output directory (must be missing or empty).
+        #[arg(long, default_value = "runs/quickstart")]
+        out: PathBuf,
+        /// Image size.
+        #[arg(long, default_value_t = 64, value_parser = parse_size)]
+        size: u32,
+        /// Episodes per task and clutter level.
+        #[arg(long, default_value_t = 1)]
+        episodes: usize,
+    },
+    /// The simulator's datasets and tools.
+    Sim {
+        #[command(subcommand)]
+        command: SimCommand,
+    },
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum Set {
+    /// O_D: expert demonstrations.
+    Demos,
+    /// O_E: the arm alone in random poses.
+    Empty,
+    /// The cut-out library: every object at each of 16 grid cells, RGBA.
+    Cutouts,
+    /// O_RC: random rendered objects at random places, the target among them.
+    RealClutter,
+}
+
+#[derive(Debug, Subcommand)]
+enum SimCommand {
+    /// Record a dataset.
+    Record {
+        /// Which set.
+        #[arg(long, value_enum, default_value_t = Set::Demos)]
+        set: Set,
+        /// `all`, or task sentences separated by commas.
+        #[arg(long, default_value = "all")]
+        tasks: String,
+        /// Demonstrations per task (demos).
+        #[arg(long, default_value_t = 10)]
+        episodes: usize,
+        /// Frames (empty, real-clutter).
+        #[arg(long, default_value_t = 1000)]
+        frames: usize,
+        /// Distractors beside the target: `none`, `N` or `N-M` (demos).
+        #[arg(long, default_value = "none")]
+        clutter: String,
+        /// Image size in pixels (square).
+        #[arg(long, default_value_t = 64, value_parser = parse_size)]
+        size: u32,
+        /// Master seed.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Output directory (must be missing or empty).
+        #[arg(long)]
+        out: PathBuf,
+        /// Also write a Rerun recording of the episodes here (demos).
+        #[arg(long)]
+        rrd: Option<PathBuf>,
+        /// Keep episodes in which the expert failed (default: retry with another seed).
+        #[arg(long)]
+        keep_failures: bool,
+    },
+    /// Write a Rerun recording (`.rrd`) of a recorded dataset.
+    View {
+        /// Dataset directory.
+        #[arg(long)]
+        data: PathBuf,
+        /// The `.rrd` file to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// At most this many episodes.
+        #[arg(long, default_value_t = 10)]
+        episodes: usize,
+    },
+    /// The scripted expert's success per task and clutter level (no rendering).
+    Expert {
+        /// `all`, or task sentences separated by commas.
+        #[arg(long, default_value = "all")]
+        tasks: String,
+        /// Episodes per task and clutter level.
+        #[arg(long, default_value_t = 50)]
+        episodes: usize,
+        /// Clutter levels separated by commas.
+        #[arg(long, default_value = "none,2-3")]
+        clutter: String,
+        /// Master seed.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
+    /// Import the authors' public layout (`5001/<demo>/camera-1/<t>.jpg` + `<demo>.txt`).
+    Import {
+        /// Root holding the `5001`, `5002` folders.
+        #[arg(long)]
+        from: PathBuf,
+        /// Output directory (must be missing or empty).
+        #[arg(long)]
+        out: PathBuf,
+        /// Image size in pixels (square).
+        #[arg(long, default_value_t = 64, value_parser = parse_size)]
+        size: u32,
+    },
+    /// Measure how separable pasted cut-outs are from rendered objects.
+    Premise {
+        /// Rendered/pasted pairs.
+        #[arg(long, default_value_t = 120)]
+        pairs: usize,
+        /// Image size.
+        #[arg(long, default_value_t = 64, value_parser = parse_size)]
+        size: u32,
+        /// Seed.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
+}
+
+fn parse_size(s: &str) -> std::result::Result<u32, String> {
+    let v: u32 = s.parse().map_err(|_| format!("{s:?} is not a number"))?;
+    if !(16..=512).contains(&v) || v % 16 != 0 {
+        return Err(format!("image size {v} must be a multiple of 16 between 16 and 512 (the paper uses 128; 64 for CPU training)"));
+    }
+    Ok(v)
+}
+
+/// Parses `--tasks`: `all` or comma-separated sentences.
+pub fn parse_tasks(s: &str) -> Result<Vec<TaskSpec>> {
+    if s.trim() == "all" {
+        return Ok(TaskSpec::PAPER.to_vec());
+    }
+    let tasks = s
+        .split(',')
+        .filter(|t| !t.trim().is_empty())
+        .map(|t| t.trim().parse::<TaskSpec>().with_context(|| format!("--tasks: {t:?}")))
+        .collect::<Result<Vec<_>>>()?;
+    for t in &tasks {
+        if asor_world::ObjectKind::find(t.shape, t.colour).is_none() {
+            bail!("--tasks: there is no {} {} in the object set", t.colour.name(), t.shape.name());
+        }
+    }
+    if tasks.is_empty() {
+        bail!("--tasks: no task given");
+    }
+    Ok(tasks)
+}
+
+fn parse_clutter(s: &str) -> Result<Clutter> {
+    s.parse::<Clutter>().with_context(|| "--clutter")
+}
+
+fn refuse_non_empty(dir: &Path) -> Result<()> {
+    if let Ok(mut rd) = std::fs::read_dir(dir) {
+        if rd.next().is_some() {
+            bail!("output directory {} exists and is not empty; choose another --out or remove it", dir.display());
+        }
+    } else if dir.exists() {
+        bail!("{} exists and is not a directory", dir.display());
+    }
+    Ok(())
+}
+
+fn bar(what: &str) -> ProgressBar {
+    let pb = ProgressBar::new(0);
+    pb.set_style(
+        ProgressStyle::with_template("{msg:>12} [{bar:30}] {pos}/{len} {per_sec} ETA {eta}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    pb.set_message(what.to_owned());
+    pb
+}
+
+fn with_bar<T>(what: &str, f: impl FnOnce(record::Progress<'_>) -> Result<T>) -> Result<T> {
+    let pb = bar(what);
+    let r = f(&mut |done, total| {
+        pb.set_length(total);
+        pb.set_position(done);
+    });
+    pb.finish_and_clear();
+    r
+}
+
+fn command_line() -> String {
+    std::env::args().collect::<Vec<_>>().join(" ")
+}
+
+/// Runs the command line.
+pub fn run(args: impl IntoIterator<Item = OsString>) -> Result<()> {
+    let cli = Cli::parse_from(args);
+    match cli.command {
+        Command::Quickstart { out, size, episodes } => quickstart(&out, size, episodes),
+        Command::Sim { command } => sim(command),
+    }
+}
+
+fn sim(command: SimCommand) -> Result<()> {
+    match command {
+        SimCommand::Record {
+            set,
+            tasks,
+            episodes,
+            frames,
+            clutter,
+            size,
+            seed,
+            out,
+            rrd,
+            keep_failures,
+        } => {
+            let tasks = parse_tasks(&tasks)?;
+            let clutter = parse_clutter(&clutter)?;
+            refuse_non_empty(&out)?;
+            if episodes == 0 || frames == 0 {
+                bail!("--episodes and --frames must be at least 1");
+            }
+            let t = Instant::now();
+            let s = match set {
+                Set::Demos => {
+                    let plan = record::DemoPlan {
+                        tasks,
+                        episodes,
+                        clutter,
+                        size,
+                        seed,
+                        keep_failures,
+                        command_line: command_line(),
+                    };
+                    with_bar("episodes", |p| record::record_demos(&out, &plan, p))?
+                }
+                Set::Empty => with_bar("frames", |p| record::record_empty(&out, frames, size, seed, &command_line(), p))?,
+                Set::Cutouts => with_bar("cut-outs", |p| record::record_cutouts(&out, size, &command_line(), p))?,
+                Set::RealClutter => {
+                    with_bar("frames", |p| record::record_real_clutter(&out, &tasks, frames, size, seed, &command_line(), p))?
+                }
+            };
+            println!(
+                "wrote {} {} ({} frames) to {} in {:.1} s{}",
+                s.written,
+                if set == Set::Demos { "episodes" } else { "items" },
+                s.frames,
+                out.display(),
+                t.elapsed().as_secs_f32(),
+                if s.failures > 0 { format!("; {} expert failures retried or kept", s.failures) } else { String::new() }
+            );
+            if let Some(path) = rrd {
+                if set != Set::Demos {
+                    bail!("--rrd applies to --set demos");
+                }
+                let n = rrd::view_datasets(&[&out], &path, usize::MAX)?;
+                println!("wrote a Rerun recording of {n} episodes to {}", path.display());
+            }
+            Ok(())
+        }
+        SimCommand::View { data, out, episodes } => {
+            let n = rrd::view_datasets(&[&data], &out, episodes)?;
+            println!("wrote a Rerun recording of {n} episodes to {} (open with: rerun {})", out.display(), out.display());
+            Ok(())
+        }
+        SimCommand::Expert { tasks, episodes, clutter, seed } => {
+            let tasks = parse_tasks(&tasks)?;
+            let levels = clutter.split(',').map(parse_clutter).collect::<Result<Vec<_>>>()?;
+            let t = Instant::now();
+            let pb = bar("episodes");
+            pb.set_length((tasks.len() * levels.len() * episodes) as u64);
+            let mut cells = Vec::new();
+            for level in &levels {
+                for task in &tasks {
+                    cells.push(expert_check::check(*task, *level, episodes, seed)?);
+                    pb.inc(episodes as u64);
+                }
+            }
+            pb.finish_and_clear();
+            print!("{}", expert_check::table(&cells, t.elapsed()));
+            for c in cells.iter().filter(|c| !c.failed_seeds.is_empty()) {
+                println!("failed seeds for {} at clutter {}: {:?}", c.task, c.clutter, c.failed_seeds);
+            }
+            Ok(())
+        }
+        SimCommand::Import { from, out, size } => {
+            refuse_non_empty(&out)?;
+            let opts = asor_data::ImportOptions {
+                command_line: command_line(),
+                ..Default::default()
+            };
+            let r = asor_data::import_authors(&from, &out, size, &opts)?;
+            println!(
+                "imported {} episodes ({} frames) to {}; {} rows without image, {} demos skipped",
+                r.episodes,
+                r.frames,
+                out.display(),
+                r.rows_without_image,
+                r.skipped.len()
+            );
+            for s in &r.skipped {
+                println!("skipped {}/{}: {}", s.task_code, s.demo, s.reason);
+            }
+            Ok(())
+        }
+        SimCommand::Premise { pairs, size, seed } => {
+            let r = premise::measure(pairs, size, seed)?;
+            println!(
+                "pasted vs rendered: held-out accuracy {:.1} % ({} test / {} train samples, {size}x{size})",
+                100.0 * r.accuracy,
+                r.test_samples,
+                r.train_samples
+            );
+            for k in 0..3 {
+                println!(
+                    "  {:<32} rendered {:>7.3}  pasted {:>7.3}  alone {:.1} %",
+                    premise::FEATURES[k],
+                    r.rendered_mean[k],
+                    r.pasted_mean[k],
+                    100.0 * r.single_feature_accuracy[k]
+                );
+            }
+            Ok(())
+        }
+    }
+}
+
+fn quickstart(out: &Path, size: u32, episodes: usize) -> Result<()> {
+    refuse_non_empty(out)?;
+    let t = Instant::now();
+    let cl = command_line();
+    for (name, clutter) in [("demos-clean", Clutter::NONE), ("demos-clutter", Clutter::PAPER)] {
+        let plan = record::DemoPlan {
+            tasks: TaskSpec::PAPER.to_vec(),
+            episodes,
+            clutter,
+            size,
+            seed: 1,
+            keep_failures: false,
+            command_line: cl.clone(),
+        };
+        let s = with_bar(name, |p| record::record_demos(&out.join(name), &plan, p))?;
+        println!("{name}: {} episodes, {} frames", s.written, s.frames);
+    }
+    with_bar("empty", |p| record::record_empty(&out.join("empty"), 50, size, 1, &cl, p))?;
+    with_bar("cut-outs", |p| record::record_cutouts(&out.join("cutouts"), size, &cl, p))?;
+    with_bar("real-clutter", |p| record::record_real_clutter(&out.join("real-clutter"), &TaskSpec::PAPER, 50, size, 1, &cl, p))?;
+    let rrd_path = out.join("episodes.rrd");
+    let n = rrd::view_datasets(&[&out.join("demos-clean"), &out.join("demos-clutter")], &rrd_path, usize::MAX)?;
+    println!(
+        "done in {:.1} s: datasets in {}; Rerun recording of {n} episodes in {} (open with `rerun {}`)",
+        t.elapsed().as_secs_f32(),
+        out.display(),
+        rrd_path.display(),
+        rrd_path.display()
+    );
+    Ok(())
+}

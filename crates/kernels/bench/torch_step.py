@@ -1,0 +1,389 @@
+#!/usr/bin/env python3
+"""PyTorch twin of asor-kernels-bench's networks (src/bin/asor-kernels-bench/nets.rs).
+
+Prints '# ...' info lines and 'MEDIAN_S <seconds>'; prints TORCH_MISSING and
+exits 3 when torch cannot be imported. Keep shapes and losses in sync with nets.rs.
+"""
+import argparse
+import math
+import statistics
+import sys
+import time
+
+try:
+    import torch
+    import torch.nn as nn
+    import torch.nn.functional as F
+except Exception as e:  # torch absent or broken
+    print(f"TORCH_MISSING {e}")
+    sys.exit(3)
+
+SLOPE = 0.2
+EPS = 2e-5
+
+
+def lrelu(x):
+    return F.leaky_relu(x, SLOPE)
+
+
+class Vae(nn.Module):
+    def __init__(self, w):
+        super().__init__()
+        ch = [3, w, 2 * w, 4 * w, 8 * w]
+        self.enc = nn.ModuleList([nn.Conv2d(ch[i], ch[i + 1], 4, 2, 1) for i in range(4)])
+        self.dec = nn.ModuleList([nn.ConvTranspose2d(ch[4 - i], ch[3 - i], 4, 2, 1) for i in range(4)])
+        self.enc_fc = nn.Linear(8 * w * 16, 64)
+        self.dec_fc = nn.Linear(64, 8 * w * 16)
+        self.w = w
+
+    def loss(self, x):
+        h = x
+        for c in self.enc:
+            h = lrelu(c(h))
+        z = self.enc_fc(h.flatten(1))
+        h = F.relu(self.dec_fc(z)).reshape(x.shape[0], 8 * self.w, 4, 4)
+        for i, d in enumerate(self.dec):
+            h = d(h)
+            h = torch.tanh(h) if i == 3 else F.relu(h)
+        return F.mse_loss(h, x)
+
+
+class Cbl(nn.Module):
+    def __init__(self, cin, cout, k, s, p):
+        super().__init__()
+        self.conv = nn.Conv2d(cin, cout, k, s, p)
+        self.bn = nn.BatchNorm2d(cout, eps=EPS)
+
+    def forward(self, x):
+        return lrelu(self.bn(self.conv(x)))
+
+
+class Trunk(nn.Module):
+    def __init__(self, w):
+        super().__init__()
+        self.dc1 = nn.Conv2d(3, w, 3, 2, 1)
+        self.dc1_ = nn.Conv2d(w, w, 3, 1, 1)
+        self.dc2 = Cbl(w, 2 * w, 3, 2, 1)
+        self.dc2_ = Cbl(2 * w, 2 * w, 3, 1, 1)
+        self.dc2p = Cbl(2 * w, 2 * w, 3, 1, 1)
+        self.dc3 = Cbl(2 * w, 4 * w, 3, 2, 1)
+        self.dc3_ = Cbl(4 * w, 4 * w, 3, 1, 1)
+        self.dc3p = Cbl(4 * w, 4 * w, 3, 1, 1)
+
+    def forward(self, x):
+        h = lrelu(self.dc1(x))
+        h = lrelu(self.dc1_(h))
+        h2 = self.dc2(h)
+        h2_ = self.dc2_(h2)
+        h2pp = h2_ + self.dc2p(h2_)
+        h3 = self.dc3(h2pp)
+        return self.dc3_(h3) + self.dc3p(h3)
+
+
+def bn_nogamma(c, d2=True):
+    return (nn.BatchNorm2d if d2 else nn.BatchNorm1d)(c, eps=EPS, affine=True)
+
+
+def normalize(x):
+    return x / (x.norm(dim=1, keepdim=True) + 1e-5)
+
+
+class Attention(nn.Module):
+    def __init__(self, w, dz):
+        super().__init__()
+        c4 = 8 * w
+        self.trunk = Trunk(w)
+        self.dc4 = Cbl(4 * w, c4, 3, 1, 1)
+        self.v0 = nn.Conv2d(c4, c4, 1, bias=False)
+        self.v0_bn = bn_nogamma(c4)
+        self.v1 = nn.Conv2d(c4, dz, 1, bias=False)
+        self.v1_bn = bn_nogamma(dz)
+        self.v2 = nn.Conv2d(dz, dz, 1)
+        self.t0 = nn.Linear(13, dz, bias=False)
+        self.t0_bn = nn.BatchNorm1d(dz, eps=EPS)
+        self.t1 = nn.Linear(dz, dz)
+        self.mix_bn = bn_nogamma(dz)
+        self.mix = nn.Conv2d(dz, 1, 1)
+        self.cls0 = nn.Linear(c4, 4 * w, bias=False)
+        self.cls_bn = nn.BatchNorm1d(4 * w, eps=EPS)
+        self.fc5 = nn.Linear(4 * w, 9)
+        self.fc6 = nn.Linear(4 * w, 6)
+        # gamma fixed at 1 (Chainer use_gamma=False), as in nets.rs
+        for bn in (self.v0_bn, self.v1_bn, self.mix_bn):
+            bn.weight.requires_grad_(False)
+
+    def forward(self, x, task):
+        h4 = self.dc4(self.trunk(x))
+        n, c4, a, _ = h4.shape
+        f = lrelu(self.v0_bn(self.v0(h4)))
+        f = lrelu(self.v1_bn(self.v1(f)))
+        f3 = self.v2(f)
+        s = lrelu(self.t0_bn(self.t0(task)))
+        s2 = self.t1(s)[:, :, None, None]
+        m3 = torch.tanh(self.mix_bn(f3 + s2))
+        logit = self.mix(m3).reshape(n, a * a)
+        m4 = torch.sigmoid(logit)
+        m4 = torch.clamp(100 * normalize(F.relu(m4 - 0.5)), 0.0, 1.0)
+        feat = torch.bmm(h4.reshape(n, c4, a * a), m4[:, :, None])[:, :, 0]
+        c = self.cls_bn(lrelu(self.cls0(feat)))
+        return m4, self.fc5(c), self.fc6(c)
+
+
+class Encoder(nn.Module):
+    def __init__(self, w, dz, size):
+        super().__init__()
+        flat = 8 * w * (size // 16) ** 2
+        self.trunk = Trunk(w)
+        self.dc4 = Cbl(4 * w, 8 * w, 3, 2, 1)
+        self.mean = nn.Linear(flat, dz)
+        self.var = nn.Linear(flat, dz)
+
+    def forward(self, x, noise):
+        h = self.dc4(self.trunk(x)).flatten(1)
+        mean = self.mean(h)
+        var = torch.tanh(self.var(h))
+        return mean + torch.exp(var) * noise, mean, var
+
+
+class Dbr(nn.Module):
+    def __init__(self, cin, cout, k, s, p):
+        super().__init__()
+        self.deconv = nn.ConvTranspose2d(cin, cout, k, s, p)
+        self.bn = nn.BatchNorm2d(cout, eps=EPS)
+
+    def forward(self, x):
+        return F.relu(self.bn(self.deconv(x)))
+
+
+class Generator(nn.Module):
+    def __init__(self, w, dz, size):
+        super().__init__()
+        a = size // 16
+        ch = [8 * w, 4 * w, 2 * w, w]
+        self.g1 = nn.Linear(dz, 8 * w * a * a)
+        self.g1_bn = nn.BatchNorm1d(8 * w * a * a, eps=EPS)
+        self.ups = nn.ModuleList([Dbr(ch[i], ch[i + 1], 2, 2, 0) for i in range(3)])
+        self.res = nn.ModuleList([Dbr(ch[i + 1], ch[i + 1], 3, 1, 1) for i in range(2) for _ in range(2)])
+        self.g4_ = Dbr(w, w, 3, 1, 1)
+        self.g5 = nn.ConvTranspose2d(w, 6, 2, 2, 0)
+        self.w, self.a = w, a
+
+    def forward(self, z):
+        h = F.relu(self.g1_bn(self.g1(normalize(z))))
+        h = h.reshape(z.shape[0], 8 * self.w, self.a, self.a)
+        for i in range(2):
+            h = self.ups[i](h)
+            h = h + self.res[2 * i](h)
+            h = h + self.res[2 * i + 1](h)
+        h = self.ups[2](h)
+        h = self.g4_(h)
+        return torch.tanh(self.g5(h))
+
+
+class Discriminator(nn.Module):
+    def __init__(self, w, size):
+        super().__init__()
+        flat = 8 * w * (size // 16) ** 2
+        self.dc1 = nn.Conv2d(3, w, 4, 2, 1)
+        self.dc2 = Cbl(w, 2 * w, 4, 2, 1)
+        self.dc2_ = Cbl(2 * w, 2 * w, 3, 1, 1)
+        self.dc2p = Cbl(2 * w, 2 * w, 3, 1, 1)
+        self.dc3 = Cbl(2 * w, 4 * w, 4, 2, 1)
+        self.dc3_ = Cbl(4 * w, 4 * w, 3, 1, 1)
+        self.dc3p = Cbl(4 * w, 4 * w, 3, 1, 1)
+        self.dc4 = Cbl(4 * w, 8 * w, 4, 2, 1)
+        self.dc5 = nn.Linear(flat, 9)
+        self.dc6 = nn.Linear(flat, 6)
+
+    def forward(self, x):
+        h = lrelu(self.dc1(x))
+        h = self.dc2(h)
+        h = h + self.dc2_(h)
+        h = h + self.dc2p(h)
+        h3 = self.dc3(h)
+        h = h3 + self.dc3_(h3)
+        h = h + self.dc3p(h)
+        h = self.dc4(h).flatten(1)
+        return self.dc5(h), self.dc6(h), h3
+
+
+class Lstm(nn.Module):
+    def __init__(self, i, hd):
+        super().__init__()
+        self.up = nn.Linear(i, 4 * hd)
+        self.lat = nn.Linear(hd, 4 * hd, bias=False)
+        self.hd = hd
+
+    def step(self, x, state):
+        h, c = state
+        g = self.up(x) + self.lat(h)
+        a, i, f, o = g.split(self.hd, dim=1)
+        c = torch.tanh(a) * torch.sigmoid(i) + torch.sigmoid(f) * c
+        return torch.sigmoid(o) * torch.tanh(c), c
+
+
+class Mdn(nn.Module):
+    def __init__(self, inp, hd, k):
+        super().__init__()
+        self.ln = nn.ModuleList([nn.LayerNorm(inp, eps=1e-6), nn.LayerNorm(inp + hd, eps=1e-6), nn.LayerNorm(inp + hd, eps=1e-6)])
+        self.l = nn.ModuleList([Lstm(inp, hd), Lstm(inp + hd, hd), Lstm(inp + hd, hd)])
+        self.mu = nn.Linear(3 * hd, 7 * k)
+        self.sigma = nn.Linear(3 * hd, k)
+        self.mixing = nn.Linear(3 * hd, k)
+        self.hd, self.k = hd, k
+
+    def step_loss(self, x, y, state):
+        b = x.shape[0]
+        state[0] = self.l[0].step(self.ln[0](x), state[0])
+        state[1] = self.l[1].step(self.ln[1](torch.cat([x, state[0][0]], 1)), state[1])
+        state[2] = self.l[2].step(self.ln[2](torch.cat([x, state[1][0]], 1)), state[2])
+        fh = torch.cat([state[0][0], state[1][0], state[2][0]], 1)
+        mu = self.mu(fh).reshape(b, 7, self.k)
+        sigma = F.softplus(self.sigma(fh))
+        log_pi = F.log_softmax(self.mixing(fh), dim=-1)
+        d2 = ((mu - y[:, :, None]) ** 2).sum(1)
+        ll = -0.5 * d2 / sigma**2 + log_pi - 3.5 * torch.log(2 * math.pi * sigma)
+        return -torch.logsumexp(ll, dim=-1).mean()
+
+
+def interp(x, size):
+    return F.interpolate(x, size=(size, size), mode="bilinear", align_corners=True)
+
+
+class Asor:
+    def __init__(self, w, dz, size, per, seq):
+        self.att = Attention(w, dz)
+        self.enc = Encoder(w, dz, size)
+        self.gen = Generator(w, dz, size)
+        self.dis = Discriminator(w, size)
+        self.mdn = Mdn(17 + dz, 100, 10)
+        self.n, self.seq, self.dz, self.size = per, seq, dz, size
+        n = per
+        self.x = torch.rand(5 * n, 3, size, size) * 2 - 1
+        t13 = torch.zeros(n, 13)
+        t17 = torch.zeros(n, 17)
+        obj = torch.zeros(n, dtype=torch.long)
+        col = torch.zeros(n, dtype=torch.long)
+        for i in range(n):
+            s = i // seq
+            o, c, t = s % 8, s % 5, s % 4
+            t13[i, o] = 1
+            t13[i, 8 + c] = 1
+            t17[i, t] = 1
+            t17[i, 4 + o] = 1
+            t17[i, 12 + c] = 1
+            obj[i] = o + 1
+            col[i] = c + 1
+        self.task13 = t13.repeat(5, 1)
+        self.task17 = t17
+        self.obj = obj.repeat(5)
+        self.col = col.repeat(5)
+        self.zeros = torch.zeros(5 * n, dtype=torch.long)
+        self.joints = torch.rand(n // seq, seq, 7)
+        self.noise = torch.randn(5 * n, dz)
+
+    def net_params(self):
+        return [p for m in (self.att, self.enc, self.gen, self.mdn) for p in m.parameters() if p.requires_grad]
+
+    def mdn_loss(self, z, state):
+        s, t = self.n // self.seq, self.seq
+        z = z.reshape(s, t, self.dz)
+        task = self.task17.reshape(s, t, 17)
+        total = 0
+        for step in range(t - 1):
+            x = torch.cat([task[:, step], z[:, step]], 1)
+            total = total + self.mdn.step_loss(x, self.joints[:, step + 1], state)
+        return total / (t - 1)
+
+    def dis_loss(self, d_obj, d_col):
+        n = self.n
+        fake = (F.cross_entropy(d_obj[: 5 * n], self.zeros) + F.cross_entropy(d_col[: 5 * n], self.zeros)) / 2
+        real = (F.cross_entropy(d_obj[5 * n :], self.obj[: 2 * n]) + F.cross_entropy(d_col[5 * n :], self.col[: 2 * n])) / 2
+        return (fake + 10 * real) / n
+
+    def losses(self):
+        n, s = self.n, self.size
+        a = s // 8
+        x = self.x
+        part = lambda t, i: t[i * n : (i + 1) * n]
+        mask, a_obj, a_col = self.att(x, self.task13)
+        up = interp(mask.reshape(5 * n, 1, a, a), s)
+        g = x * up
+        z, mean, var = self.enc(g, self.noise)
+        out = self.gen(z)
+        rec, rec_att = out[:, :3], out[:, 3:]
+        x_demo, x_empty = part(x, 0), part(x, 2)
+        l1 = mask.sum() / (5 * n * a * a)
+        att_cls = (F.cross_entropy(a_obj, self.obj) + F.cross_entropy(a_col, self.col)) / 2
+        att_sim = F.mse_loss(part(g, 0), part(g, 1)) + F.mse_loss(part(g, 2), part(g, 3))
+        normer = s * s * 3 * 60
+        kl = 0.5 * (mean**2 + torch.exp(2 * var) - 2 * var - 1).sum()
+        l_prior = kl / (25 * normer)
+        clean = torch.cat([x_demo, x_demo, x_empty, x_empty])
+        rec_loss = F.mse_loss(rec[: 4 * n], clean)
+        rec_att_loss = 100 * F.mse_loss(rec_att[: 4 * n], g[: 4 * n].detach())
+        d_obj, d_col, h3 = self.dis(torch.cat([rec, x_demo, x_empty]))
+        h3_real = torch.cat([part(h3, 5), part(h3, 5), part(h3, 6), part(h3, 6)])
+        feat = 0.5 * F.mse_loss(h3[: 4 * n], h3_real)
+        dis_loss = self.dis_loss(d_obj, d_col)
+        hd = self.mdn.hd
+        st = [(torch.zeros(n // self.seq, hd), torch.zeros(n // self.seq, hd)) for _ in range(3)]
+        robot = (self.mdn_loss(part(z, 0), st) + self.mdn_loss(part(z, 1), st)) / 2
+        loss_enc = 10 * l_prior + 10 * feat + 10 * att_sim + 2 * l1
+        loss_gen = 2 * feat + 200 * rec_loss - dis_loss
+        loss_net = loss_enc + loss_gen + att_cls + robot / 5 + rec_att_loss
+        return loss_net, rec
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--net", default="vae")
+    ap.add_argument("--width", type=int, default=32)
+    ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--per-stream", type=int, default=8)
+    ap.add_argument("--runs", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=2)
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    torch.manual_seed(0)
+    print(f"# torch {torch.__version__}, {torch.get_num_threads()} threads")
+    if a.net == "vae":
+        net = Vae(a.width)
+        x = torch.rand(a.batch, 3, 64, 64) * 2 - 1
+        opt = torch.optim.AdamW(net.parameters(), lr=1e-4, weight_decay=1e-5)
+
+        def step():
+            opt.zero_grad(set_to_none=True)
+            net.loss(x).backward()
+            opt.step()
+    else:
+        m = Asor(32, 64, 64, a.per_stream, 4)
+        opt_net = torch.optim.AdamW(m.net_params(), lr=1e-5, weight_decay=1e-5)
+        opt_dis = torch.optim.AdamW(m.dis.parameters(), lr=1e-5, weight_decay=1e-5)
+
+        def step():
+            opt_net.zero_grad(set_to_none=True)
+            opt_dis.zero_grad(set_to_none=True)
+            loss_net, rec = m.losses()
+            loss_net.backward()
+            opt_net.step()
+            # D's own loss on detached fakes; D grads from loss_net are dropped.
+            opt_dis.zero_grad(set_to_none=True)
+            d_obj, d_col, _ = m.dis(torch.cat([rec.detach(), m.x[: m.n], m.x[2 * m.n : 3 * m.n]]))
+            m.dis_loss(d_obj, d_col).backward()
+            opt_dis.step()
+
+    step()
+    times = []
+    c0 = time.process_time()
+    for _ in range(a.runs):
+        t = time.perf_counter()
+        step()
+        times.append(time.perf_counter() - t)
+    cpu = (time.process_time() - c0) / a.runs
+    print("# runs: " + " ".join(f"{t:.3f}" for t in times) + f"  (CPU s/step {cpu:.3f})")
+    print(f"MEDIAN_S {statistics.median(times):.6f}")
+
+
+if __name__ == "__main__":
+    main()

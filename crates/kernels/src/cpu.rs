@@ -1,0 +1,742 @@
+//! Slice-level convolution kernels: im2col / col2im, layout transposes and
+//! the three GEMM-based cores every convolution pass reduces to.
+//!
+//! Notation: a convolution maps an *image* `[n, c, h, w]` to an *output*
+//! `[n, o, oh, ow]` with a weight `[o, c, kh, kw]`. A transposed convolution
+//! is the adjoint of such a convolution (its input is the "output", its result
+//! the "image", and its weight `[c_in, c_out, kh, kw]` is exactly the adjoint
+//! convolution's `[o, c, kh, kw]`), so three cores cover all six passes:
+//!
+//! * [`conv_fwd`]: image → output (conv forward, transposed-conv input grad);
+//! * [`conv_bwd_data`]: output → image (conv input grad, transposed-conv forward);
+//! * [`conv_bwd_weight`]: (image, output grad) → weight grad (both weight grads).
+
+use rayon::prelude::*;
+
+use crate::KernelError;
+use crate::gemm::{MatRef, sgemm};
+
+/// Shapes of one convolution in the "image → output" direction.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Geom {
+    /// Batch size.
+    pub n: usize,
+    /// Image channels.
+    pub c: usize,
+    /// Image height.
+    pub h: usize,
+    /// Image width.
+    pub w: usize,
+    /// Output channels.
+    pub o: usize,
+    /// Kernel height.
+    pub kh: usize,
+    /// Kernel width.
+    pub kw: usize,
+    /// Output height.
+    pub oh: usize,
+    /// Output width.
+    pub ow: usize,
+    /// Stride (both axes).
+    pub stride: usize,
+    /// Zero padding (both axes).
+    pub pad: usize,
+    /// Dilation (both axes).
+    pub dil: usize,
+}
+
+impl Geom {
+    /// Rows of the column matrix: `c · kh · kw`.
+    pub fn k(&self) -> usize {
+        self.c * self.kh * self.kw
+    }
+    /// Output positions per sample.
+    pub fn p(&self) -> usize {
+        self.oh * self.ow
+    }
+    /// Columns of the column matrix: `n · oh · ow`.
+    pub fn np(&self) -> usize {
+        self.n * self.p()
+    }
+    /// Elements in the image tensor.
+    pub fn image_len(&self) -> usize {
+        self.n * self.c * self.h * self.w
+    }
+    /// Elements in the output tensor.
+    pub fn out_len(&self) -> usize {
+        self.n * self.o * self.p()
+    }
+    /// Elements in the weight tensor.
+    pub fn weight_len(&self) -> usize {
+        self.o * self.k()
+    }
+    /// True for a 1×1, stride-1, unpadded convolution, where the column matrix
+    /// is the image itself and im2col can be skipped.
+    fn is_pointwise(&self) -> bool {
+        self.kh == 1 && self.kw == 1 && self.stride == 1 && self.pad == 0
+    }
+
+    /// Range of output columns `ow` whose input column `ow·s − p + j·d` lies in
+    /// `[0, len)`, for kernel offset `j`.
+    fn valid_range(&self, j: usize, len: usize, out: usize) -> (usize, usize) {
+        let off = (j * self.dil) as isize - self.pad as isize;
+        let s = self.stride as isize;
+        // lo: smallest o with o*s + off >= 0
+        let lo = if off >= 0 { 0 } else { ((-off) + s - 1) / s };
+        // hi: one past the largest o with o*s + off <= len - 1
+        let last = len as isize - 1 - off;
+        let hi = if last < 0 { 0 } else { last / s + 1 };
+        let lo = (lo as usize).min(out);
+        let hi = (hi as usize).clamp(lo, out);
+        (lo, hi)
+    }
+}
+
+/// Wall-clock accounting per kernel phase, on when `ASOR_KERNEL_PROFILE` is
+/// set; the benchmark prints it. Costs two clock reads per phase.
+pub mod profile {
+    use std::sync::OnceLock;
+    use std::sync::atomic::{AtomicU64, Ordering};
+    use std::time::Instant;
+
+    /// Phase names, in [`report`] order.
+    pub const NAMES: [&str; 6] = [
+        "im2col",
+        "col2im",
+        "gemm",
+        "transpose",
+        "bias+sum",
+        "elementwise",
+    ];
+    static NS: [AtomicU64; 6] = [const { AtomicU64::new(0) }; 6];
+
+    fn on() -> bool {
+        static ON: OnceLock<bool> = OnceLock::new();
+        *ON.get_or_init(|| std::env::var_os("ASOR_KERNEL_PROFILE").is_some())
+    }
+
+    /// Runs `f`, charging its time to phase `i` when profiling.
+    pub fn time<T>(i: usize, f: impl FnOnce() -> T) -> T {
+        if !on() {
+            return f();
+        }
+        let t = Instant::now();
+        let r = f();
+        NS[i].fetch_add(t.elapsed().as_nanos() as u64, Ordering::Relaxed);
+        r
+    }
+
+    /// Seconds per phase since the last call, and resets them.
+    pub fn report() -> Vec<(&'static str, f64)> {
+        NAMES
+            .iter()
+            .zip(&NS)
+            .map(|(n, a)| (*n, a.swap(0, Ordering::Relaxed) as f64 * 1e-9))
+            .collect()
+    }
+}
+
+/// A reusable f32 buffer from a process-wide pool. Every user overwrites the
+/// whole buffer (im2col, GEMM without accumulation, transposes), so recycled
+/// memory is handed out without re-zeroing: that memset was ~5% of a step.
+struct Scratch(Vec<f32>);
+
+static POOL: std::sync::Mutex<Vec<Vec<f32>>> = std::sync::Mutex::new(Vec::new());
+
+impl Scratch {
+    fn take(len: usize) -> Self {
+        let mut pool = POOL.lock().unwrap_or_else(|e| e.into_inner());
+        // Smallest pooled buffer that is large enough, else a fresh one.
+        let best = pool
+            .iter()
+            .enumerate()
+            .filter(|(_, b)| b.len() >= len)
+            .min_by_key(|(_, b)| b.len())
+            .map(|(i, _)| i);
+        match best {
+            Some(i) => Scratch(pool.swap_remove(i)),
+            None => Scratch(vec![0f32; len]),
+        }
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        let mut pool = POOL.lock().unwrap_or_else(|e| e.into_inner());
+        // Keep a handful of buffers: enough for the two live at once per call.
+        if pool.len() < 8 {
+            pool.push(std::mem::take(&mut self.0));
+        }
+    }
+}
+
+/// Kernel worker count: the crate's knob, at least 1.
+fn threads() -> usize {
+    crate::num_threads().max(1)
+}
+
+/// Unfolds the image into the column matrix `[c·kh·kw, n·oh·ow]` (sequential:
+/// callers parallelise over sample groups).
+pub fn im2col(g: &Geom, img: &[f32], col: &mut [f32]) {
+    let np = g.np();
+    let p = g.p();
+    let hw = g.h * g.w;
+    for (row, dst) in col[..g.k() * np].chunks_exact_mut(np).enumerate() {
+        let ci = row / (g.kh * g.kw);
+        let ki = (row / g.kw) % g.kh;
+        let kj = row % g.kw;
+        let (lo, hi) = g.valid_range(kj, g.w, g.ow);
+        for n in 0..g.n {
+            let plane = &img[(n * g.c + ci) * hw..(n * g.c + ci + 1) * hw];
+            for oy in 0..g.oh {
+                let d = &mut dst[n * p + oy * g.ow..n * p + (oy + 1) * g.ow];
+                let iy = (oy * g.stride + ki * g.dil) as isize - g.pad as isize;
+                if iy < 0 || iy >= g.h as isize || lo >= hi {
+                    d.fill(0.0);
+                    continue;
+                }
+                let src = &plane[iy as usize * g.w..(iy as usize + 1) * g.w];
+                d[..lo].fill(0.0);
+                d[hi..].fill(0.0);
+                let x0 = lo * g.stride + kj * g.dil - g.pad;
+                gather(&mut d[lo..hi], &src[x0..], g.stride);
+            }
+        }
+    }
+}
+
+/// `d[t] = src[t · s]`, with the common strides written so they vectorise.
+#[inline]
+fn gather(d: &mut [f32], src: &[f32], s: usize) {
+    let n = d.len();
+    if n == 0 {
+        return;
+    }
+    match s {
+        1 => d.copy_from_slice(&src[..n]),
+        2 => {
+            // Pairs cover all but the last element, which may be the final
+            // column of the row (no partner).
+            for (v, pair) in d[..n - 1].iter_mut().zip(src.chunks_exact(2)) {
+                *v = pair[0];
+            }
+            d[n - 1] = src[2 * (n - 1)];
+        }
+        _ => {
+            for (t, v) in d.iter_mut().enumerate() {
+                *v = src[t * s];
+            }
+        }
+    }
+}
+
+/// `d[t · s] += src[t]`, the adjoint of [`gather`].
+#[inline]
+fn scatter_add(d: &mut [f32], src: &[f32], s: usize) {
+    let n = src.len();
+    if n == 0 {
+        return;
+    }
+    match s {
+        1 => {
+            for (dv, sv) in d[..n].iter_mut().zip(src) {
+                *dv += *sv;
+            }
+        }
+        2 => {
+            for (pair, sv) in d.chunks_exact_mut(2).zip(&src[..n - 1]) {
+                pair[0] += *sv;
+            }
+            d[2 * (n - 1)] += src[n - 1];
+        }
+        _ => {
+            for (t, sv) in src.iter().enumerate() {
+                d[t * s] += *sv;
+            }
+        }
+    }
+}
+
+/// Folds the column matrix back onto the image, summing overlaps (the adjoint
+/// of [`im2col`]). `img` is overwritten. Sequential, like [`im2col`].
+pub fn col2im(g: &Geom, col: &[f32], img: &mut [f32]) {
+    let np = g.np();
+    let p = g.p();
+    let hw = g.h * g.w;
+    let kk = g.kh * g.kw;
+    for (plane_idx, plane) in img[..g.image_len()].chunks_exact_mut(hw).enumerate() {
+        plane.fill(0.0);
+        let n = plane_idx / g.c;
+        let ci = plane_idx % g.c;
+        for ki in 0..g.kh {
+            for kj in 0..g.kw {
+                let row = ci * kk + ki * g.kw + kj;
+                let (lo, hi) = g.valid_range(kj, g.w, g.ow);
+                if lo >= hi {
+                    continue;
+                }
+                let x0 = lo * g.stride + kj * g.dil - g.pad;
+                let src_row = &col[row * np + n * p..row * np + (n + 1) * p];
+                for oy in 0..g.oh {
+                    let iy = (oy * g.stride + ki * g.dil) as isize - g.pad as isize;
+                    if iy < 0 || iy >= g.h as isize {
+                        continue;
+                    }
+                    let s = &src_row[oy * g.ow + lo..oy * g.ow + hi];
+                    let d = &mut plane[iy as usize * g.w..(iy as usize + 1) * g.w];
+                    scatter_add(&mut d[x0..], s, g.stride);
+                }
+            }
+        }
+    }
+}
+
+/// `[n, c, p]` → `[c, n·p]`.
+pub fn ncp_to_cnp(n: usize, c: usize, p: usize, src: &[f32], dst: &mut [f32]) {
+    for ci in 0..c {
+        for b in 0..n {
+            dst[(ci * n + b) * p..(ci * n + b + 1) * p]
+                .copy_from_slice(&src[(b * c + ci) * p..(b * c + ci + 1) * p]);
+        }
+    }
+}
+
+/// `[c, n·p]` → `[n, c, p]`, adding `bias[c]` when given.
+pub fn cnp_to_ncp(
+    n: usize,
+    c: usize,
+    p: usize,
+    src: &[f32],
+    bias: Option<&[f32]>,
+    dst: &mut [f32],
+) {
+    for b in 0..n {
+        for ci in 0..c {
+            let s = &src[(ci * n + b) * p..(ci * n + b + 1) * p];
+            let d = &mut dst[(b * c + ci) * p..(b * c + ci + 1) * p];
+            match bias {
+                Some(bias) => {
+                    let bv = bias[ci];
+                    for (x, y) in d.iter_mut().zip(s) {
+                        *x = *y + bv;
+                    }
+                }
+                None => d.copy_from_slice(s),
+            }
+        }
+    }
+}
+
+/// Adds `bias[c]` to every element of channel `c` of an `[n, c, p]` tensor.
+pub fn add_bias(c: usize, p: usize, bias: &[f32], x: &mut [f32]) {
+    for (i, plane) in x.chunks_exact_mut(p).enumerate() {
+        let b = bias[i % c];
+        plane.iter_mut().for_each(|v| *v += b);
+    }
+}
+
+/// Per-channel sums of an `[n, c, p]` tensor (the bias gradient).
+pub fn channel_sum(n: usize, c: usize, p: usize, x: &[f32]) -> Vec<f32> {
+    (0..c)
+        .into_par_iter()
+        .map(|ci| {
+            let mut acc = 0f64;
+            for b in 0..n {
+                // f64 accumulation: a batch of large planes sums 10^5+ terms.
+                acc += x[(b * c + ci) * p..(b * c + ci + 1) * p]
+                    .iter()
+                    .map(|&v| v as f64)
+                    .sum::<f64>();
+            }
+            acc as f32
+        })
+        .collect()
+}
+
+fn check(len: usize, want: usize, what: &'static str) -> Result<(), KernelError> {
+    if len != want {
+        return Err(KernelError::Shape(what));
+    }
+    Ok(())
+}
+
+/// How a batch is cut into groups of consecutive samples. Each group's column
+/// matrix is built, used and dropped while it is still in L2 (the whole-batch
+/// column matrix was tens of MB, and both im2col and the GEMM then ran at
+/// memory speed); groups are spread over the threads, each GEMM runs on one
+/// thread, and a one-sample group needs no layout transposes at all.
+#[derive(Debug, Clone, Copy)]
+struct Plan {
+    /// Samples per group.
+    gs: usize,
+    /// Threads for each GEMM (1 when the groups themselves are parallel).
+    gemm_threads: usize,
+}
+
+impl Plan {
+    fn new(g: &Geom) -> Self {
+        // Aim for ~1 MiB of column matrix and at least 64 GEMM columns.
+        let cols = ((256 * 1024) / g.k().max(1)).clamp(64, 1024);
+        let gs = cols.div_ceil(g.p().max(1)).clamp(1, g.n.max(1));
+        let groups = g.n.div_ceil(gs);
+        let t = threads();
+        // Fewer groups than threads (batch 1): thread the GEMMs instead.
+        let gs = if groups < t && g.n >= t {
+            g.n.div_ceil(t)
+        } else {
+            gs
+        };
+        let groups = g.n.div_ceil(gs);
+        Self {
+            gs,
+            gemm_threads: if groups < t { t } else { 1 },
+        }
+    }
+}
+
+/// The geometry of a group of `n` samples.
+fn sub(g: &Geom, n: usize) -> Geom {
+    Geom { n, ..*g }
+}
+
+/// `out = conv(img, w) (+ bias)`; `img` is `[n,c,h,w]`, `w` is `[o,c,kh,kw]`.
+pub fn conv_fwd(
+    g: &Geom,
+    img: &[f32],
+    w: &[f32],
+    bias: Option<&[f32]>,
+) -> Result<Vec<f32>, KernelError> {
+    check(img.len(), g.image_len(), "conv image")?;
+    check(w.len(), g.weight_len(), "conv weight")?;
+    let plan = Plan::new(g);
+    let (k, p) = (g.k(), g.p());
+    let (isz, osz) = (g.c * g.h * g.w, g.o * p);
+    let mut out = vec![0f32; g.out_len()];
+    out.par_chunks_mut(plan.gs * osz)
+        .zip(img.par_chunks(plan.gs * isz))
+        .try_for_each(|(o, x)| {
+            let sg = sub(g, x.len() / isz);
+            let np = sg.np();
+            let mut col_buf = Scratch::take(k * np);
+            let col: &[f32] = if g.is_pointwise() && sg.n == 1 {
+                x
+            } else {
+                let c = &mut col_buf.0[..k * np];
+                profile::time(0, || im2col(&sg, x, c));
+                c
+            };
+            if sg.n == 1 {
+                sgemm(
+                    g.o,
+                    p,
+                    k,
+                    o,
+                    p,
+                    false,
+                    MatRef::rows(w, k),
+                    MatRef::rows(col, p),
+                    plan.gemm_threads,
+                )?;
+                if let Some(b) = bias {
+                    profile::time(4, || add_bias(g.o, p, b, o));
+                }
+            } else {
+                let mut tmp_buf = Scratch::take(g.o * np);
+                let tmp = &mut tmp_buf.0[..g.o * np];
+                sgemm(
+                    g.o,
+                    np,
+                    k,
+                    tmp,
+                    np,
+                    false,
+                    MatRef::rows(w, k),
+                    MatRef::rows(col, np),
+                    plan.gemm_threads,
+                )?;
+                profile::time(3, || cnp_to_ncp(sg.n, g.o, p, tmp, bias, o));
+            }
+            Ok(())
+        })?;
+    Ok(out)
+}
+
+/// `dimg[c·kh·kw, np] = wᵀ · dout_t` for one group, then col2im into `x`.
+fn bwd_data_group(
+    sg: &Geom,
+    dout: &[f32],
+    w: &[f32],
+    x: &mut [f32],
+    gemm_threads: usize,
+) -> Result<(), KernelError> {
+    let (k, p, np) = (sg.k(), sg.p(), sg.np());
+    let mut dt_buf = Scratch::take(sg.o * np);
+    let dt: &[f32] = if sg.n == 1 {
+        dout
+    } else {
+        let d = &mut dt_buf.0[..sg.o * np];
+        profile::time(3, || ncp_to_cnp(sg.n, sg.o, p, dout, d));
+        d
+    };
+    if sg.is_pointwise() && sg.n == 1 {
+        // The image gradient is the column-matrix gradient itself.
+        return sgemm(
+            sg.c,
+            p,
+            sg.o,
+            x,
+            p,
+            false,
+            MatRef::rows_t(w, k),
+            MatRef::rows(dt, p),
+            gemm_threads,
+        );
+    }
+    let mut col_buf = Scratch::take(k * np);
+    let dcol = &mut col_buf.0[..k * np];
+    sgemm(
+        k,
+        np,
+        sg.o,
+        dcol,
+        np,
+        false,
+        MatRef::rows_t(w, k),
+        MatRef::rows(dt, np),
+        gemm_threads,
+    )?;
+    profile::time(1, || col2im(sg, dcol, x));
+    Ok(())
+}
+
+/// `img_grad = convᵀ(out_grad, w) (+ bias)`: the adjoint of [`conv_fwd`].
+/// `bias` (length `c`) is only used by the transposed-convolution forward.
+pub fn conv_bwd_data(
+    g: &Geom,
+    dout: &[f32],
+    w: &[f32],
+    bias: Option<&[f32]>,
+) -> Result<Vec<f32>, KernelError> {
+    check(dout.len(), g.out_len(), "conv output grad")?;
+    check(w.len(), g.weight_len(), "conv weight")?;
+    let plan = Plan::new(g);
+    let (isz, osz) = (g.c * g.h * g.w, g.o * g.p());
+    let mut img = vec![0f32; g.image_len()];
+    img.par_chunks_mut(plan.gs * isz)
+        .zip(dout.par_chunks(plan.gs * osz))
+        .try_for_each(|(x, d)| {
+            let sg = sub(g, d.len() / osz);
+            bwd_data_group(&sg, d, w, x, plan.gemm_threads)?;
+            if let Some(b) = bias {
+                profile::time(4, || add_bias(g.c, g.h * g.w, b, x));
+            }
+            Ok(())
+        })?;
+    Ok(img)
+}
+
+/// `dw (+)= dout_t · colᵀ` for one group; `col` is the group's column matrix.
+fn bwd_weight_group(
+    sg: &Geom,
+    col: &[f32],
+    dout: &[f32],
+    dw: &mut [f32],
+    acc: bool,
+    gemm_threads: usize,
+) -> Result<(), KernelError> {
+    let (k, p, np) = (sg.k(), sg.p(), sg.np());
+    let mut dt_buf = Scratch::take(sg.o * np);
+    let dt: &[f32] = if sg.n == 1 {
+        dout
+    } else {
+        let d = &mut dt_buf.0[..sg.o * np];
+        profile::time(3, || ncp_to_cnp(sg.n, sg.o, p, dout, d));
+        d
+    };
+    sgemm(
+        sg.o,
+        k,
+        np,
+        dw,
+        k,
+        acc,
+        MatRef::rows(dt, np),
+        MatRef::rows_t(col, np),
+        gemm_threads,
+    )
+}
+
+/// The group's column matrix: the image itself for a one-sample pointwise
+/// convolution, else unfolded into `buf`.
+fn group_col<'a>(sg: &Geom, x: &'a [f32], buf: &'a mut Scratch) -> &'a [f32] {
+    if sg.is_pointwise() && sg.n == 1 {
+        return x;
+    }
+    let len = sg.k() * sg.np();
+    let c = &mut buf.0[..len];
+    profile::time(0, || im2col(sg, x, c));
+    c
+}
+
+/// Sums per-thread partial weight gradients.
+fn reduce_dw(parts: Vec<Vec<f32>>, len: usize) -> Vec<f32> {
+    let mut it = parts.into_iter();
+    let mut acc = it.next().unwrap_or_else(|| vec![0f32; len]);
+    for p in it {
+        for (a, b) in acc.iter_mut().zip(&p) {
+            *a += *b;
+        }
+    }
+    acc
+}
+
+/// Weight gradient `[o, c, kh, kw]` of [`conv_fwd`] given the image and the output gradient.
+pub fn conv_bwd_weight(g: &Geom, img: &[f32], dout: &[f32]) -> Result<Vec<f32>, KernelError> {
+    Ok(
+        conv_bwd(g, img, dout, &vec![0f32; g.weight_len()], false, true)?
+            .1
+            .unwrap_or_default(),
+    )
+}
+
+/// Both gradients of [`conv_fwd`], sharing each group's transposed output
+/// gradient and column matrix. Returns (image grad, weight grad).
+#[allow(clippy::type_complexity)] // Two optional gradients.
+pub fn conv_bwd(
+    g: &Geom,
+    img: &[f32],
+    dout: &[f32],
+    w: &[f32],
+    need_dimg: bool,
+    need_dw: bool,
+) -> Result<(Option<Vec<f32>>, Option<Vec<f32>>), KernelError> {
+    check(img.len(), g.image_len(), "conv image")?;
+    check(dout.len(), g.out_len(), "conv output grad")?;
+    check(w.len(), g.weight_len(), "conv weight")?;
+    let plan = Plan::new(g);
+    let (isz, osz, wlen) = (g.c * g.h * g.w, g.o * g.p(), g.weight_len());
+    let dimg = if need_dimg {
+        Some(conv_bwd_data(g, dout, w, None)?)
+    } else {
+        None
+    };
+    let dw = if need_dw {
+        let parts: Vec<Vec<f32>> = img
+            .par_chunks(plan.gs * isz)
+            .zip(dout.par_chunks(plan.gs * osz))
+            .try_fold(
+                || (vec![0f32; wlen], false),
+                |(mut acc, started), (x, d)| {
+                    let sg = sub(g, d.len() / osz);
+                    let mut buf = Scratch::take(sg.k() * sg.np());
+                    let col = group_col(&sg, x, &mut buf);
+                    bwd_weight_group(&sg, col, d, &mut acc, started, plan.gemm_threads)?;
+                    Ok::<_, KernelError>((acc, true))
+                },
+            )
+            .map(|r| r.map(|(a, _)| a))
+            .collect::<Result<_, _>>()?;
+        Some(reduce_dw(parts, wlen))
+    } else {
+        None
+    };
+    Ok((dimg, dw))
+}
+
+/// Both gradients of a transposed convolution `out = conv_bwd_data(x, w)`
+/// given the gradient `dimg` of its result; they share each group's
+/// unfolding of `dimg`. Returns (x grad `[n, o, oh, ow]`, weight grad).
+#[allow(clippy::type_complexity)] // Two optional gradients.
+pub fn conv_t_bwd(
+    g: &Geom,
+    dimg: &[f32],
+    x: &[f32],
+    w: &[f32],
+    need_dx: bool,
+    need_dw: bool,
+) -> Result<(Option<Vec<f32>>, Option<Vec<f32>>), KernelError> {
+    check(dimg.len(), g.image_len(), "conv-transpose output grad")?;
+    check(x.len(), g.out_len(), "conv-transpose input")?;
+    check(w.len(), g.weight_len(), "conv-transpose weight")?;
+    let plan = Plan::new(g);
+    let (k, p) = (g.k(), g.p());
+    let (isz, osz, wlen) = (g.c * g.h * g.w, g.o * p, g.weight_len());
+    let mut dx = if need_dx {
+        vec![0f32; g.out_len()]
+    } else {
+        Vec::new()
+    };
+    let dx_chunks: Vec<&mut [f32]> = if need_dx {
+        dx.chunks_mut(plan.gs * osz).collect()
+    } else {
+        Vec::new()
+    };
+    let groups: Vec<(usize, &[f32], &[f32])> = dimg
+        .chunks(plan.gs * isz)
+        .zip(x.chunks(plan.gs * osz))
+        .enumerate()
+        .map(|(i, (a, b))| (i, a, b))
+        .collect();
+    let mut dx_slots: Vec<Option<&mut [f32]>> = dx_chunks.into_iter().map(Some).collect();
+    dx_slots.resize_with(groups.len(), || None);
+    let parts: Vec<Vec<f32>> = groups
+        .into_par_iter()
+        .zip(dx_slots.into_par_iter())
+        .try_fold(
+            || (Vec::new(), false),
+            |(mut acc, started): (Vec<f32>, bool), ((_, di, xg), dxg)| {
+                let sg = sub(g, xg.len() / osz);
+                let np = sg.np();
+                let mut buf = Scratch::take(k * np);
+                let col = group_col(&sg, di, &mut buf);
+                if need_dw {
+                    if acc.is_empty() {
+                        acc = vec![0f32; wlen];
+                    }
+                    bwd_weight_group(&sg, col, xg, &mut acc, started, plan.gemm_threads)?;
+                }
+                if let Some(o) = dxg {
+                    if sg.n == 1 {
+                        sgemm(
+                            g.o,
+                            p,
+                            k,
+                            o,
+                            p,
+                            false,
+                            MatRef::rows(w, k),
+                            MatRef::rows(col, p),
+                            plan.gemm_threads,
+                        )?;
+                    } else {
+                        let mut tmp_buf = Scratch::take(g.o * np);
+                        let tmp = &mut tmp_buf.0[..g.o * np];
+                        sgemm(
+                            g.o,
+                            np,
+                            k,
+                            tmp,
+                            np,
+                            false,
+                            MatRef::rows(w, k),
+                            MatRef::rows(col, np),
+                            plan.gemm_threads,
+                        )?;
+                        profile::time(3, || cnp_to_ncp(sg.n, g.o, p, tmp, None, o));
+                    }
+                }
+                Ok::<_, KernelError>((acc, need_dw))
+            },
+        )
+        .map(|r| r.map(|(a, _)| a))
+        .collect::<Result<_, _>>()?;
+    let dw = if need_dw {
+        Some(reduce_dw(
+            parts.into_iter().filter(|p| !p.is_empty()).collect(),
+            wlen,
+        ))
+    } else {
+        None
+    };
+    Ok((if need_dx { Some(dx) } else { None }, dw))
+}

@@ -1,0 +1,8 @@
+//! One integration-test binary for the whole system: real `asor` processes,
+//! real files, deadlines instead of sleeps.
+
+mod cli;
+mod crash;
+mod expert;
+mod premise;
+mod rrd;

@@ -1,0 +1,86 @@
+//! Harness for the integration tests: finds the real `asor` binary, makes
+//! scratch directories, runs processes with deadlines instead of sleeps.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::{Duration, Instant};
+
+/// Path of the `asor` binary of this build profile, building it if needed.
+pub fn asor_bin() -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable path");
+    // target/<profile>/deps/it-<hash> -> target/<profile>/asor
+    let profile_dir = exe.parent().and_then(Path::parent).expect("target profile dir").to_path_buf();
+    let bin = profile_dir.join(format!("asor{}", std::env::consts::EXE_SUFFIX));
+    if !bin.exists() {
+        let mut cmd = Command::new(env!("CARGO"));
+        cmd.args(["build", "-p", "asor-cli", "--bin", "asor"]);
+        if profile_dir.file_name().is_some_and(|n| n == "release") {
+            cmd.arg("--release");
+        }
+        let status = cmd.status().expect("running cargo build for the asor binary");
+        assert!(status.success(), "building the asor binary failed");
+    }
+    bin
+}
+
+/// A fresh, empty scratch directory, unique per test and process.
+pub fn scratch(name: &str) -> PathBuf {
+    static N: AtomicUsize = AtomicUsize::new(0);
+    let dir = std::env::temp_dir().join("asor-tests").join(format!(
+        "{name}-{}-{}",
+        std::process::id(),
+        N.fetch_add(1, Ordering::Relaxed)
+    ));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("creating scratch dir");
+    dir
+}
+
+/// An `asor` command with the given arguments.
+pub fn asor(args: &[&str]) -> Command {
+    let mut c = Command::new(asor_bin());
+    c.args(args).env("RUST_LOG", "warn");
+    c
+}
+
+/// Waits for a child up to `timeout`, killing it if it overruns.
+pub fn wait_with_deadline(mut child: Child, timeout: Duration) -> Output {
+    let start = Instant::now();
+    loop {
+        match child.try_wait().expect("polling child") {
+            Some(_) => return child.wait_with_output().expect("collecting output"),
+            None if start.elapsed() > timeout => {
+                let _ = child.kill();
+                let out = child.wait_with_output().expect("collecting output");
+                panic!(
+                    "process overran {timeout:?}; stderr: {}",
+                    String::from_utf8_lossy(&out.stderr)
+                );
+            }
+            None => std::thread::sleep(Duration::from_millis(20)),
+        }
+    }
+}
+
+/// Runs a command to completion within `timeout`.
+pub fn run(mut cmd: Command, timeout: Duration) -> Output {
+    let child = cmd
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("spawning");
+    wait_with_deadline(child, timeout)
+}
+
+/// Polls `cond` every 20 ms until it holds or `timeout` passes.
+pub fn eventually(timeout: Duration, mut cond: impl FnMut() -> bool) -> bool {
+    let start = Instant::now();
+    while start.elapsed() < timeout {
+        if cond() {
+            return true;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    cond()
+}

@@ -233,7 +233,9 @@ pub enum ParseTaskError {
     #[error("no action in {0:?}: expected \"pick up\" or \"push\"")]
     NoAction(String),
     /// No known shape word.
-    #[error("no object shape in {0:?}: expected one of plate, box, qr box, bubble wrap, bowl, towel, dumbbell, ring")]
+    #[error(
+        "no object shape in {0:?}: expected one of plate, box, qr box, bubble wrap, bowl, towel, dumbbell, ring"
+    )]
     NoShape(String),
     /// No known colour word.
     #[error("no colour in {0:?}: expected one of white, blue, black-white, black, red")]
@@ -269,7 +271,10 @@ const PHRASES: &[(&[&str], Token)] = &[
     (&["pick", "up"], Token::Action(Action::PickUp)),
     (&["pickup"], Token::Action(Action::PickUp)),
     (&["push"], Token::Action(Action::Push)),
-    (&["black", "and", "white"], Token::Colour(Colour::BlackWhite)),
+    (
+        &["black", "and", "white"],
+        Token::Colour(Colour::BlackWhite),
+    ),
     (&["black", "white"], Token::Colour(Colour::BlackWhite)),
     (&["blackwhite"], Token::Colour(Colour::BlackWhite)),
     (&["bw"], Token::Colour(Colour::BlackWhite)),
@@ -360,7 +365,9 @@ mod tests {
     fn parses_the_paper_sentences() {
         let t: TaskSpec = "pick up the red bowl".parse().unwrap();
         assert_eq!(t, TaskSpec::new(Action::PickUp, Shape::Bowl, Colour::Red));
-        let t: TaskSpec = "Push the black-white QR box from left to right".parse().unwrap();
+        let t: TaskSpec = "Push the black-white QR box from left to right"
+            .parse()
+            .unwrap();
         assert_eq!(
             t,
             TaskSpec::new(Action::Push, Shape::QrBox, Colour::BlackWhite)

@@ -11,28 +11,74 @@ fn stderr(o: &std::process::Output) -> String {
 fn bad_arguments_fail_with_a_clear_message() {
     let dir = scratch("cli-bad");
     let out = dir.join("x");
-    let o = run(asor(&["sim", "record", "--size", "100", "--out", out.to_str().unwrap()]), T);
+    let o = run(
+        asor(&[
+            "sim",
+            "record",
+            "--size",
+            "100",
+            "--out",
+            out.to_str().unwrap(),
+        ]),
+        T,
+    );
     assert!(!o.status.success());
     assert!(stderr(&o).contains("multiple of 16"), "{}", stderr(&o));
 
-    let o = run(asor(&["sim", "record", "--tasks", "pick up the green bowl", "--out", out.to_str().unwrap()]), T);
+    let o = run(
+        asor(&[
+            "sim",
+            "record",
+            "--tasks",
+            "pick up the green bowl",
+            "--out",
+            out.to_str().unwrap(),
+        ]),
+        T,
+    );
     assert!(!o.status.success());
     assert!(stderr(&o).contains("green"), "{}", stderr(&o));
 
-    let o = run(asor(&["sim", "record", "--clutter", "3-1", "--out", out.to_str().unwrap()]), T);
+    let o = run(
+        asor(&[
+            "sim",
+            "record",
+            "--clutter",
+            "3-1",
+            "--out",
+            out.to_str().unwrap(),
+        ]),
+        T,
+    );
     assert!(!o.status.success());
     assert!(stderr(&o).contains("clutter"), "{}", stderr(&o));
-    assert!(!out.exists(), "a refused command must not create its output");
+    assert!(
+        !out.exists(),
+        "a refused command must not create its output"
+    );
 }
 
 #[test]
 fn refuses_a_non_empty_output_and_keeps_its_contents() {
     let dir = scratch("cli-nonempty");
     std::fs::write(dir.join("keep.txt"), "precious").unwrap();
-    let o = run(asor(&["sim", "record", "--episodes", "1", "--out", dir.to_str().unwrap()]), T);
+    let o = run(
+        asor(&[
+            "sim",
+            "record",
+            "--episodes",
+            "1",
+            "--out",
+            dir.to_str().unwrap(),
+        ]),
+        T,
+    );
     assert!(!o.status.success());
     assert!(stderr(&o).contains("not empty"), "{}", stderr(&o));
-    assert_eq!(std::fs::read_to_string(dir.join("keep.txt")).unwrap(), "precious");
+    assert_eq!(
+        std::fs::read_to_string(dir.join("keep.txt")).unwrap(),
+        "precious"
+    );
 }
 
 #[test]
@@ -41,8 +87,18 @@ fn records_every_set_and_reads_them_back() {
     let demos = dir.join("od");
     let o = run(
         asor(&[
-            "sim", "record", "--tasks", "push the blue box, pick up the black dumbbell", "--episodes", "1", "--clutter", "2-3",
-            "--size", "64", "--out", demos.to_str().unwrap(),
+            "sim",
+            "record",
+            "--tasks",
+            "push the blue box, pick up the black dumbbell",
+            "--episodes",
+            "1",
+            "--clutter",
+            "2-3",
+            "--size",
+            "64",
+            "--out",
+            demos.to_str().unwrap(),
         ]),
         T,
     );
@@ -64,26 +120,66 @@ fn records_every_set_and_reads_them_back() {
     assert_eq!(ds.manifest().header.kind, asor_data::DatasetKind::Demos);
 
     let empty = dir.join("oe");
-    let o = run(asor(&["sim", "record", "--set", "empty", "--frames", "5", "--out", empty.to_str().unwrap()]), T);
+    let o = run(
+        asor(&[
+            "sim",
+            "record",
+            "--set",
+            "empty",
+            "--frames",
+            "5",
+            "--out",
+            empty.to_str().unwrap(),
+        ]),
+        T,
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     assert_eq!(asor_data::StillSet::open(&empty).unwrap().len(), 5);
 
     let orc = dir.join("orc");
-    let o = run(asor(&["sim", "record", "--set", "real-clutter", "--frames", "4", "--out", orc.to_str().unwrap()]), T);
+    let o = run(
+        asor(&[
+            "sim",
+            "record",
+            "--set",
+            "real-clutter",
+            "--frames",
+            "4",
+            "--out",
+            orc.to_str().unwrap(),
+        ]),
+        T,
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     let set = asor_data::StillSet::open(&orc).unwrap();
     for l in set.labels() {
         let t = l.task.expect("O_RC frames name their target");
-        assert!(l.objects.iter().any(|o| o.shape == t.shape && o.colour == t.colour));
+        assert!(
+            l.objects
+                .iter()
+                .any(|o| o.shape == t.shape && o.colour == t.colour)
+        );
         assert!(l.objects.len() >= 3);
     }
 
     let cut = dir.join("cutouts");
-    let o = run(asor(&["sim", "record", "--set", "cutouts", "--out", cut.to_str().unwrap()]), T);
+    let o = run(
+        asor(&[
+            "sim",
+            "record",
+            "--set",
+            "cutouts",
+            "--out",
+            cut.to_str().unwrap(),
+        ]),
+        T,
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     let lib = asor_data::CutoutLibrary::open(&cut).unwrap();
     assert_eq!(lib.cutouts().len(), 8 * 16);
-    let c = lib.get(asor_proto::Shape::Bowl, asor_proto::Colour::Red, 6).unwrap();
+    let c = lib
+        .get(asor_proto::Shape::Bowl, asor_proto::Colour::Red, 6)
+        .unwrap();
     // Hard alpha: only fully transparent or fully opaque pixels.
     assert!(c.rgba.pixels().all(|p| p[3] == 0 || p[3] == 255));
 }

@@ -3,7 +3,9 @@ use std::process::Stdio;
 use std::time::Duration;
 
 fn complete_episodes(dir: &std::path::Path) -> usize {
-    std::fs::read_dir(dir.join("episodes")).map(|d| d.count()).unwrap_or(0)
+    std::fs::read_dir(dir.join("episodes"))
+        .map(|d| d.count())
+        .unwrap_or(0)
 }
 
 /// SIGKILL in the middle of a recording leaves every earlier episode
@@ -13,8 +15,16 @@ fn sigkill_mid_recording_loses_nothing_finished() {
     let dir = scratch("crash");
     let out = dir.join("od");
     let mut child = asor(&[
-        "sim", "record", "--tasks", "pick up the white towel", "--episodes", "500", "--size", "64",
-        "--out", out.to_str().unwrap(),
+        "sim",
+        "record",
+        "--tasks",
+        "pick up the white towel",
+        "--episodes",
+        "500",
+        "--size",
+        "64",
+        "--out",
+        out.to_str().unwrap(),
     ])
     .stdout(Stdio::null())
     .stderr(Stdio::null())
@@ -37,10 +47,15 @@ fn sigkill_mid_recording_loses_nothing_finished() {
 
     let n = complete_episodes(&out);
     let ds = asor_data::Dataset::open(&out).expect("dataset opens after SIGKILL");
-    assert_eq!(ds.len(), n, "every directory under episodes/ is a complete episode");
+    assert_eq!(
+        ds.len(),
+        n,
+        "every directory under episodes/ is a complete episode"
+    );
     assert!(n >= 2);
     for ep in ds.episodes() {
-        ep.verify_frames().expect("every frame of a finished episode decodes");
+        ep.verify_frames()
+            .expect("every frame of a finished episode decodes");
         assert_eq!(ep.len(), ep.meta().steps);
         ep.frame(ep.len() - 1).unwrap();
     }
@@ -48,5 +63,9 @@ fn sigkill_mid_recording_loses_nothing_finished() {
     let w = asor_data::DatasetWriter::append(&out).unwrap();
     assert_eq!(w.next_id(), format!("{n:06}"));
     drop(w);
-    assert!(std::fs::read_dir(out.join(".partial")).map(|d| d.count() == 0).unwrap_or(true));
+    assert!(
+        std::fs::read_dir(out.join(".partial"))
+            .map(|d| d.count() == 0)
+            .unwrap_or(true)
+    );
 }

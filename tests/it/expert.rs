@@ -11,7 +11,10 @@ fn expert_succeeds_on_every_task_clean_and_cluttered() {
         for task in TaskSpec::PAPER {
             let cell = check(task, clutter, 3, 42).unwrap();
             if cell.successes < cell.trials {
-                failures.push(format!("{task} at {clutter}: {}/{} (seeds {:?})", cell.successes, cell.trials, cell.failed_seeds));
+                failures.push(format!(
+                    "{task} at {clutter}: {}/{} (seeds {:?})",
+                    cell.successes, cell.trials, cell.failed_seeds
+                ));
             }
         }
     }

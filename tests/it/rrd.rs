@@ -13,7 +13,15 @@ fn rrd_reads_back_with_frames_commands_and_task() {
     let rrd = dir.join("episodes.rrd");
     let o = run(
         asor(&[
-            "sim", "record", "--tasks", "push the red bowl", "--episodes", "2", "--out", out.to_str().unwrap(), "--rrd",
+            "sim",
+            "record",
+            "--tasks",
+            "push the red bowl",
+            "--episodes",
+            "2",
+            "--out",
+            out.to_str().unwrap(),
+            "--rrd",
             rrd.to_str().unwrap(),
         ]),
         Duration::from_secs(180),
@@ -35,7 +43,11 @@ fn rrd_reads_back_with_frames_commands_and_task() {
     }
     assert_eq!(rows.get("/camera/rgb"), Some(&frames), "{rows:?}");
     for ch in asor_cli::rrd::CHANNELS {
-        assert_eq!(rows.get(&format!("/command/{ch}")), Some(&frames), "{ch}: {rows:?}");
+        assert_eq!(
+            rows.get(&format!("/command/{ch}")),
+            Some(&frames),
+            "{ch}: {rows:?}"
+        );
     }
     assert_eq!(rows.get("/task"), Some(&2), "{rows:?}");
 }

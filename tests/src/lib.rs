@@ -10,7 +10,11 @@ use std::time::{Duration, Instant};
 pub fn asor_bin() -> PathBuf {
     let exe = std::env::current_exe().expect("test executable path");
     // target/<profile>/deps/it-<hash> -> target/<profile>/asor
-    let profile_dir = exe.parent().and_then(Path::parent).expect("target profile dir").to_path_buf();
+    let profile_dir = exe
+        .parent()
+        .and_then(Path::parent)
+        .expect("target profile dir")
+        .to_path_buf();
     let bin = profile_dir.join(format!("asor{}", std::env::consts::EXE_SUFFIX));
     if !bin.exists() {
         let mut cmd = Command::new(env!("CARGO"));
@@ -18,7 +22,9 @@ pub fn asor_bin() -> PathBuf {
         if profile_dir.file_name().is_some_and(|n| n == "release") {
             cmd.arg("--release");
         }
-        let status = cmd.status().expect("running cargo build for the asor binary");
+        let status = cmd
+            .status()
+            .expect("running cargo build for the asor binary");
         assert!(status.success(), "building the asor binary failed");
     }
     bin

@@ -62,7 +62,9 @@ pub fn check(task: TaskSpec, clutter: Clutter, episodes: usize, seed: u64) -> an
 
 /// Formats cells as a Markdown table.
 pub fn table(cells: &[Cell], elapsed: Duration) -> String {
-    let mut s = String::from("| task | clutter | success | trials | rate | mean episode (s) |\n|---|---|---|---|---|---|\n");
+    let mut s = String::from(
+        "| task | clutter | success | trials | rate | mean episode (s) |\n|---|---|---|---|---|---|\n",
+    );
     for c in cells {
         s += &format!(
             "| {} | {} | {} | {} | {:.1} % | {:.1} |\n",
@@ -74,7 +76,9 @@ pub fn table(cells: &[Cell], elapsed: Duration) -> String {
             c.mean_seconds
         );
     }
-    let (n, k): (usize, usize) = cells.iter().fold((0, 0), |(n, k), c| (n + c.trials, k + c.successes));
+    let (n, k): (usize, usize) = cells
+        .iter()
+        .fold((0, 0), |(n, k), c| (n + c.trials, k + c.successes));
     s += &format!(
         "\noverall: {k}/{n} ({:.1} %), {:.1} s wall\n",
         100.0 * k as f32 / n.max(1) as f32,

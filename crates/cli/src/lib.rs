@@ -19,12 +19,21 @@ use std::time::Instant;
 
 /// Sets up `tracing` once for the process (`RUST_LOG` overrides the level).
 pub fn init_tracing() {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false).init();
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .init();
 }
 
 #[derive(Debug, Parser)]
-#[command(name = "asor", version, about = "Accept Synthetic Objects as Real: simulator, datasets, tools")]
+#[command(
+    name = "asor",
+    version,
+    about = "Accept Synthetic Objects as Real: simulator, datasets, tools"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -155,8 +164,10 @@ enum SimCommand {
 
 fn parse_size(s: &str) -> std::result::Result<u32, String> {
     let v: u32 = s.parse().map_err(|_| format!("{s:?} is not a number"))?;
-    if !(16..=512).contains(&v) || v % 16 != 0 {
-        return Err(format!("image size {v} must be a multiple of 16 between 16 and 512 (the paper uses 128; 64 for CPU training)"));
+    if !(16..=512).contains(&v) || !v.is_multiple_of(16) {
+        return Err(format!(
+            "image size {v} must be a multiple of 16 between 16 and 512 (the paper uses 128; 64 for CPU training)"
+        ));
     }
     Ok(v)
 }
@@ -169,11 +180,19 @@ pub fn parse_tasks(s: &str) -> Result<Vec<TaskSpec>> {
     let tasks = s
         .split(',')
         .filter(|t| !t.trim().is_empty())
-        .map(|t| t.trim().parse::<TaskSpec>().with_context(|| format!("--tasks: {t:?}")))
+        .map(|t| {
+            t.trim()
+                .parse::<TaskSpec>()
+                .with_context(|| format!("--tasks: {t:?}"))
+        })
         .collect::<Result<Vec<_>>>()?;
     for t in &tasks {
         if asor_world::ObjectKind::find(t.shape, t.colour).is_none() {
-            bail!("--tasks: there is no {} {} in the object set", t.colour.name(), t.shape.name());
+            bail!(
+                "--tasks: there is no {} {} in the object set",
+                t.colour.name(),
+                t.shape.name()
+            );
         }
     }
     if tasks.is_empty() {
@@ -189,7 +208,10 @@ fn parse_clutter(s: &str) -> Result<Clutter> {
 fn refuse_non_empty(dir: &Path) -> Result<()> {
     if let Ok(mut rd) = std::fs::read_dir(dir) {
         if rd.next().is_some() {
-            bail!("output directory {} exists and is not empty; choose another --out or remove it", dir.display());
+            bail!(
+                "output directory {} exists and is not empty; choose another --out or remove it",
+                dir.display()
+            );
         }
     } else if dir.exists() {
         bail!("{} exists and is not a directory", dir.display());
@@ -226,7 +248,11 @@ fn command_line() -> String {
 pub fn run(args: impl IntoIterator<Item = OsString>) -> Result<()> {
     let cli = Cli::parse_from(args);
     match cli.command {
-        Command::Quickstart { out, size, episodes } => quickstart(&out, size, episodes),
+        Command::Quickstart {
+            out,
+            size,
+            episodes,
+        } => quickstart(&out, size, episodes),
         Command::Sim { command } => sim(command),
     }
 }
@@ -265,38 +291,77 @@ fn sim(command: SimCommand) -> Result<()> {
                     };
                     with_bar("episodes", |p| record::record_demos(&out, &plan, p))?
                 }
-                Set::Empty => with_bar("frames", |p| record::record_empty(&out, frames, size, seed, &command_line(), p))?,
-                Set::Cutouts => with_bar("cut-outs", |p| record::record_cutouts(&out, size, &command_line(), p))?,
-                Set::RealClutter => {
-                    with_bar("frames", |p| record::record_real_clutter(&out, &tasks, frames, size, seed, &command_line(), p))?
-                }
+                Set::Empty => with_bar("frames", |p| {
+                    record::record_empty(&out, frames, size, seed, &command_line(), p)
+                })?,
+                Set::Cutouts => with_bar("cut-outs", |p| {
+                    record::record_cutouts(&out, size, &command_line(), p)
+                })?,
+                Set::RealClutter => with_bar("frames", |p| {
+                    record::record_real_clutter(
+                        &out,
+                        &tasks,
+                        frames,
+                        size,
+                        seed,
+                        &command_line(),
+                        p,
+                    )
+                })?,
             };
             println!(
                 "wrote {} {} ({} frames) to {} in {:.1} s{}",
                 s.written,
-                if set == Set::Demos { "episodes" } else { "items" },
+                if set == Set::Demos {
+                    "episodes"
+                } else {
+                    "items"
+                },
                 s.frames,
                 out.display(),
                 t.elapsed().as_secs_f32(),
-                if s.failures > 0 { format!("; {} expert failures retried or kept", s.failures) } else { String::new() }
+                if s.failures > 0 {
+                    format!("; {} expert failures retried or kept", s.failures)
+                } else {
+                    String::new()
+                }
             );
             if let Some(path) = rrd {
                 if set != Set::Demos {
                     bail!("--rrd applies to --set demos");
                 }
                 let n = rrd::view_datasets(&[&out], &path, usize::MAX)?;
-                println!("wrote a Rerun recording of {n} episodes to {}", path.display());
+                println!(
+                    "wrote a Rerun recording of {n} episodes to {}",
+                    path.display()
+                );
             }
             Ok(())
         }
-        SimCommand::View { data, out, episodes } => {
+        SimCommand::View {
+            data,
+            out,
+            episodes,
+        } => {
             let n = rrd::view_datasets(&[&data], &out, episodes)?;
-            println!("wrote a Rerun recording of {n} episodes to {} (open with: rerun {})", out.display(), out.display());
+            println!(
+                "wrote a Rerun recording of {n} episodes to {} (open with: rerun {})",
+                out.display(),
+                out.display()
+            );
             Ok(())
         }
-        SimCommand::Expert { tasks, episodes, clutter, seed } => {
+        SimCommand::Expert {
+            tasks,
+            episodes,
+            clutter,
+            seed,
+        } => {
             let tasks = parse_tasks(&tasks)?;
-            let levels = clutter.split(',').map(parse_clutter).collect::<Result<Vec<_>>>()?;
+            let levels = clutter
+                .split(',')
+                .map(parse_clutter)
+                .collect::<Result<Vec<_>>>()?;
             let t = Instant::now();
             let pb = bar("episodes");
             pb.set_length((tasks.len() * levels.len() * episodes) as u64);
@@ -310,7 +375,10 @@ fn sim(command: SimCommand) -> Result<()> {
             pb.finish_and_clear();
             print!("{}", expert_check::table(&cells, t.elapsed()));
             for c in cells.iter().filter(|c| !c.failed_seeds.is_empty()) {
-                println!("failed seeds for {} at clutter {}: {:?}", c.task, c.clutter, c.failed_seeds);
+                println!(
+                    "failed seeds for {} at clutter {}: {:?}",
+                    c.task, c.clutter, c.failed_seeds
+                );
             }
             Ok(())
         }
@@ -360,7 +428,10 @@ fn quickstart(out: &Path, size: u32, episodes: usize) -> Result<()> {
     refuse_non_empty(out)?;
     let t = Instant::now();
     let cl = command_line();
-    for (name, clutter) in [("demos-clean", Clutter::NONE), ("demos-clutter", Clutter::PAPER)] {
+    for (name, clutter) in [
+        ("demos-clean", Clutter::NONE),
+        ("demos-clutter", Clutter::PAPER),
+    ] {
         let plan = record::DemoPlan {
             tasks: TaskSpec::PAPER.to_vec(),
             episodes,
@@ -373,11 +444,29 @@ fn quickstart(out: &Path, size: u32, episodes: usize) -> Result<()> {
         let s = with_bar(name, |p| record::record_demos(&out.join(name), &plan, p))?;
         println!("{name}: {} episodes, {} frames", s.written, s.frames);
     }
-    with_bar("empty", |p| record::record_empty(&out.join("empty"), 50, size, 1, &cl, p))?;
-    with_bar("cut-outs", |p| record::record_cutouts(&out.join("cutouts"), size, &cl, p))?;
-    with_bar("real-clutter", |p| record::record_real_clutter(&out.join("real-clutter"), &TaskSpec::PAPER, 50, size, 1, &cl, p))?;
+    with_bar("empty", |p| {
+        record::record_empty(&out.join("empty"), 50, size, 1, &cl, p)
+    })?;
+    with_bar("cut-outs", |p| {
+        record::record_cutouts(&out.join("cutouts"), size, &cl, p)
+    })?;
+    with_bar("real-clutter", |p| {
+        record::record_real_clutter(
+            &out.join("real-clutter"),
+            &TaskSpec::PAPER,
+            50,
+            size,
+            1,
+            &cl,
+            p,
+        )
+    })?;
     let rrd_path = out.join("episodes.rrd");
-    let n = rrd::view_datasets(&[&out.join("demos-clean"), &out.join("demos-clutter")], &rrd_path, usize::MAX)?;
+    let n = rrd::view_datasets(
+        &[&out.join("demos-clean"), &out.join("demos-clutter")],
+        &rrd_path,
+        usize::MAX,
+    )?;
     println!(
         "done in {:.1} s: datasets in {}; Rerun recording of {n} episodes in {} (open with `rerun {}`)",
         t.elapsed().as_secs_f32(),

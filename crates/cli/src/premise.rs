@@ -20,7 +20,11 @@ use asor_world::{Rng, Sim, SimConfig};
 use image::RgbImage;
 
 /// Names of the statistics, in feature order.
-pub const FEATURES: [&str; 3] = ["edge step (hard = 1)", "interior noise / table noise", "darkest rim sector / table"];
+pub const FEATURES: [&str; 3] = [
+    "edge step (hard = 1)",
+    "interior chroma noise (levels)",
+    "darkest rim sector / table",
+];
 
 /// The three statistics of one image around one object mask.
 pub fn features(img: &RgbImage, mask: &[bool]) -> Option<[f32; 3]> {
@@ -29,7 +33,19 @@ pub fn features(img: &RgbImage, mask: &[bool]) -> Option<[f32; 3]> {
         .pixels()
         .map(|p| 0.299 * f32::from(p[0]) + 0.587 * f32::from(p[1]) + 0.114 * f32::from(p[2]))
         .collect();
-    let at = |x: i32, y: i32| -> Option<usize> { (x >= 0 && y >= 0 && x < w && y < h).then(|| (y * w + x) as usize) };
+    // Opponent colour channels: shading and most textures change R, G and B
+    // together, while sensor noise is independent per channel.
+    let rg: Vec<f32> = img
+        .pixels()
+        .map(|p| f32::from(p[0]) - f32::from(p[1]))
+        .collect();
+    let gb: Vec<f32> = img
+        .pixels()
+        .map(|p| f32::from(p[1]) - f32::from(p[2]))
+        .collect();
+    let at = |x: i32, y: i32| -> Option<usize> {
+        (x >= 0 && y >= 0 && x < w && y < h).then(|| (y * w + x) as usize)
+    };
     let inside = |x: i32, y: i32| at(x, y).is_some_and(|i| mask[i]);
     // Distance bands outside the mask by repeated 4-neighbour dilation.
     let mut band = vec![0u8; mask.len()];
@@ -74,26 +90,24 @@ pub fn features(img: &RgbImage, mask: &[bool]) -> Option<[f32; 3]> {
             }
         }
     }
-    // 2. Noise: median absolute Laplacian inside (eroded) vs on the table ring.
-    let lap = |x: i32, y: i32| -> Option<f32> {
-        let c = lum[at(x, y)?];
+    // 2. Noise: median absolute Laplacian of the opponent channels inside the
+    // (eroded) object.
+    let lap = |ch: &[f32], x: i32, y: i32| -> Option<f32> {
+        let c = ch[at(x, y)?];
         let s: f32 = [(1, 0), (-1, 0), (0, 1), (0, -1)]
             .iter()
-            .map(|(dx, dy)| at(x + dx, y + dy).map(|j| lum[j]))
+            .map(|(dx, dy)| at(x + dx, y + dy).map(|j| ch[j]))
             .sum::<Option<f32>>()?;
         Some((4.0 * c - s).abs())
     };
-    let (mut lin, mut lout) = (Vec::new(), Vec::new());
+    let mut lin = Vec::new();
     for y in 1..h - 1 {
         for x in 1..w - 1 {
-            let i = (y * w + x) as usize;
             let interior = [(0, 0), (1, 0), (-1, 0), (0, 1), (0, -1)]
                 .iter()
                 .all(|(dx, dy)| inside(x + dx, y + dy));
-            if interior {
-                lin.extend(lap(x, y));
-            } else if (5..=9).contains(&band[i]) {
-                lout.extend(lap(x, y));
+            if let (true, Some(a), Some(b)) = (interior, lap(&rg, x, y), lap(&gb, x, y)) {
+                lin.push(a + b);
             }
         }
     }
@@ -120,7 +134,8 @@ pub fn features(img: &RgbImage, mask: &[bool]) -> Option<[f32; 3]> {
             match band[i] {
                 1..=3 => {
                     let a = (y as f32 - cy).atan2(x as f32 - cx);
-                    let s = (((a + std::f32::consts::PI) / std::f32::consts::TAU * 8.0) as usize).min(7);
+                    let s = (((a + std::f32::consts::PI) / std::f32::consts::TAU * 8.0) as usize)
+                        .min(7);
                     sectors[s].0 += lum[i];
                     sectors[s].1 += 1;
                 }
@@ -142,7 +157,10 @@ pub fn features(img: &RgbImage, mask: &[bool]) -> Option<[f32; 3]> {
         Some(v[v.len() / 2])
     };
     let step = med(steps)?;
-    let noise = med(lin)? / med(lout)?.max(0.5);
+    if lin.len() < 4 {
+        return None;
+    }
+    let noise = med(lin)?;
     let shadow = darkest / med(reference)?.max(1.0);
     shadow.is_finite().then_some([step, noise, shadow])
 }
@@ -176,13 +194,20 @@ pub fn samples(pairs: usize, size: u32, seed: u64) -> Result<Vec<Sample>> {
         let mut empty_spec = rendered_spec.clone();
         empty_spec.objects.clear();
         let mut img = frames::rgb(&Sim::new(&empty_spec, SimConfig::default()).render(size));
-        let cut = render_cutout(kind, cell, size).with_context(|| format!("no cut-out for {}", kind.slug()))?;
-        let tl = (cut.offset.0 as i32 + jitter.dx, cut.offset.1 as i32 + jitter.dy);
+        let cut = render_cutout(kind, cell, size)
+            .with_context(|| format!("no cut-out for {}", kind.slug()))?;
+        let tl = (
+            cut.offset.0 as i32 + jitter.dx,
+            cut.offset.1 as i32 + jitter.dy,
+        );
         let m = paste(&mut img, &cut.rgba, tl, jitter.rotation_deg);
         let pmask: Vec<bool> = m.pixels().map(|p| p[0] > 127).collect();
         let pasted = features(&img, &pmask);
         if let (Some(r), Some(p)) = (rendered, pasted) {
-            out.push(Sample { x: r, pasted: false });
+            out.push(Sample {
+                x: r,
+                pasted: false,
+            });
             out.push(Sample { x: p, pasted: true });
         }
     }
@@ -200,6 +225,10 @@ pub struct Classifier {
 
 impl Classifier {
     /// Fits by full-batch gradient descent.
+    #[allow(
+        clippy::needless_range_loop,
+        reason = "index math over several parallel 3-arrays"
+    )]
     pub fn fit(train: &[Sample]) -> Classifier {
         let n = train.len().max(1) as f32;
         let mut mean = [0.0; 3];
@@ -215,7 +244,12 @@ impl Classifier {
             }
         }
         let std = std.map(|v: f32| v.sqrt().max(1e-6));
-        let mut c = Classifier { mean, std, w: [0.0; 3], b: 0.0 };
+        let mut c = Classifier {
+            mean,
+            std,
+            w: [0.0; 3],
+            b: 0.0,
+        };
         for _ in 0..2000 {
             let mut gw = [0.0; 3];
             let mut gb = 0.0;
@@ -249,7 +283,10 @@ impl Classifier {
 
     /// Fraction of samples classified correctly.
     pub fn accuracy(&self, test: &[Sample]) -> f32 {
-        let ok = test.iter().filter(|s| (self.prob(&s.x) > 0.5) == s.pasted).count();
+        let ok = test
+            .iter()
+            .filter(|s| (self.prob(&s.x) > 0.5) == s.pasted)
+            .count();
         ok as f32 / test.len().max(1) as f32
     }
 }
@@ -282,13 +319,20 @@ fn threshold_accuracy(train: &[Sample], test: &[Sample], k: usize) -> f32 {
     for s in train {
         let t = s.x[k];
         for above in [true, false] {
-            let acc = train.iter().filter(|u| ((u.x[k] > t) == above) == u.pasted).count() as f32 / train.len() as f32;
+            let acc = train
+                .iter()
+                .filter(|u| ((u.x[k] > t) == above) == u.pasted)
+                .count() as f32
+                / train.len() as f32;
             if acc > best.0 {
                 best = (acc, t, above);
             }
         }
     }
-    test.iter().filter(|u| ((u.x[k] > best.1) == best.2) == u.pasted).count() as f32 / test.len().max(1) as f32
+    test.iter()
+        .filter(|u| ((u.x[k] > best.1) == best.2) == u.pasted)
+        .count() as f32
+        / test.len().max(1) as f32
 }
 
 /// Runs the whole measurement.

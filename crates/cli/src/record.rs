@@ -5,8 +5,8 @@ use crate::expert_check::episode_seed;
 use crate::frames;
 use anyhow::{Context, Result, bail};
 use asor_data::{
-    Cutout, CutoutWriter, DatasetKind, DatasetWriter, EpisodeMeta, ManifestHeader, SceneObject, StillLabel,
-    StillsWriter, Step,
+    Cutout, CutoutWriter, DatasetKind, DatasetWriter, EpisodeMeta, ManifestHeader, SceneObject,
+    Step, StillLabel, StillsWriter,
 };
 use asor_proto::TaskSpec;
 use asor_world::expert::{Expert, run_episode};
@@ -63,7 +63,13 @@ fn scene_object(p: &Placement) -> SceneObject {
     }
 }
 
-fn header(kind: DatasetKind, size: u32, seed: u64, clutter: String, command_line: &str) -> ManifestHeader {
+fn header(
+    kind: DatasetKind,
+    size: u32,
+    seed: u64,
+    clutter: String,
+    command_line: &str,
+) -> ManifestHeader {
     let mut h = ManifestHeader::new(kind, size, size);
     h.seed = seed;
     h.simulator = SIM_VERSION.to_owned();
@@ -86,7 +92,13 @@ pub fn step_row(timestamp: u64, task: &TaskSpec, pulses: &asor_world::Pulses, op
 
 /// Records O_D: `plan.episodes` expert demonstrations of every task.
 pub fn record_demos(out: &Path, plan: &DemoPlan, progress: Progress<'_>) -> Result<Summary> {
-    let mut h = header(DatasetKind::Demos, plan.size, plan.seed, plan.clutter.to_string(), &plan.command_line);
+    let mut h = header(
+        DatasetKind::Demos,
+        plan.size,
+        plan.seed,
+        plan.clutter.to_string(),
+        &plan.command_line,
+    );
     h.tasks = plan.tasks.clone();
     let mut writer = DatasetWriter::create(out, h)?;
     let total = (plan.tasks.len() * plan.episodes) as u64;
@@ -96,7 +108,8 @@ pub fn record_demos(out: &Path, plan: &DemoPlan, progress: Progress<'_>) -> Resu
         for i in 0..plan.episodes {
             let mut attempt = 0u64;
             loop {
-                let seed = episode_seed(plan.seed, task, plan.clutter, i) ^ attempt.wrapping_mul(0xA076_1D64_78BD_642F);
+                let seed = episode_seed(plan.seed, task, plan.clutter, i)
+                    ^ attempt.wrapping_mul(0xA076_1D64_78BD_642F);
                 let spec = SceneSpec::for_task(*task, plan.clutter, seed)?;
                 let mut sim = Sim::new(&spec, cfg);
                 let mut expert = Expert::new(*task, seed);
@@ -150,8 +163,18 @@ pub fn record_demos(out: &Path, plan: &DemoPlan, progress: Progress<'_>) -> Resu
 }
 
 /// Records O_E: `count` frames of the arm alone in random poses.
-pub fn record_empty(out: &Path, count: usize, size: u32, seed: u64, command_line: &str, progress: Progress<'_>) -> Result<Summary> {
-    let mut w = StillsWriter::create(out, header(DatasetKind::Empty, size, seed, "none".into(), command_line))?;
+pub fn record_empty(
+    out: &Path,
+    count: usize,
+    size: u32,
+    seed: u64,
+    command_line: &str,
+    progress: Progress<'_>,
+) -> Result<Summary> {
+    let mut w = StillsWriter::create(
+        out,
+        header(DatasetKind::Empty, size, seed, "none".into(), command_line),
+    )?;
     for i in 0..count {
         let spec = SceneSpec::empty(seed.wrapping_mul(7_919).wrapping_add(i as u64));
         let mut sim = Sim::new(&spec, SimConfig::default());
@@ -188,7 +211,13 @@ pub fn record_real_clutter(
     command_line: &str,
     progress: Progress<'_>,
 ) -> Result<Summary> {
-    let mut h = header(DatasetKind::RealClutter, size, seed, "3-5".into(), command_line);
+    let mut h = header(
+        DatasetKind::RealClutter,
+        size,
+        seed,
+        "3-5".into(),
+        command_line,
+    );
     h.tasks = tasks.to_vec();
     let mut w = StillsWriter::create(out, h)?;
     let mut rng = Rng::derive(seed, 77);
@@ -216,17 +245,31 @@ pub fn render_cutout(kind: ObjectKind, cell: u8, size: u32) -> Option<Cutout> {
     let spec = SceneSpec::cutout(kind, cell);
     let mut sim = Sim::new(&spec, SimConfig::default());
     let frame = sim.render(size);
-    Cutout::from_frame(kind.shape, kind.colour, cell, &frames::alpha_cut(&frame, OBJECT_ID0))
+    Cutout::from_frame(
+        kind.shape,
+        kind.colour,
+        cell,
+        &frames::alpha_cut(&frame, OBJECT_ID0),
+    )
 }
 
 /// Records the cut-out library: every object at each of the 16 grid cells.
-pub fn record_cutouts(out: &Path, size: u32, command_line: &str, progress: Progress<'_>) -> Result<Summary> {
-    let mut w = CutoutWriter::create(out, header(DatasetKind::Cutouts, size, 0, "none".into(), command_line))?;
+pub fn record_cutouts(
+    out: &Path,
+    size: u32,
+    command_line: &str,
+    progress: Progress<'_>,
+) -> Result<Summary> {
+    let mut w = CutoutWriter::create(
+        out,
+        header(DatasetKind::Cutouts, size, 0, "none".into(), command_line),
+    )?;
     let total = (ObjectKind::ALL.len() * 16) as u64;
     let mut n = 0;
     for kind in ObjectKind::ALL {
         for cell in 1..=16u8 {
-            let c = render_cutout(kind, cell, size).with_context(|| format!("{} is not visible at cell {cell}", kind.slug()))?;
+            let c = render_cutout(kind, cell, size)
+                .with_context(|| format!("{} is not visible at cell {cell}", kind.slug()))?;
             w.add(&c)?;
             n += 1;
             progress(n, total);

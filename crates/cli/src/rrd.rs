@@ -11,7 +11,9 @@ use std::path::Path;
 pub const APP_ID: &str = "asor";
 
 /// Names of the seven recorded command channels, as in the CSV.
-pub const CHANNELS: [&str; 7] = ["gripper", "joint1", "joint2", "joint3", "joint4", "joint5", "joint6"];
+pub const CHANNELS: [&str; 7] = [
+    "gripper", "joint1", "joint2", "joint3", "joint4", "joint5", "joint6",
+];
 
 /// A recording stream writing to an `.rrd` file.
 pub struct Recording {
@@ -32,14 +34,23 @@ impl Recording {
         for name in CHANNELS {
             rec.log_static(
                 format!("command/{name}"),
-                &rerun::SeriesLines::new().with_names([name]).with_widths([1.5]),
+                &rerun::SeriesLines::new()
+                    .with_names([name])
+                    .with_widths([1.5]),
             )?;
         }
         Ok(Recording { rec, frame: 0 })
     }
 
     /// Logs one step of an episode.
-    pub fn log_step(&mut self, episode: i64, image: &RgbImage, step: &Step, period_s: f64, k: usize) -> Result<()> {
+    pub fn log_step(
+        &mut self,
+        episode: i64,
+        image: &RgbImage,
+        step: &Step,
+        period_s: f64,
+        k: usize,
+    ) -> Result<()> {
         let rec = &self.rec;
         rec.set_time_sequence("frame", self.frame);
         rec.set_time_sequence("episode", episode);
@@ -49,7 +60,10 @@ impl Recording {
             &rerun::Image::from_rgb24(image.as_raw().clone(), [image.width(), image.height()]),
         )?;
         for (name, v) in CHANNELS.iter().zip(step.targets()) {
-            rec.log(format!("command/{name}"), &rerun::Scalars::single(f64::from(v)))?;
+            rec.log(
+                format!("command/{name}"),
+                &rerun::Scalars::single(f64::from(v)),
+            )?;
         }
         self.frame += 1;
         Ok(())
@@ -65,14 +79,20 @@ impl Recording {
 
     /// Flushes everything to disk.
     pub fn finish(self) -> Result<()> {
-        self.rec.flush_blocking().context("flushing the Rerun recording")?;
+        self.rec
+            .flush_blocking()
+            .context("flushing the Rerun recording")?;
         Ok(())
     }
 }
 
 /// Writes the first `max_episodes` episodes of each dataset to one recording at `out`.
 pub fn view_datasets(data: &[&Path], out: &Path, max_episodes: usize) -> Result<usize> {
-    let id = data.iter().map(|d| d.display().to_string()).collect::<Vec<_>>().join("+");
+    let id = data
+        .iter()
+        .map(|d| d.display().to_string())
+        .collect::<Vec<_>>()
+        .join("+");
     let mut rec = Recording::create(out, &format!("datasets-{id}"))?;
     let mut n = 0;
     for dir in data {

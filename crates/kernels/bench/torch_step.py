@@ -343,6 +343,7 @@ def main():
     ap.add_argument("--per-stream", type=int, default=8)
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--serve", action="store_true", help="after a warm-up step, print READY and run one timed step per 'step' line on stdin")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
@@ -374,6 +375,17 @@ def main():
             opt_dis.step()
 
     step()
+    if a.serve:
+        # Interleaved timing: the Rust benchmark alternates its own steps with
+        # ours, so both see the same machine load.
+        print("READY", flush=True)
+        for line in sys.stdin:
+            if line.strip() != "step":
+                break
+            t, c = time.perf_counter(), time.process_time()
+            step()
+            print(f"T {time.perf_counter() - t:.6f} {time.process_time() - c:.6f}", flush=True)
+        return
     times = []
     c0 = time.process_time()
     for _ in range(a.runs):

@@ -153,10 +153,12 @@ fn wrap<T>(r: std::result::Result<T, KernelError>) -> Result<T> {
     r.map_err(candle_core::Error::wrap)
 }
 
-/// The autograd-visible op: `x ⋆ w (+ b)`.
+/// The autograd-visible op: `act(x ⋆ w (+ b))`.
 struct ConvOp {
     kind: Kind,
     cfg: ConvCfg,
+    /// Slope of a fused leaky ReLU (0 = ReLU), if any.
+    act: Option<f32>,
 }
 
 impl ConvOp {
@@ -180,7 +182,10 @@ impl ConvOp {
                         "conv2d bias length",
                     )));
                 }
-                (wrap(cpu::conv_fwd(&g, xs, ws, bs))?, (g.n, g.o, g.oh, g.ow))
+                (
+                    wrap(cpu::conv_fwd_act(&g, xs, ws, bs, self.act))?,
+                    (g.n, g.o, g.oh, g.ow),
+                )
             }
             Kind::ConvT => {
                 if bs.is_some_and(|b| b.len() != g.c) {
@@ -189,7 +194,7 @@ impl ConvOp {
                     )));
                 }
                 (
-                    wrap(cpu::conv_bwd_data(&g, xs, ws, bs))?,
+                    wrap(cpu::conv_bwd_data_act(&g, xs, ws, bs, self.act))?,
                     (g.n, g.c, g.h, g.w),
                 )
             }
@@ -201,6 +206,16 @@ impl ConvOp {
     /// is neither a variable nor computed from one, e.g. the network's input
     /// image) is skipped, as PyTorch does. Both come from one op so they
     /// share the transposed gradient and the column matrix.
+    /// The gradient before the fused activation: `grad ⊙ act'(res)`; the
+    /// sign of the output equals the sign of the pre-activation for slope ≥ 0.
+    fn pre_act_grad(&self, res: &Tensor, grad: &Tensor) -> Result<Tensor> {
+        let grad = grad.contiguous()?;
+        match self.act {
+            Some(a) => res.apply_op2_no_bwd(&grad, &crate::ops::LeakyReluBwd(a)),
+            None => Ok(grad),
+        }
+    }
+
     fn bwd_xw(
         &self,
         x: &Tensor,
@@ -259,10 +274,10 @@ impl CustomOp2 for ConvOp {
         &self,
         x: &Tensor,
         w: &Tensor,
-        _res: &Tensor,
+        res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        self.bwd_xw(x, w, grad)
+        self.bwd_xw(x, w, &self.pre_act_grad(res, grad)?)
     }
 }
 
@@ -286,11 +301,12 @@ impl CustomOp3 for ConvOp {
         x: &Tensor,
         w: &Tensor,
         _b: &Tensor,
-        _res: &Tensor,
+        res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (dx, dw) = self.bwd_xw(x, w, grad)?;
-        let db = grad.contiguous()?.apply_op1_no_bwd(&ChannelSum)?;
+        let grad = self.pre_act_grad(res, grad)?;
+        let (dx, dw) = self.bwd_xw(x, w, &grad)?;
+        let db = grad.apply_op1_no_bwd(&ChannelSum)?;
         Ok((dx, dw, Some(db)))
     }
 }
@@ -359,12 +375,26 @@ fn fast_path(ts: &[&Tensor]) -> bool {
 /// this runs the crate's im2col + GEMM op with its own backward; elsewhere it
 /// is candle's `Tensor::conv2d` plus a broadcast bias, with identical results.
 pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, cfg: ConvCfg) -> Result<Tensor> {
+    conv2d_act(x, w, b, cfg, None)
+}
+
+/// [`conv2d`] followed by a leaky ReLU of slope `act` (0 = ReLU) when given,
+/// fused into the op: one graph node instead of two, and the activation is
+/// applied while the output is still in cache.
+pub fn conv2d_act(
+    x: &Tensor,
+    w: &Tensor,
+    b: Option<&Tensor>,
+    cfg: ConvCfg,
+    act: Option<f64>,
+) -> Result<Tensor> {
     let mut all = vec![x, w];
     all.extend(b);
     if fast_path(&all) {
         let op = ConvOp {
             kind: Kind::Conv,
             cfg,
+            act: act.map(|a| a as f32),
         };
         let (x, w) = (x.contiguous()?, w.contiguous()?);
         return match b {
@@ -373,8 +403,12 @@ pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, cfg: ConvCfg) -> Resul
         };
     }
     let y = x.conv2d(w, cfg.padding, cfg.stride, cfg.dilation, 1)?;
-    match b {
-        Some(b) => y.broadcast_add(&b.reshape((1, b.elem_count(), 1, 1))?),
+    let y = match b {
+        Some(b) => y.broadcast_add(&b.reshape((1, b.elem_count(), 1, 1))?)?,
+        None => y,
+    };
+    match act {
+        Some(a) => crate::leaky_relu(&y, a),
         None => Ok(y),
     }
 }
@@ -389,12 +423,24 @@ pub fn conv_transpose2d(
     b: Option<&Tensor>,
     cfg: ConvCfg,
 ) -> Result<Tensor> {
+    conv_transpose2d_act(x, w, b, cfg, None)
+}
+
+/// [`conv_transpose2d`] with a fused leaky ReLU, like [`conv2d_act`].
+pub fn conv_transpose2d_act(
+    x: &Tensor,
+    w: &Tensor,
+    b: Option<&Tensor>,
+    cfg: ConvCfg,
+    act: Option<f64>,
+) -> Result<Tensor> {
     let mut all = vec![x, w];
     all.extend(b);
     if fast_path(&all) {
         let op = ConvOp {
             kind: Kind::ConvT,
             cfg,
+            act: act.map(|a| a as f32),
         };
         let (x, w) = (x.contiguous()?, w.contiguous()?);
         return match b {
@@ -403,8 +449,12 @@ pub fn conv_transpose2d(
         };
     }
     let y = x.conv_transpose2d(w, cfg.padding, cfg.output_padding, cfg.stride, cfg.dilation)?;
-    match b {
-        Some(b) => y.broadcast_add(&b.reshape((1, b.elem_count(), 1, 1))?),
+    let y = match b {
+        Some(b) => y.broadcast_add(&b.reshape((1, b.elem_count(), 1, 1))?)?,
+        None => y,
+    };
+    match act {
+        Some(a) => crate::leaky_relu(&y, a),
         None => Ok(y),
     }
 }
@@ -453,6 +503,13 @@ impl Conv2d {
     /// The bias `[out]`, if any.
     pub fn bias(&self) -> Option<&Tensor> {
         self.bias.as_ref()
+    }
+}
+
+impl Conv2d {
+    /// `leaky_relu(self.forward(x), slope)` as one fused op (`slope` 0 = ReLU).
+    pub fn forward_act(&self, x: &Tensor, slope: f64) -> Result<Tensor> {
+        conv2d_act(x, &self.weight, self.bias.as_ref(), self.cfg, Some(slope))
     }
 }
 
@@ -523,6 +580,13 @@ impl ConvTranspose2d {
     /// The bias `[out]`, if any.
     pub fn bias(&self) -> Option<&Tensor> {
         self.bias.as_ref()
+    }
+}
+
+impl ConvTranspose2d {
+    /// `leaky_relu(self.forward(x), slope)` as one fused op (`slope` 0 = ReLU).
+    pub fn forward_act(&self, x: &Tensor, slope: f64) -> Result<Tensor> {
+        conv_transpose2d_act(x, &self.weight, self.bias.as_ref(), self.cfg, Some(slope))
     }
 }
 

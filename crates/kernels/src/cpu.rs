@@ -181,11 +181,50 @@ pub fn im2col(g: &Geom, img: &[f32], col: &mut [f32]) {
     let np = g.np();
     let p = g.p();
     let hw = g.h * g.w;
+    // "Same" stride-1 convolutions (k3 s1 p1, ...) keep the row length, so a
+    // kernel offset is one constant shift of the whole plane: one long copy
+    // per (row, sample) plus zeroing of the few out-of-image positions,
+    // instead of one short copy per output row.
+    let same = g.stride == 1 && g.ow == g.w && g.oh == g.h;
     for (row, dst) in col[..g.k() * np].chunks_exact_mut(np).enumerate() {
         let ci = row / (g.kh * g.kw);
         let ki = (row / g.kw) % g.kh;
         let kj = row % g.kw;
         let (lo, hi) = g.valid_range(kj, g.w, g.ow);
+        if same {
+            let (ylo, yhi) = g.valid_range(ki, g.h, g.oh);
+            let shift = (ki * g.dil) as isize - g.pad as isize;
+            let xshift = (kj * g.dil) as isize - g.pad as isize;
+            for n in 0..g.n {
+                let plane = &img[(n * g.c + ci) * hw..(n * g.c + ci + 1) * hw];
+                let d = &mut dst[n * p..(n + 1) * p];
+                d[..ylo * g.ow].fill(0.0);
+                d[yhi * g.ow..].fill(0.0);
+                if ylo >= yhi {
+                    continue;
+                }
+                // Output (oy, ox) reads plane[(oy + shift)·w + ox + xshift].
+                let a = ylo * g.ow;
+                let b = yhi * g.ow;
+                let src0 = (ylo as isize + shift) * g.w as isize + xshift;
+                // Copy the in-range part of [a, b) (the ends may fall outside the plane).
+                let s_lo = (-src0).max(0) as usize;
+                let s_hi = ((hw as isize - src0).min((b - a) as isize)).max(0) as usize;
+                if s_lo < s_hi {
+                    let from = (src0 + s_lo as isize) as usize;
+                    d[a + s_lo..a + s_hi].copy_from_slice(&plane[from..from + (s_hi - s_lo)]);
+                }
+                d[a..a + s_lo.min(b - a)].fill(0.0);
+                d[a + s_hi.max(s_lo)..b].fill(0.0);
+                // Columns whose source wrapped to a neighbouring row are padding.
+                for oy in ylo..yhi {
+                    let r = &mut d[oy * g.ow..(oy + 1) * g.ow];
+                    r[..lo].fill(0.0);
+                    r[hi..].fill(0.0);
+                }
+            }
+            continue;
+        }
         for n in 0..g.n {
             let plane = &img[(n * g.c + ci) * hw..(n * g.c + ci + 1) * hw];
             for oy in 0..g.oh {
@@ -375,8 +414,19 @@ struct Plan {
 
 impl Plan {
     fn new(g: &Geom) -> Self {
-        // Aim for ~1 MiB of column matrix and at least 64 GEMM columns.
-        let cols = ((256 * 1024) / g.k().max(1)).clamp(64, 1024);
+        Self::sized(g, group_floats(), 64, 1024)
+    }
+
+    /// For weight gradients, whose GEMM reduces over the group's columns and
+    /// re-reads / re-writes the whole weight gradient per group: larger
+    /// groups (~2 MiB of column matrix) amortise that.
+    fn for_weight(g: &Geom) -> Self {
+        Self::sized(g, 512 * 1024, 256, 4096)
+    }
+
+    /// Groups with about `floats` column-matrix elements and `lo..=hi` GEMM columns.
+    fn sized(g: &Geom, floats: usize, lo: usize, hi: usize) -> Self {
+        let cols = (floats / g.k().max(1)).clamp(lo, hi);
         let gs = cols.div_ceil(g.p().max(1)).clamp(1, g.n.max(1));
         let groups = g.n.div_ceil(gs);
         let t = threads();
@@ -394,9 +444,31 @@ impl Plan {
     }
 }
 
+/// Column-matrix elements per sample group: `ASOR_KERNEL_GROUP_FLOATS`, else
+/// 256 Ki (1 MiB, half an L2).
+fn group_floats() -> usize {
+    static V: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    *V.get_or_init(|| {
+        std::env::var("ASOR_KERNEL_GROUP_FLOATS")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .filter(|&v: &usize| v > 0)
+            .unwrap_or(256 * 1024)
+    })
+}
+
 /// The geometry of a group of `n` samples.
 fn sub(g: &Geom, n: usize) -> Geom {
     Geom { n, ..*g }
+}
+
+/// Leaky ReLU in place (`slope` 0 is ReLU).
+pub fn leaky_relu_inplace(x: &mut [f32], slope: f32) {
+    for v in x.iter_mut() {
+        if *v < 0.0 {
+            *v *= slope;
+        }
+    }
 }
 
 /// `out = conv(img, w) (+ bias)`; `img` is `[n,c,h,w]`, `w` is `[o,c,kh,kw]`.
@@ -405,6 +477,18 @@ pub fn conv_fwd(
     img: &[f32],
     w: &[f32],
     bias: Option<&[f32]>,
+) -> Result<Vec<f32>, KernelError> {
+    conv_fwd_act(g, img, w, bias, None)
+}
+
+/// [`conv_fwd`] followed by a leaky ReLU of slope `act` (if given), applied
+/// to each group's output while it is still in cache.
+pub fn conv_fwd_act(
+    g: &Geom,
+    img: &[f32],
+    w: &[f32],
+    bias: Option<&[f32]>,
+    act: Option<f32>,
 ) -> Result<Vec<f32>, KernelError> {
     check(img.len(), g.image_len(), "conv image")?;
     check(w.len(), g.weight_len(), "conv weight")?;
@@ -455,6 +539,9 @@ pub fn conv_fwd(
                     plan.gemm_threads,
                 )?;
                 profile::time(3, || cnp_to_ncp(sg.n, g.o, p, tmp, bias, o));
+            }
+            if let Some(a) = act {
+                profile::time(5, || leaky_relu_inplace(o, a));
             }
             Ok(())
         })?;
@@ -517,6 +604,18 @@ pub fn conv_bwd_data(
     w: &[f32],
     bias: Option<&[f32]>,
 ) -> Result<Vec<f32>, KernelError> {
+    conv_bwd_data_act(g, dout, w, bias, None)
+}
+
+/// [`conv_bwd_data`] followed by a leaky ReLU of slope `act` (if given):
+/// the fused transposed-convolution forward.
+pub fn conv_bwd_data_act(
+    g: &Geom,
+    dout: &[f32],
+    w: &[f32],
+    bias: Option<&[f32]>,
+    act: Option<f32>,
+) -> Result<Vec<f32>, KernelError> {
     check(dout.len(), g.out_len(), "conv output grad")?;
     check(w.len(), g.weight_len(), "conv weight")?;
     let plan = Plan::new(g);
@@ -529,6 +628,9 @@ pub fn conv_bwd_data(
             bwd_data_group(&sg, d, w, x, plan.gemm_threads)?;
             if let Some(b) = bias {
                 profile::time(4, || add_bias(g.c, g.h * g.w, b, x));
+            }
+            if let Some(a) = act {
+                profile::time(5, || leaky_relu_inplace(x, a));
             }
             Ok(())
         })?;
@@ -613,7 +715,7 @@ pub fn conv_bwd(
     check(img.len(), g.image_len(), "conv image")?;
     check(dout.len(), g.out_len(), "conv output grad")?;
     check(w.len(), g.weight_len(), "conv weight")?;
-    let plan = Plan::new(g);
+    let plan = Plan::for_weight(g);
     let (isz, osz, wlen) = (g.c * g.h * g.w, g.o * g.p(), g.weight_len());
     let dimg = if need_dimg {
         Some(conv_bwd_data(g, dout, w, None)?)
@@ -658,7 +760,11 @@ pub fn conv_t_bwd(
     check(dimg.len(), g.image_len(), "conv-transpose output grad")?;
     check(x.len(), g.out_len(), "conv-transpose input")?;
     check(w.len(), g.weight_len(), "conv-transpose weight")?;
-    let plan = Plan::new(g);
+    let plan = if need_dw {
+        Plan::for_weight(g)
+    } else {
+        Plan::new(g)
+    };
     let (k, p) = (g.k(), g.p());
     let (isz, osz, wlen) = (g.c * g.h * g.w, g.o * p, g.weight_len());
     let mut dx = if need_dx {

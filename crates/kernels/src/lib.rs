@@ -22,8 +22,10 @@ mod gemm;
 mod ops;
 mod optim;
 
-pub use conv::{Conv2d, ConvCfg, ConvTranspose2d, conv_transpose2d, conv2d};
-pub use ops::{batch_norm, leaky_relu};
+pub use conv::{
+    Conv2d, ConvCfg, ConvTranspose2d, conv_transpose2d, conv_transpose2d_act, conv2d, conv2d_act,
+};
+pub use ops::{batch_norm, batch_norm_act, leaky_relu};
 pub use optim::AdamW;
 
 /// Errors raised by the kernels (surfaced to candle as `candle_core::Error::Wrapped`).

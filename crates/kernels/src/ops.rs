@@ -55,7 +55,8 @@ impl CustomOp1 for LeakyRelu {
     }
 }
 
-struct LeakyReluBwd(f32);
+/// `grad ⊙ (x > 0 ? 1 : slope)`; arguments (x or the activation's output, grad).
+pub(crate) struct LeakyReluBwd(pub(crate) f32);
 
 impl candle_core::CustomOp2 for LeakyReluBwd {
     fn name(&self) -> &'static str {
@@ -105,23 +106,42 @@ fn ncp(dims: &[usize]) -> std::result::Result<(usize, usize, usize), KernelError
     }
 }
 
-/// Per-channel mean and 1/sqrt(var + eps) over `(n, p)`, in f64.
+/// Σ f(a[i], b[i]) with 16 independent f32 lanes per 1024-element block
+/// (so it vectorises; a single f64 chain was latency-bound and showed up in
+/// profiles) and f64 across blocks (so long sums keep their precision).
+#[inline]
+fn lane_sum(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32) -> f64 {
+    let mut total = 0f64;
+    for (ab, bb) in a.chunks(1024).zip(b.chunks(1024)) {
+        let mut acc = [0f32; 16];
+        let (ca, cb) = (ab.chunks_exact(16), bb.chunks_exact(16));
+        let (ra, rb) = (ca.remainder(), cb.remainder());
+        for (x, y) in ca.zip(cb) {
+            for j in 0..16 {
+                acc[j] += f(x[j], y[j]);
+            }
+        }
+        let tail: f32 = ra.iter().zip(rb).map(|(&x, &y)| f(x, y)).sum();
+        total += acc.iter().map(|&v| v as f64).sum::<f64>() + tail as f64;
+    }
+    total
+}
+
+/// Per-channel mean and 1/sqrt(var + eps) over `(n, p)`; two passes (mean,
+/// then squared deviations) so the variance does not cancel.
 fn channel_stats(n: usize, c: usize, p: usize, x: &[f32], eps: f64) -> (Vec<f32>, Vec<f32>) {
     let m = (n * p) as f64;
     let stats: Vec<(f32, f32)> = (0..c)
         .into_par_iter()
         .map(|ci| {
-            let (mut s, mut s2) = (0f64, 0f64);
-            for b in 0..n {
-                for &v in &x[(b * c + ci) * p..(b * c + ci + 1) * p] {
-                    let v = v as f64;
-                    s += v;
-                    s2 += v * v;
-                }
-            }
-            let mean = s / m;
-            let var = (s2 / m - mean * mean).max(0.0);
-            (mean as f32, (1.0 / (var + eps).sqrt()) as f32)
+            let plane = |b: usize| &x[(b * c + ci) * p..(b * c + ci + 1) * p];
+            let s: f64 = (0..n).map(|b| lane_sum(plane(b), plane(b), |v, _| v)).sum();
+            let mean = (s / m) as f32;
+            let s2: f64 = (0..n)
+                .map(|b| lane_sum(plane(b), plane(b), |v, _| (v - mean) * (v - mean)))
+                .sum();
+            let var = s2 / m;
+            (mean, (1.0 / (var + eps).sqrt()) as f32)
         })
         .collect();
     stats.into_iter().unzip()
@@ -129,6 +149,8 @@ fn channel_stats(n: usize, c: usize, p: usize, x: &[f32], eps: f64) -> (Vec<f32>
 
 struct BatchNorm {
     eps: f64,
+    /// Slope of a fused leaky ReLU after the normalisation (0 = ReLU).
+    act: Option<f32>,
 }
 
 impl CustomOp3 for BatchNorm {
@@ -154,6 +176,7 @@ impl CustomOp3 for BatchNorm {
             )));
         }
         let (mean, rstd) = channel_stats(n, c, p, x, self.eps);
+        let act = self.act;
         let mut y = vec![0f32; x.len()];
         y.par_chunks_mut(p)
             .zip(x.par_chunks(p))
@@ -165,6 +188,9 @@ impl CustomOp3 for BatchNorm {
                 for (y, &x) in y.iter_mut().zip(x) {
                     *y = x * scale + shift;
                 }
+                if let Some(a) = act {
+                    crate::cpu::leaky_relu_inplace(y, a);
+                }
             });
         Ok((CpuStorage::F32(y), l1.shape().clone()))
     }
@@ -173,11 +199,17 @@ impl CustomOp3 for BatchNorm {
         x: &Tensor,
         gamma: &Tensor,
         _beta: &Tensor,
-        _res: &Tensor,
+        res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (_, c, _) = ncp(x.dims()).map_err(candle_core::Error::wrap)?;
         let g = grad.contiguous()?;
+        // Through the fused activation first: the output's sign is the
+        // pre-activation's for slope ≥ 0.
+        let g = match self.act {
+            Some(a) => res.apply_op2_no_bwd(&g, &LeakyReluBwd(a))?,
+            None => g,
+        };
         // One op returns [dx (flattened), dgamma, dbeta] so the reductions are
         // shared; the pieces are views of it.
         let all = x.apply_op3_no_bwd(gamma, &g, &BatchNormBwd { eps: self.eps })?;
@@ -220,15 +252,14 @@ impl CustomOp3 for BatchNormBwd {
         let sums: Vec<(f64, f64)> = (0..c)
             .into_par_iter()
             .map(|ci| {
+                let (mu, rs) = (mean[ci], rstd[ci]);
                 let (mut sd, mut sdx) = (0f64, 0f64);
                 for b in 0..n {
                     let r = (b * c + ci) * p..(b * c + ci + 1) * p;
-                    for (&d, &v) in dy[r.clone()].iter().zip(&x[r]) {
-                        sd += d as f64;
-                        sdx += d as f64 * ((v - mean[ci]) * rstd[ci]) as f64;
-                    }
+                    sd += lane_sum(&dy[r.clone()], &dy[r.clone()], |d, _| d);
+                    sdx += lane_sum(&dy[r.clone()], &x[r], |d, v| d * (v - mu));
                 }
-                (sd, sdx)
+                (sd, sdx * rs as f64)
             })
             .collect();
         let m = (n * p) as f32;
@@ -261,13 +292,36 @@ impl CustomOp3 for BatchNormBwd {
 /// Chainer and PyTorch's training mode). Running averages are the caller's
 /// business. Fused on the CPU for f32, candle ops elsewhere.
 pub fn batch_norm(x: &Tensor, gamma: &Tensor, beta: &Tensor, eps: f64) -> Result<Tensor> {
+    batch_norm_act(x, gamma, beta, eps, None)
+}
+
+/// [`batch_norm`] followed by a leaky ReLU of slope `act` (0 = ReLU), fused
+/// into one op (ASOR's conv → BN → leaky ReLU and deconv → BN → ReLU blocks).
+pub fn batch_norm_act(
+    x: &Tensor,
+    gamma: &Tensor,
+    beta: &Tensor,
+    eps: f64,
+    act: Option<f64>,
+) -> Result<Tensor> {
     if fast(x) && fast(gamma) && fast(beta) {
-        return x.contiguous()?.apply_op3(
-            &gamma.contiguous()?,
-            &beta.contiguous()?,
-            BatchNorm { eps },
-        );
+        let op = BatchNorm {
+            eps,
+            act: act.map(|a| a as f32),
+        };
+        return x
+            .contiguous()?
+            .apply_op3(&gamma.contiguous()?, &beta.contiguous()?, op);
     }
+    let y = batch_norm_candle(x, gamma, beta, eps)?;
+    match act {
+        Some(a) => candle_nn::ops::leaky_relu(&y, a),
+        None => Ok(y),
+    }
+}
+
+/// Batch norm from candle ops (the non-CPU path).
+fn batch_norm_candle(x: &Tensor, gamma: &Tensor, beta: &Tensor, eps: f64) -> Result<Tensor> {
     let dims = x.dims().to_vec();
     let (n, c, p) = ncp(&dims).map_err(candle_core::Error::wrap)?;
     let x3 = x.reshape((n, c, p))?;

@@ -478,3 +478,93 @@ fn bad_shapes_are_errors_not_panics() -> Result<()> {
     assert!(conv_transpose2d(&x, &wt, None, bad).is_err());
     Ok(())
 }
+
+/// The fused conv + leaky ReLU ops against the two separate (tested) ops,
+/// forward and all gradients, including ReLU (slope 0) and batch 1.
+#[test]
+fn fused_activation_matches_separate_ops() -> Result<()> {
+    let mut seed = 0x5eed_f00d_0123_4567;
+    for (i, c) in cases().into_iter().enumerate().filter(|(i, _)| i % 3 == 0) {
+        let slope = if i % 2 == 0 { 0.2 } else { 0.0 };
+        let (x, w, b) = inputs(&c, &mut seed)?;
+        let fused = move |c: &Case, x: &Tensor, w: &Tensor, b: Option<&Tensor>| {
+            if c.transposed {
+                asor_kernels::conv_transpose2d_act(x, w, b, c.cfg, Some(slope))
+            } else {
+                asor_kernels::conv2d_act(x, w, b, c.cfg, Some(slope))
+            }
+        };
+        let sep = move |c: &Case, x: &Tensor, w: &Tensor, b: Option<&Tensor>| {
+            asor_kernels::leaky_relu(&ours(c, x, w, b)?, slope)
+        };
+        let e = rel_err(
+            &fused(&c, &x, &w, b.as_ref())?,
+            &sep(&c, &x, &w, b.as_ref())?,
+        )?;
+        assert!(e < 1e-6, "{c:?}: fused forward rel err {e}");
+        let g_f = grads_with(&c, &fused, &x, &w, b.as_ref(), 5)?;
+        let g_s = grads_with(&c, &sep, &x, &w, b.as_ref(), 5)?;
+        for (k, (a, r)) in g_f.iter().zip(&g_s).enumerate() {
+            let e = rel_err(a, r)?;
+            assert!(e < 1e-5, "{c:?} slope {slope}: fused grad #{k} rel err {e}");
+        }
+    }
+    Ok(())
+}
+
+type ConvFn = dyn Fn(&Case, &Tensor, &Tensor, Option<&Tensor>) -> Result<Tensor>;
+
+/// Like `grads`, for any closure, and with `x` a plain tensor when `x_is_var`
+/// is false so the skipped-input-gradient path is covered too.
+fn grads_with(
+    c: &Case,
+    f: &ConvFn,
+    x: &Tensor,
+    w: &Tensor,
+    b: Option<&Tensor>,
+    r_seed: u64,
+) -> Result<Vec<Tensor>> {
+    let xv = Var::from_tensor(x)?;
+    let wv = Var::from_tensor(w)?;
+    let bv = b.map(Var::from_tensor).transpose()?;
+    let y = f(
+        c,
+        xv.as_tensor(),
+        wv.as_tensor(),
+        bv.as_ref().map(|v| v.as_tensor()),
+    )?;
+    let mut s = r_seed;
+    let r = rand_t(&mut s, y.dims())?;
+    let g = (y * r)?.sum_all()?.backward()?;
+    let mut out = vec![
+        g.get(xv.as_tensor()).cloned().expect("x grad"),
+        g.get(wv.as_tensor()).cloned().expect("w grad"),
+    ];
+    if let Some(bv) = &bv {
+        out.push(g.get(bv.as_tensor()).cloned().expect("b grad"));
+    }
+    Ok(out)
+}
+
+/// With a plain-tensor input (the network's image), no input gradient is
+/// produced and the weight gradient is unchanged.
+#[test]
+fn input_gradient_is_skipped_for_constant_inputs() -> Result<()> {
+    let mut seed = 99;
+    for c in cases().into_iter().step_by(5) {
+        let (x, w, b) = inputs(&c, &mut seed)?;
+        let full = grads(&c, ours, &x, &w, b.as_ref(), 3)?;
+        let wv = Var::from_tensor(&w)?;
+        let y = ours(&c, &x, wv.as_tensor(), b.as_ref())?;
+        let mut s = 3;
+        let r = rand_t(&mut s, y.dims())?;
+        let g = (y * r)?.sum_all()?.backward()?;
+        assert!(g.get(&x).is_none());
+        let e = rel_err(g.get(wv.as_tensor()).expect("w grad"), &full[1])?;
+        assert!(
+            e < 1e-6,
+            "{c:?}: weight grad without input grad rel err {e}"
+        );
+    }
+    Ok(())
+}

@@ -165,3 +165,33 @@ fn fused_adamw_matches_candle_nn() -> Result<()> {
     }
     Ok(())
 }
+
+#[test]
+fn fused_batch_norm_act_matches_separate_ops() -> Result<()> {
+    let mut seed = 21;
+    for (shape, slope) in [
+        (vec![4, 3, 5, 7], 0.2),
+        (vec![3, 6], 0.0),
+        (vec![1, 2, 4, 4], 0.2),
+    ] {
+        let c = shape[1];
+        let args = [
+            rand_t(&mut seed, &shape)?,
+            rand_t(&mut seed, &[c])?,
+            rand_t(&mut seed, &[c])?,
+        ];
+        let fused = move |a: &[Tensor]| {
+            asor_kernels::batch_norm_act(&a[0], &a[1], &a[2], 2e-5, Some(slope))
+        };
+        let sep = move |a: &[Tensor]| leaky_relu(&batch_norm(&a[0], &a[1], &a[2], 2e-5)?, slope);
+        assert!(rel_err(&fused(&args)?, &sep(&args)?)? < 1e-6);
+        let r = rand_t(&mut seed, &shape)?;
+        let (_, gf) = value_grads(&fused, &args, &r)?;
+        let (_, gs) = value_grads(&sep, &args, &r)?;
+        for (i, (a, b)) in gf.iter().zip(&gs).enumerate() {
+            let e = rel_err(a, b)?;
+            assert!(e < 1e-5, "{shape:?}: fused bn grad #{i} rel err {e}");
+        }
+    }
+    Ok(())
+}

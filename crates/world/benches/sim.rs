@@ -52,7 +52,14 @@ fn main() {
     // Drive the arm with the expert during the physics measurements so
     // contacts and a grasp happen, as in a recording.
     let physics_only = {
-        let mut sim = Sim::new(&spec, SimConfig { physics_hz: cfg.physics_hz, control_period: 1.0 / cfg.physics_hz as f32, ..cfg });
+        let mut sim = Sim::new(
+            &spec,
+            SimConfig {
+                physics_hz: cfg.physics_hz,
+                control_period: 1.0 / cfg.physics_hz as f32,
+                ..cfg
+            },
+        );
         let mut expert = Expert::new(spec.task.expect("task"), 1);
         rate(trials, n, || {
             let act = expert.act(&sim);
@@ -66,7 +73,13 @@ fn main() {
         let render = rate(trials, n, || {
             black_box(sim.render(size));
         });
-        let mut sim = Sim::new(&spec, SimConfig { control_period: 1.0 / cfg.physics_hz as f32, ..cfg });
+        let mut sim = Sim::new(
+            &spec,
+            SimConfig {
+                control_period: 1.0 / cfg.physics_hz as f32,
+                ..cfg
+            },
+        );
         let mut expert = Expert::new(spec.task.expect("task"), 1);
         let both = rate(trials, n, || {
             let act = expert.act(&sim);
@@ -82,12 +95,20 @@ fn main() {
             sim.command(&act.pulses);
             sim.step();
         });
-        println!("{:<44} {:>10.0} /s", format!("render {size}x{size}"), render);
+        println!(
+            "{:<44} {:>10.0} /s",
+            format!("render {size}x{size}"),
+            render
+        );
         println!(
             "{:<44} {:>10.0} /s   (target >= 2000 at 64x64: {})",
             format!("render + physics step {size}x{size}"),
             both,
-            if size == 64 { if both >= 2000.0 { "met" } else { "NOT met" } } else { "-" }
+            if size == 64 {
+                if both >= 2000.0 { "met" } else { "NOT met" }
+            } else {
+                "-"
+            }
         );
         println!(
             "{:<44} {:>10.0} /s   ({:.0}x real time)",

@@ -371,7 +371,10 @@ mod tests {
             Pulses([1534, 1500, 1250, 1500, 1350, 2400]).to_dataset_row(1.0),
             [1.0, 0.767, 0.75, 0.625, 0.75, 0.675, 0.0]
         );
-        assert_eq!(Pulses([599, 1500, 1250, 1500, 1350, 2400]).first_unsafe(), Some(0));
+        assert_eq!(
+            Pulses([599, 1500, 1250, 1500, 1350, 2400]).first_unsafe(),
+            Some(0)
+        );
     }
 
     #[test]

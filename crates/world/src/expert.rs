@@ -69,7 +69,11 @@ fn grasp_at(p: &Placement, z_center: f32) -> ([f32; 3], f32) {
         let theta = (-p.y).atan2(-p.x);
         let rho = -g.point[0];
         (
-            [p.x + rho * theta.cos(), p.y + rho * theta.sin(), z_center + g.point[2]],
+            [
+                p.x + rho * theta.cos(),
+                p.y + rho * theta.sin(),
+                z_center + g.point[2],
+            ],
             theta,
         )
     } else {
@@ -163,7 +167,11 @@ impl Expert {
             task,
             phase,
             cmd: None,
-            grip: if task.action == Action::PickUp { 1.0 } else { 0.0 },
+            grip: if task.action == Action::PickUp {
+                1.0
+            } else {
+                0.0
+            },
             speed: rng.range(0.09, 0.15),
             hover: rng.range(0.05, 0.08),
             lift_to: rng.range(0.13, 0.17),
@@ -215,7 +223,11 @@ impl Expert {
         let Some(cmd) = self.cmd.as_mut() else {
             return false;
         };
-        let d = [goal[0] - cmd.position[0], goal[1] - cmd.position[1], goal[2] - cmd.position[2]];
+        let d = [
+            goal[0] - cmd.position[0],
+            goal[1] - cmd.position[1],
+            goal[2] - cmd.position[2],
+        ];
         let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
         let step = speed * dt;
         if n <= step {
@@ -235,7 +247,9 @@ impl Expert {
         }
         let Some(cmd) = self.cmd else { return false };
         let t = sim.joints().forward().tool;
-        let e = (t[0] - cmd.position[0]).hypot(t[1] - cmd.position[1]).hypot(t[2] - cmd.position[2]);
+        let e = (t[0] - cmd.position[0])
+            .hypot(t[1] - cmd.position[1])
+            .hypot(t[2] - cmd.position[2]);
         e < 0.004 && (sim.joints().wrist_rotate - sim.target().wrist_rotate).abs() < 0.05
     }
 
@@ -311,7 +325,11 @@ impl Expert {
                 if let Some(c) = self.cmd.as_mut() {
                     c.roll = roll_for(closing, base);
                 }
-                let goal = [grasp[0] + self.jitter[0], grasp[1] + self.jitter[1], grasp[2] + self.hover];
+                let goal = [
+                    grasp[0] + self.jitter[0],
+                    grasp[1] + self.jitter[1],
+                    grasp[2] + self.hover,
+                ];
                 if self.move_toward(goal, v, dt) && self.arm_caught_up(sim) {
                     self.next_phase(Phase::Descend);
                 }
@@ -341,8 +359,14 @@ impl Expert {
                 if sim.held().is_none() {
                     self.next_phase(Phase::Backoff);
                 } else if self.move_toward(goal, v * 0.8, dt) && self.arm_caught_up(sim) {
-                    let lifted = sim.held().is_some_and(|i| sim.object_lift(i) > crate::sim::LIFT_SUCCESS + 0.01);
-                    self.next_phase(if lifted { Phase::Hold(0) } else { Phase::Backoff });
+                    let lifted = sim
+                        .held()
+                        .is_some_and(|i| sim.object_lift(i) > crate::sim::LIFT_SUCCESS + 0.01);
+                    self.next_phase(if lifted {
+                        Phase::Hold(0)
+                    } else {
+                        Phase::Backoff
+                    });
                 }
             }
             Phase::Hold(n) => {
@@ -380,7 +404,7 @@ impl Expert {
                 let Some(c) = self.cmd else { return };
                 let goal = [c.position[0], p.y, push_height(p)];
                 if self.move_toward(goal, v * 0.6, dt) && self.arm_caught_up(sim) {
-                    self.push_goal_x = sim.spec().objects[sim.spec().target.unwrap_or(0)].x + self.push_goal_x;
+                    self.push_goal_x += sim.spec().objects[sim.spec().target.unwrap_or(0)].x;
                     self.next_phase(Phase::Sweep);
                 }
             }
@@ -398,7 +422,10 @@ impl Expert {
             }
             Phase::Retreat => {
                 let Some(c) = self.cmd else { return };
-                let goal = *self.retreat_to.get_or_insert([c.position[0] - 0.02, c.position[1], 0.10]);
+                let goal =
+                    *self
+                        .retreat_to
+                        .get_or_insert([c.position[0] - 0.02, c.position[1], 0.10]);
                 if self.move_toward(goal, v, dt) && self.arm_caught_up(sim) {
                     self.phase = Phase::Done;
                 }

@@ -93,11 +93,7 @@ impl ObjectKind {
             Shape::BubbleWrap => [0.045, 0.026, 0.011],
             Shape::Bowl => [BOWL_RIM, BOWL_RIM, BOWL_H / 2.0],
             Shape::Towel => [0.045, 0.026, 0.0125],
-            Shape::Dumbbell => [
-                DB_BAR_HALF + DB_BELL_HALF,
-                DB_BELL_R,
-                DB_BELL_R,
-            ],
+            Shape::Dumbbell => [DB_BAR_HALF + DB_BELL_HALF, DB_BELL_R, DB_BELL_R],
             Shape::Ring => [RING_OUT, RING_OUT, RING_H / 2.0],
         }
     }
@@ -164,8 +160,8 @@ impl ObjectKind {
         let [hx, hy, hz] = self.half_extents();
         match self.shape {
             Shape::Plate => {
-                let floor = Mesh::cylinder(PLATE_R - PLATE_WALL, PLATE_FLOOR / 2.0, 32);
-                let rim = Mesh::ring(PLATE_R, PLATE_R - PLATE_WALL, PLATE_H / 2.0, 32);
+                let floor = Mesh::cylinder(PLATE_R - PLATE_WALL, PLATE_FLOOR / 2.0, 20);
+                let rim = Mesh::ring(PLATE_R, PLATE_R - PLATE_WALL, PLATE_H / 2.0, 20);
                 Mesh::merge(&[
                     (&floor, at([0.0, 0.0, -PLATE_H / 2.0 + PLATE_FLOOR / 2.0])),
                     (&rim, Pose::IDENTITY),
@@ -174,9 +170,9 @@ impl ObjectKind {
             Shape::Box | Shape::QrBox => Mesh::cuboid([hx, hy, hz]),
             Shape::BubbleWrap => Mesh::cuboid([hx, hy, hz]),
             Shape::Towel => Mesh::towel([hx, hy, hz], 3),
-            Shape::Bowl => Mesh::bowl(BOWL_RIM, BOWL_BASE, BOWL_H, BOWL_WALL, 28),
-            Shape::Dumbbell => Mesh::dumbbell(DB_BAR_HALF, DB_BAR_R, DB_BELL_R, DB_BELL_HALF, 20),
-            Shape::Ring => Mesh::ring(RING_OUT, RING_IN, RING_H / 2.0, 32),
+            Shape::Bowl => Mesh::bowl(BOWL_RIM, BOWL_BASE, BOWL_H, BOWL_WALL, 18),
+            Shape::Dumbbell => Mesh::dumbbell(DB_BAR_HALF, DB_BAR_R, DB_BELL_R, DB_BELL_HALF, 12),
+            Shape::Ring => Mesh::ring(RING_OUT, RING_IN, RING_H / 2.0, 20),
         }
     }
 
@@ -201,13 +197,24 @@ impl ObjectKind {
                 }];
                 let mid_r = (BOWL_RIM + BOWL_BASE) / 2.0;
                 let slope = ((BOWL_RIM - BOWL_BASE) / BOWL_H).atan();
-                v.extend(wall_segments(mid_r + BOWL_WALL / 2.0, BOWL_WALL, BOWL_H, slope, 16));
+                v.extend(wall_segments(
+                    mid_r + BOWL_WALL / 2.0,
+                    BOWL_WALL,
+                    BOWL_H,
+                    slope,
+                    16,
+                ));
                 v
             }
             Shape::Ring => wall_segments(RING_OUT, RING_OUT - RING_IN, RING_H, 0.0, 16),
             Shape::Dumbbell => {
                 let y90 = Pose {
-                    rotation: [0.0, std::f32::consts::FRAC_1_SQRT_2, 0.0, std::f32::consts::FRAC_1_SQRT_2],
+                    rotation: [
+                        0.0,
+                        std::f32::consts::FRAC_1_SQRT_2,
+                        0.0,
+                        std::f32::consts::FRAC_1_SQRT_2,
+                    ],
                     translation: [0.0; 3],
                 };
                 let along = |x: f32| Pose {
@@ -345,7 +352,11 @@ mod tests {
             let (lo, hi) = k.mesh().aabb();
             let h = k.half_extents();
             for i in 0..3 {
-                assert!((lo[i] + hi[i]).abs() < 2e-3, "{} axis {i}: {lo:?} {hi:?}", k.slug());
+                assert!(
+                    (lo[i] + hi[i]).abs() < 2e-3,
+                    "{} axis {i}: {lo:?} {hi:?}",
+                    k.slug()
+                );
                 assert!(
                     ((hi[i] - lo[i]) / 2.0 - h[i]).abs() < 3e-3,
                     "{} axis {i}: mesh {} vs {}",

@@ -76,7 +76,10 @@ fn v3(a: [f32; 3]) -> Vector {
 /// Plain-array pose → rapier pose.
 pub(crate) fn to_rapier(p: &Pose) -> rapier3d::math::Pose {
     let [x, y, z, w] = p.rotation;
-    rapier3d::math::Pose::from_parts(v3(p.translation), Rotation::from_xyzw(x, y, z, w).normalize())
+    rapier3d::math::Pose::from_parts(
+        v3(p.translation),
+        Rotation::from_xyzw(x, y, z, w).normalize(),
+    )
 }
 
 /// Rapier pose → plain-array pose.
@@ -103,9 +106,8 @@ pub fn link_poses(f: &ArmFrames) -> LinkPoses {
     let up = Vector::Z;
     let dir = |p: f32| out * p.cos() + up * p.sin();
     let nrm = |p: f32| -out * p.sin() + up * p.cos();
-    let seg = |a: [f32; 3], b: [f32; 3], p: f32| {
-        frame_pose((v3(a) + v3(b)) * 0.5, axis, dir(p), nrm(p))
-    };
+    let seg =
+        |a: [f32; 3], b: [f32; 3], p: f32| frame_pose((v3(a) + v3(b)) * 0.5, axis, dir(p), nrm(p));
     let g_dir = dir(f.gripper_pitch);
     let g_nrm = nrm(f.gripper_pitch);
     let (sr, cr) = f.roll.sin_cos();
@@ -118,12 +120,7 @@ pub fn link_poses(f: &ArmFrames) -> LinkPoses {
     let palm_c = finger_c - g_dir * (links::FINGER_HALF[1] + links::PALM_HALF[1]);
     let _ = wrist;
     LinkPoses {
-        base: frame_pose(
-            Vector::new(0.0, 0.0, BASE_HEIGHT / 2.0),
-            axis,
-            out,
-            up,
-        ),
+        base: frame_pose(Vector::new(0.0, 0.0, BASE_HEIGHT / 2.0), axis, out, up),
         humerus: seg(f.shoulder, f.elbow, f.humerus_pitch),
         ulna: seg(f.elbow, f.wrist, f.ulna_pitch),
         palm: frame_pose(palm_c, close, g_dir, g_z),
@@ -139,7 +136,10 @@ fn object_collider(kind: &ObjectKind) -> ColliderBuilder {
         .parts()
         .into_iter()
         .map(|p| match p {
-            Part::Cuboid { half, pose } => (to_rapier(&pose), SharedShape::cuboid(half[0], half[1], half[2])),
+            Part::Cuboid { half, pose } => (
+                to_rapier(&pose),
+                SharedShape::cuboid(half[0], half[1], half[2]),
+            ),
             Part::Cylinder {
                 radius,
                 half_height,
@@ -199,11 +199,12 @@ impl Physics {
             .collect();
         let poses = link_poses(frames);
         let kin = |p: &Pose| RigidBodyBuilder::kinematic_position_based().pose(to_rapier(p));
-        let (base, _) = world.insert(
-            kin(&poses.base),
-            ColliderBuilder::cylinder(BASE_HEIGHT / 2.0, links::BASE_RADIUS)
-                .rotation(Vector::new(std::f32::consts::FRAC_PI_2, 0.0, 0.0)),
-        );
+        let (base, _) =
+            world.insert(
+                kin(&poses.base),
+                ColliderBuilder::cylinder(BASE_HEIGHT / 2.0, links::BASE_RADIUS)
+                    .rotation(Vector::new(std::f32::consts::FRAC_PI_2, 0.0, 0.0)),
+            );
         let bx = |h: [f32; 3]| ColliderBuilder::cuboid(h[0], h[1], h[2]).friction(1.0);
         let (humerus, _) = world.insert(kin(&poses.humerus), bx(links::HUMERUS_HALF));
         let (ulna, _) = world.insert(kin(&poses.ulna), bx(links::ULNA_HALF));
@@ -277,7 +278,10 @@ impl Physics {
 
     /// Lowest point of object `i`'s collider.
     pub fn object_min_z(&self, i: usize) -> f32 {
-        self.world.colliders[self.objects[i].1].compute_aabb().mins.z
+        self.world.colliders[self.objects[i].1]
+            .compute_aabb()
+            .mins
+            .z
     }
 
     /// Advances physics by one step.

@@ -157,7 +157,11 @@ fn start_arm(rng: &mut Rng) -> Joints {
     // The demonstrations start from a raised pose near the base, as the
     // teleoperation script's start position.
     let tool = ToolPose {
-        position: [rng.range(-0.03, 0.03), rng.range(0.12, 0.16), rng.range(0.16, 0.20)],
+        position: [
+            rng.range(-0.03, 0.03),
+            rng.range(0.12, 0.16),
+            rng.range(0.16, 0.20),
+        ],
         pitch: DOWN + rng.range(-0.1, 0.1),
         roll: 0.0,
     };
@@ -178,11 +182,13 @@ impl SceneSpec {
     /// the task, plus `clutter` distinct other objects that stay out of the
     /// expert's way (as a demonstrator would set the scene up), without overlap.
     pub fn for_task(task: TaskSpec, clutter: Clutter, seed: u64) -> Result<SceneSpec, SceneError> {
-        let kind = ObjectKind::find(task.shape, task.colour)
-            .ok_or_else(|| SceneError::UnknownObject(format!("{} {}", task.colour.name(), task.shape.name())))?;
+        let kind = ObjectKind::find(task.shape, task.colour).ok_or_else(|| {
+            SceneError::UnknownObject(format!("{} {}", task.colour.name(), task.shape.name()))
+        })?;
         let mut rng = Rng::derive(seed, 1);
         let n = clutter.min as usize + rng.below((clutter.max - clutter.min) as usize + 1);
-        let mut others: Vec<ObjectKind> = ObjectKind::ALL.into_iter().filter(|k| *k != kind).collect();
+        let mut others: Vec<ObjectKind> =
+            ObjectKind::ALL.into_iter().filter(|k| *k != kind).collect();
         rng.shuffle(&mut others);
         let mut found = None;
         'attempt: for _ in 0..200 {
@@ -200,7 +206,8 @@ impl SceneSpec {
             let mut objects = vec![target];
             for &k in others.iter().take(n) {
                 let placed = (0..500).map(|_| random_placement(&mut rng, k)).find(|p| {
-                    !objects.iter().any(|o| overlaps(o, p, 0.015)) && !in_workspace_of(&target, &task, p)
+                    !objects.iter().any(|o| overlaps(o, p, 0.015))
+                        && !in_workspace_of(&target, &task, p)
                 });
                 match placed {
                     Some(p) => objects.push(p),
@@ -238,10 +245,12 @@ impl SceneSpec {
     /// O_RC: `count` random objects at random places, the target of `task`
     /// among them, the arm in a random pose.
     pub fn real_clutter(task: TaskSpec, count: usize, seed: u64) -> Result<SceneSpec, SceneError> {
-        let kind = ObjectKind::find(task.shape, task.colour)
-            .ok_or_else(|| SceneError::UnknownObject(format!("{} {}", task.colour.name(), task.shape.name())))?;
+        let kind = ObjectKind::find(task.shape, task.colour).ok_or_else(|| {
+            SceneError::UnknownObject(format!("{} {}", task.colour.name(), task.shape.name()))
+        })?;
         let mut rng = Rng::derive(seed, 4);
-        let mut kinds: Vec<ObjectKind> = ObjectKind::ALL.into_iter().filter(|k| *k != kind).collect();
+        let mut kinds: Vec<ObjectKind> =
+            ObjectKind::ALL.into_iter().filter(|k| *k != kind).collect();
         rng.shuffle(&mut kinds);
         kinds.truncate(count.saturating_sub(1));
         kinds.insert(rng.below(kinds.len() + 1), kind);
@@ -275,7 +284,12 @@ impl SceneSpec {
         SceneSpec {
             seed: 0,
             task: None,
-            objects: vec![Placement { kind, x, y, yaw: 0.0 }],
+            objects: vec![Placement {
+                kind,
+                x,
+                y,
+                yaw: 0.0,
+            }],
             target: Some(0),
             arm: Joints::home(),
             look: Look::studio(),
@@ -307,7 +321,10 @@ mod tests {
                 assert_eq!(a.objects[0].kind.shape, task.shape);
                 for i in 0..a.objects.len() {
                     for j in i + 1..a.objects.len() {
-                        assert!(!overlaps(&a.objects[i], &a.objects[j], 0.0), "{task} seed {seed}");
+                        assert!(
+                            !overlaps(&a.objects[i], &a.objects[j], 0.0),
+                            "{task} seed {seed}"
+                        );
                         assert_ne!(a.objects[i].kind, a.objects[j].kind);
                     }
                 }
@@ -323,6 +340,9 @@ mod tests {
         let s = SceneSpec::real_clutter(t, 4, 9).unwrap();
         assert_eq!(s.objects.len(), 4);
         let i = s.target.unwrap();
-        assert_eq!((s.objects[i].kind.shape, s.objects[i].kind.colour), (t.shape, t.colour));
+        assert_eq!(
+            (s.objects[i].kind.shape, s.objects[i].kind.colour),
+            (t.shape, t.colour)
+        );
     }
 }

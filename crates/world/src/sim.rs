@@ -19,8 +19,8 @@
 
 use crate::arm::{CHANNELS, Joints, Pulses, SAFE_RANGE};
 use crate::objects::ObjectKind;
-use crate::physics::{self, LinkPoses, Physics, TABLE_MAX, TABLE_MIN, links, link_poses};
-use crate::render::{self, Material, Mesh, Pose};
+use crate::physics::{self, LinkPoses, Physics, TABLE_MAX, TABLE_MIN, link_poses, links};
+use crate::render::{self, Material, Mesh, Pose, Renderer};
 use crate::scene::SceneSpec;
 use crate::view::{self, ArmMeshes};
 use asor_proto::{Action, TaskSpec};
@@ -91,6 +91,7 @@ pub struct Sim {
     meshes: Vec<Mesh>,
     materials: Vec<Material>,
     rejected_commands: u64,
+    renderer: Renderer,
 }
 
 impl Sim {
@@ -104,7 +105,12 @@ impl Sim {
                 physics::planar_pose(p.x, p.y, p.yaw, hz + 0.0005)
             })
             .collect();
-        let kinds: Vec<(ObjectKind, Pose)> = spec.objects.iter().map(|p| p.kind).zip(poses.iter().copied()).collect();
+        let kinds: Vec<(ObjectKind, Pose)> = spec
+            .objects
+            .iter()
+            .map(|p| p.kind)
+            .zip(poses.iter().copied())
+            .collect();
         let physics = Physics::new(&kinds, &spec.arm.forward(), 1.0 / cfg.physics_hz as f32);
         Sim {
             cfg,
@@ -119,6 +125,7 @@ impl Sim {
             meshes: spec.objects.iter().map(|p| p.kind.mesh()).collect(),
             materials: spec.objects.iter().map(|p| p.kind.material()).collect(),
             rejected_commands: 0,
+            renderer: Renderer::new(),
             spec: spec.clone(),
         }
     }
@@ -211,7 +218,9 @@ impl Sim {
 
     /// Advances one control period.
     pub fn step(&mut self) {
-        let n = (self.cfg.control_period * self.cfg.physics_hz as f32).round().max(1.0) as usize;
+        let n = (self.cfg.control_period * self.cfg.physics_hz as f32)
+            .round()
+            .max(1.0) as usize;
         for _ in 0..n {
             self.substep();
         }
@@ -234,7 +243,8 @@ impl Sim {
         let poses = link_poses(&self.joints.forward());
         self.physics.drive_arm(&poses);
         if let Some(h) = self.held {
-            self.physics.drive_object(h.object, &physics::compose(&poses.palm, &h.rel));
+            self.physics
+                .drive_object(h.object, &physics::compose(&poses.palm, &h.rel));
         }
         self.physics.step();
         self.time += dt;
@@ -245,7 +255,10 @@ impl Sim {
         match self.held {
             None if self.target.grip < 0.5 && self.joints.grip > self.target.grip + 1e-4 => {
                 if let Some(i) = (0..self.start.len()).find(|&i| self.physics.pinched(i)) {
-                    let rel = physics::compose(&physics::inverse(&poses.palm), &self.physics.object_pose(i));
+                    let rel = physics::compose(
+                        &physics::inverse(&poses.palm),
+                        &self.physics.object_pose(i),
+                    );
                     self.physics.set_held(i, true);
                     self.held = Some(Held {
                         object: i,
@@ -267,6 +280,7 @@ impl Sim {
         let poses = self.link_poses();
         let objects: Vec<Pose> = (0..self.start.len()).map(|i| self.object_pose(i)).collect();
         let frame = view::draw(
+            &mut self.renderer,
             size,
             &self.spec.look,
             &self.arm_meshes,
@@ -283,7 +297,11 @@ impl Sim {
     /// Whether object `i` rests on the table top (not fallen off).
     pub fn on_table(&self, i: usize) -> bool {
         let p = self.object_pose(i).translation;
-        p[0] > TABLE_MIN[0] && p[0] < TABLE_MAX[0] && p[1] > TABLE_MIN[1] && p[1] < TABLE_MAX[1] && self.object_lift(i) > -0.01
+        p[0] > TABLE_MIN[0]
+            && p[0] < TABLE_MAX[0]
+            && p[1] > TABLE_MIN[1]
+            && p[1] < TABLE_MAX[1]
+            && self.object_lift(i) > -0.01
     }
 
     /// The task's success rule, evaluated now (`seed-code`-independent: the

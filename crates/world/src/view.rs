@@ -2,7 +2,9 @@
 //! draw list built from the simulator state.
 
 use crate::physics::{LinkPoses, TABLE_MAX, TABLE_MIN, links};
-use crate::render::{self, Camera, DrawItem, Light, Material, Mesh, Pattern, Pose, RenderOptions, Table};
+use crate::render::{
+    self, Camera, DrawItem, Light, Material, Mesh, Pattern, Pose, RenderOptions, Renderer, Table,
+};
 use crate::rng::Rng;
 use serde::{Deserialize, Serialize};
 
@@ -47,7 +49,13 @@ impl Look {
         let az = rng.range(0.0, std::f32::consts::TAU);
         let el = rng.range(0.9, 1.35); // 52°–77° above the horizon
         let warm = rng.range(-0.08, 0.08);
-        let tint = |rng: &mut Rng, s: f32| [1.0 + rng.range(-s, s), 1.0 + rng.range(-s, s), 1.0 + rng.range(-s, s)];
+        let tint = |rng: &mut Rng, s: f32| {
+            [
+                1.0 + rng.range(-s, s),
+                1.0 + rng.range(-s, s),
+                1.0 + rng.range(-s, s),
+            ]
+        };
         Look {
             light_dir: [-az.cos() * el.cos(), -az.sin() * el.cos(), -el.sin()],
             light_colour: [1.0 + warm, 1.0, 1.0 - warm],
@@ -55,7 +63,11 @@ impl Look {
             ambient: rng.range(0.25, 0.4),
             table_tint: tint(rng, 0.08),
             albedo_jitter: (0..8).map(|_| tint(rng, 0.06)).collect(),
-            eye_offset: [rng.range(-0.006, 0.006), rng.range(-0.006, 0.006), rng.range(-0.006, 0.006)],
+            eye_offset: [
+                rng.range(-0.006, 0.006),
+                rng.range(-0.006, 0.006),
+                rng.range(-0.006, 0.006),
+            ],
             noise_std: rng.range(1.5, 3.5),
             noise_seed: rng.next_u64(),
             shadows: true,
@@ -112,7 +124,7 @@ pub struct ArmMeshes {
 impl ArmMeshes {
     /// Builds the meshes from the link dimensions the physics uses.
     pub fn new() -> ArmMeshes {
-        let base = Mesh::cylinder(links::BASE_RADIUS, crate::arm::BASE_HEIGHT / 2.0, 24);
+        let base = Mesh::cylinder(links::BASE_RADIUS, crate::arm::BASE_HEIGHT / 2.0, 16);
         ArmMeshes {
             base,
             humerus: Mesh::cuboid(links::HUMERUS_HALF),
@@ -145,6 +157,7 @@ const BLACK_BRACKET: Material = Material {
 /// Renders a scene state.
 #[allow(clippy::too_many_arguments)]
 pub fn draw(
+    renderer: &mut Renderer,
     size: u32,
     look: &Look,
     arm_meshes: &ArmMeshes,
@@ -177,7 +190,12 @@ pub fn draw(
             });
         }
     }
-    for (i, ((mesh, material), pose)) in object_meshes.iter().zip(object_materials).zip(object_poses).enumerate() {
+    for (i, ((mesh, material), pose)) in object_meshes
+        .iter()
+        .zip(object_materials)
+        .zip(object_poses)
+        .enumerate()
+    {
         let mut m = *material;
         if let Some(j) = look.albedo_jitter.get(i) {
             m.albedo = mul(m.albedo, *j).map(|v| v.clamp(0.0, 1.0));
@@ -217,5 +235,11 @@ pub fn draw(
             .wrapping_add(frame_index.wrapping_mul(0x9E37_79B9_7F4A_7C15)),
         background: [0.18, 0.18, 0.20],
     };
-    render::render(&camera(size, look.eye_offset), &light, Some(&table), &items, &opts)
+    renderer.render(
+        &camera(size, look.eye_offset),
+        &light,
+        Some(&table),
+        &items,
+        &opts,
+    )
 }

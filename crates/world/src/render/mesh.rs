@@ -286,7 +286,12 @@ impl Mesh {
         let mut cells = Vec::new();
         for j in 0..ny - 1 {
             for i in 0..nx - 1 {
-                let (a, b, c, d) = (j * nx + i, j * nx + i + 1, (j + 1) * nx + i + 1, (j + 1) * nx + i);
+                let (a, b, c, d) = (
+                    j * nx + i,
+                    j * nx + i + 1,
+                    (j + 1) * nx + i + 1,
+                    (j + 1) * nx + i,
+                );
                 for [p, q, r] in [[a, b, c], [a, c, d]] {
                     let g = cross(sub(pts[q], pts[p]), sub(pts[r], pts[p]));
                     for v in [p, q, r] {
@@ -318,7 +323,12 @@ impl Mesh {
         side(&mut m, &col(0), [-1.0, 0.0, 0.0]);
         side(&mut m, &col(nx - 1), [1.0, 0.0, 0.0]);
         m.quad(
-            [[-hx, -hy, -hz], [hx, -hy, -hz], [hx, hy, -hz], [-hx, hy, -hz]],
+            [
+                [-hx, -hy, -hz],
+                [hx, -hy, -hz],
+                [hx, hy, -hz],
+                [-hx, hy, -hz],
+            ],
             [0.0, 0.0, -1.0],
         );
         m
@@ -330,11 +340,19 @@ impl Mesh {
     pub fn merge(parts: &[(&Mesh, Pose)]) -> Mesh {
         let mut m = Mesh::default();
         for (part, pose) in parts {
-            let r = quat_to_mat(pose.rotation).unwrap_or([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]);
+            let r = quat_to_mat(pose.rotation).unwrap_or([
+                [1.0, 0.0, 0.0],
+                [0.0, 1.0, 0.0],
+                [0.0, 0.0, 1.0],
+            ]);
             let base = m.positions.len() as u32;
-            m.positions
-                .extend(part.positions.iter().map(|&p| add(mat_vec(&r, p), pose.translation)));
-            m.normals.extend(part.normals.iter().map(|&n| mat_vec(&r, n)));
+            m.positions.extend(
+                part.positions
+                    .iter()
+                    .map(|&p| add(mat_vec(&r, p), pose.translation)),
+            );
+            m.normals
+                .extend(part.normals.iter().map(|&n| mat_vec(&r, n)));
             // Pad so the vertex arrays stay parallel even for a malformed part.
             m.normals.resize(m.positions.len(), [0.0, 0.0, 1.0]);
             m.triangles.extend(
@@ -423,7 +441,10 @@ mod tests {
             assert!((l - 1.0).abs() < 1e-4, "{name}: normal length {l}");
         }
         for t in &m.triangles {
-            assert!(t.iter().all(|&i| (i as usize) < m.positions.len()), "{name}: bad index");
+            assert!(
+                t.iter().all(|&i| (i as usize) < m.positions.len()),
+                "{name}: bad index"
+            );
             // Every triangle's geometric normal agrees with its vertex normals:
             // winding is outward face by face, not only on balance.
             let [a, b, c] = t.map(|i| m.positions[i as usize]);
@@ -513,7 +534,11 @@ mod tests {
             let (lo, hi) = m.aabb();
             assert!((hi[2] - 0.01).abs() < 1e-6 && (lo[2] + 0.01).abs() < 1e-6);
             assert!((hi[0] - 0.08).abs() < 1e-6 && (hi[1] - 0.05).abs() < 1e-6);
-            let tilted = m.normals.iter().filter(|n| n[2] > 0.0 && n[2] < 0.995).count();
+            let tilted = m
+                .normals
+                .iter()
+                .filter(|n| n[2] > 0.0 && n[2] < 0.995)
+                .count();
             assert!(folds == 0 || tilted > 10, "folds {folds}: top is flat");
         }
     }

@@ -3,10 +3,26 @@
 //! Perspective projection, Lambert + ambient + specular shading, shadows cast
 //! on the table, procedural textures (QR pattern, bubbles, towel folds, wood),
 //! supersampled edges and seeded sensor noise. Single-threaded and free of
-//! global state: the same inputs give the same bytes.
+//! global state: the same inputs give the same bytes. [`render`] is the entry
+//! point; [`Renderer`] does the same while keeping its buffers between calls.
+//!
+//! Conventions:
+//! - World frame Z up, metres. The image's row 0 is at the top. The camera's
+//!   right is `forward × up`; when `up` is parallel to the view direction (a
+//!   straight-down camera with `up = Z`) world +Y, then +X, is used as up.
+//!   [`Camera::project`] maps world points to pixel coordinates.
+//! - Meshes wind counter-clockwise seen from outside: back faces are culled.
+//! - Patterns are evaluated at the object-local position. `Qr` maps an
+//!   8×8-cell code (three finder rings, a one-cell light border) onto each
+//!   face of the item's bounding box; light cells take the albedo, dark cells
+//!   are near black, so a white albedo gives a black-and-white code.
+//!   `Bubbles` is a 1.6 cm hexagonal grid of domes, `TowelFolds` 3 cm folds
+//!   along local X over a 3 mm weave, `Wood` 11 cm planks along X with grain:
+//!   all scale the albedo, so give wood a brown one (e.g. `[0.45, 0.27, 0.13]`).
+//! - Only the table receives shadows (planar projection along the light).
 
-pub mod mesh;
 mod math;
+pub mod mesh;
 mod raster;
 mod shade;
 #[cfg(test)]
@@ -15,7 +31,7 @@ mod tests;
 pub use mesh::Mesh;
 
 use math::{M3, V3, add, cross, dot, finite3, mat_vec, mul, normalize, quat_to_mat, scale, sub};
-use raster::{FAR, INVALID, NEAR, Setup, View};
+use raster::{FAR, INVALID, NEAR, Setup, View, Winding};
 use shade::{Lighting, SplitMix, albedo, encode};
 
 /// A rigid pose: unit quaternion `[x, y, z, w]` and translation in metres.
@@ -164,7 +180,7 @@ impl Camera {
     /// (1 cm) or not finite. Points outside the image still project.
     pub fn project(&self, world: [f32; 3]) -> Option<[f32; 2]> {
         let view = View::new(self, 1);
-        let v = view.to_view(world);
+        let v = view.world_to_view(world);
         if !(finite3(v) && v[2] >= NEAR) {
             return None;
         }
@@ -261,7 +277,11 @@ impl ItemInfo {
         } else {
             0.0
         };
-        let shininess = material.shininess.clamp(1.0, 1e4);
+        let shininess = if material.shininess.is_finite() {
+            material.shininess.clamp(1.0, 1e4)
+        } else {
+            1.0
+        };
         let cut = shade::pow_unit(SPECULAR_FLOOR, 1.0 / shininess);
         ItemInfo {
             material: *material,
@@ -279,30 +299,34 @@ impl ItemInfo {
 /// As an outcode it rejects triangles lying wholly on or under the table.
 const BELOW: u8 = 0x40;
 
-/// Per-vertex projection of the mesh being drawn, struct-of-arrays so the
-/// triangle loop touches only what each test needs.
-#[derive(Debug, Default)]
-struct Projected {
-    /// Clip outcode.
-    code: Vec<u8>,
-    /// Sample-grid position snapped to the fixed-point grid (when `code == 0`).
-    fixed: Vec<[i32; 2]>,
-    /// Sample-grid `[x, y, 1/depth]` (when `code == 0`).
-    s: Vec<[f32; 3]>,
+/// Twice the signed area of a snapped polygon on the y-down sample grid
+/// (negative for faces toward the camera).
+fn signed_area(v: &[[i32; 2]]) -> i64 {
+    let n = v.len();
+    (0..n)
+        .map(|k| {
+            let (a, b) = (v[k], v[(k + 1) % n]);
+            a[0] as i64 * b[1] as i64 - b[0] as i64 * a[1] as i64
+        })
+        .sum()
 }
 
-impl Projected {
-    fn clear(&mut self) {
-        self.code.clear();
-        self.fixed.clear();
-        self.s.clear();
-    }
+/// A vertex of the mesh being drawn, projected.
+#[derive(Debug, Clone, Copy, Default)]
+struct Proj {
+    /// Clip outcode.
+    code: u8,
+    /// Sample-grid position snapped to the fixed-point grid (when `code == 0`).
+    fixed: [i32; 2],
+    /// Sample-grid `[x, y, 1/depth]` (when `code == 0`).
+    s: [f32; 3],
+}
 
+impl Proj {
     #[inline]
-    fn push(&mut self, view: &View, v: V3, extra: u8) {
-        let code = view.outcode(v);
+    fn new(view: &View, v: V3, extra: u8) -> Proj {
+        let mut code = view.outcode(v) | extra;
         let (mut s, mut fixed) = ([0.0; 3], [0; 2]);
-        let mut code = code | extra;
         if code & !BELOW == 0 {
             s = view.project(v);
             match raster::snap(s) {
@@ -311,9 +335,7 @@ impl Projected {
                 None => code |= INVALID,
             }
         }
-        self.code.push(code);
-        self.fixed.push(fixed);
-        self.s.push(s);
+        Proj { code, fixed, s }
     }
 }
 
@@ -328,7 +350,7 @@ struct Raster {
     tri_of: Vec<u32>,
     verts: Vec<SVert>,
     tris: Vec<TriRec>,
-    proj: Projected,
+    proj: Vec<Proj>,
     /// When set, every triangle drawn writes this index and keeps no record
     /// (the table: one surface, shaded analytically, so its two triangles
     /// must not look like an edge to the resolve).
@@ -347,7 +369,8 @@ impl Raster {
         for (i, &p) in mesh.positions.iter().enumerate() {
             let n = mesh.normals.get(i).copied().unwrap_or([0.0; 3]);
             let world = add(mat_vec(rot, p), t);
-            self.proj.push(&self.view, self.view.to_view(world), 0);
+            self.proj
+                .push(Proj::new(&self.view, self.view.world_to_view(world), 0));
             self.verts.push(SVert {
                 world,
                 local: p,
@@ -366,18 +389,16 @@ impl Raster {
             if a >= count || b >= count || c >= count {
                 continue;
             }
-            let code = &self.proj.code;
-            let (ca, cb, cc) = (code[a], code[b], code[c]);
+            let (pa, pb, pc) = (self.proj[a], self.proj[b], self.proj[c]);
+            let (ca, cb, cc) = (pa.code, pb.code, pc.code);
             if ca & cb & cc != 0 {
                 continue;
             }
             let vi = [(base + a) as u32, (base + b) as u32, (base + c) as u32];
             if ca | cb | cc == 0 {
                 // Back faces are culled by the set-up's winding test.
-                let f = &self.proj.fixed;
-                if let Some(st) = Setup::new([f[a], f[b], f[c]], self.sw, self.sh) {
-                    let s = &self.proj.s;
-                    let p = [s[a], s[b], s[c]];
+                if let Some(st) = Setup::new([pa.fixed, pb.fixed, pc.fixed], self.sw, self.sh) {
+                    let p = [pa.s, pb.s, pc.s];
                     if p[0][2] >= 1.0 / FAR || p[1][2] >= 1.0 / FAR || p[2][2] >= 1.0 / FAR {
                         self.raster_tri(&st, p, vi, item);
                     }
@@ -385,10 +406,12 @@ impl Raster {
                 continue;
             }
             let [wa, wb, wc] = vi.map(|i| self.verts[i as usize].world);
-            let views = [wa, wb, wc].map(|w| self.view.to_view(w));
+            let views = [wa, wb, wc].map(|w| self.view.world_to_view(w));
             // Before clipping, cull back faces in world space: exact under
             // perspective, and the clipped pieces keep the verdict.
-            if views.iter().all(|v| finite3(*v)) && dot(cross(sub(wb, wa), sub(wc, wa)), sub(eye, wa)) > 0.0 {
+            if views.iter().all(|v| finite3(*v))
+                && dot(cross(sub(wb, wa), sub(wc, wa)), sub(eye, wa)) > 0.0
+            {
                 self.clip_tri(vi, views, item);
             }
         }
@@ -456,19 +479,26 @@ impl Raster {
         let iw = [s[0][2], s[1][2], s[2][2]];
         let dzdx = (iw[1] - iw[0]) * b1[0] + (iw[2] - iw[0]) * b2[0];
         let dzdy = (iw[1] - iw[0]) * b1[1] + (iw[2] - iw[0]) * b2[1];
-        let z0 = iw[0]
-            + dzdx * (st.x0 as f32 + 0.5 - s[0][0])
-            + dzdy * (st.y0 as f32 + 0.5 - s[0][1]);
+        let z0 =
+            iw[0] + dzdx * (st.x0 as f32 + 0.5 - s[0][0]) + dzdy * (st.y0 as f32 + 0.5 - s[0][1]);
         let index = self.shared_index.unwrap_or(self.tris.len() as u32);
-        if !st.fill_depth(self.sw, z0, dzdx, dzdy, &mut self.depth, &mut self.tri_of, index)
-            || self.shared_index.is_some()
+        if !st.fill_depth(
+            self.sw,
+            z0,
+            dzdx,
+            dzdy,
+            &mut self.depth,
+            &mut self.tri_of,
+            index,
+        ) || self.shared_index.is_some()
         {
             return;
         }
         let [v0, v1, v2] = vi.map(|i| self.verts[i as usize]);
         // The winding was swapped to make the area positive, so the face
         // normal of (v0, v1, v2) now points away from the eye: negate it.
-        let face = normalize(cross(sub(v2.world, v0.world), sub(v1.world, v0.world))).unwrap_or([0.0, 0.0, 1.0]);
+        let face = normalize(cross(sub(v2.world, v0.world), sub(v1.world, v0.world)))
+            .unwrap_or([0.0, 0.0, 1.0]);
         let (n, flat) = if v0.normal == v1.normal && v1.normal == v2.normal {
             (normalize(v0.normal).unwrap_or(face), true)
         } else {
@@ -486,11 +516,19 @@ impl Raster {
         });
     }
 
-    /// Marks in `mask` the samples inside the shadow that the item whose
-    /// vertices start at `base` casts on the plane `z = plane_z` along the unit
-    /// light direction `dir` (`dir[2] < 0`). The camera must be above the
-    /// plane: then a face toward the light projects to a front-facing one.
-    fn cast_shadow(&mut self, base: usize, mesh: &Mesh, dir: V3, plane_z: f32, mask: &mut [bool]) {
+    /// Adds to `shadow` the shadow that the item whose vertices start at
+    /// `base` casts on the plane `z = plane_z` along the unit light direction
+    /// `dir` (`dir[2] < 0`). The camera must be above the plane: then the
+    /// faces toward the light, which for a closed mesh together cover its
+    /// shadow, project to front-facing (negative-area) triangles.
+    fn cast_shadow(
+        &mut self,
+        base: usize,
+        mesh: &Mesh,
+        dir: V3,
+        plane_z: f32,
+        shadow: &mut Winding,
+    ) {
         let count = mesh.positions.len();
         if self.verts.len() < base + count {
             return;
@@ -505,33 +543,40 @@ impl Raster {
         for i in 0..count {
             let p = self.verts[base + i].world;
             let below = if p[2] > plane_z { 0 } else { BELOW };
-            self.proj.push(&self.view, self.view.to_view(shadow_point(p)), below);
+            self.proj.push(Proj::new(
+                &self.view,
+                self.view.world_to_view(shadow_point(p)),
+                below,
+            ));
         }
         for tri in &mesh.triangles {
             let [a, b, c] = tri.map(|i| i as usize);
             if a >= count || b >= count || c >= count {
                 continue;
             }
-            let code = &self.proj.code;
-            let (ca, cb, cc) = (code[a], code[b], code[c]);
+            let (pa, pb, pc) = (self.proj[a], self.proj[b], self.proj[c]);
+            let (ca, cb, cc) = (pa.code, pb.code, pc.code);
             if ca & cb & cc != 0 {
                 continue;
             }
             if (ca | cb | cc) & !BELOW == 0 {
-                let f = &self.proj.fixed;
-                if let Some(st) = Setup::new([f[a], f[b], f[c]], self.sw, self.sh) {
-                    st.fill_mask(self.sw, mask);
+                let v = [pa.fixed, pb.fixed, pc.fixed];
+                if signed_area(&v) < 0 {
+                    shadow.add_polygon(&v);
                 }
             } else {
-                let views = [a, b, c].map(|i| self.view.to_view(shadow_point(self.verts[base + i].world)));
+                let views = [a, b, c].map(|i| {
+                    self.view
+                        .world_to_view(shadow_point(self.verts[base + i].world))
+                });
                 if views.iter().all(|v| finite3(*v)) {
-                    self.clip_shadow(views, mask);
+                    self.clip_shadow(views, shadow);
                 }
             }
         }
     }
 
-    fn clip_shadow(&self, views: [V3; 3], mask: &mut [bool]) {
+    fn clip_shadow(&self, views: [V3; 3], shadow: &mut Winding) {
         let mut out = [[0.0f32; 3]; 9];
         let n = self.view.clip(views, &mut out);
         let mut fixed = [[0i32; 2]; 9];
@@ -541,10 +586,8 @@ impl Raster {
                 None => return,
             }
         }
-        for k in 1..n.saturating_sub(1) {
-            if let Some(st) = Setup::new([fixed[0], fixed[k], fixed[k + 1]], self.sw, self.sh) {
-                st.fill_mask(self.sw, mask);
-            }
+        if n >= 3 && signed_area(&fixed[..n]) < 0 {
+            shadow.add_polygon(&fixed[..n]);
         }
     }
 
@@ -640,7 +683,7 @@ impl TableShade {
     /// `(x, y)`. Branch-free apart from loop-invariant tests, so a loop over
     /// pixels vectorises.
     #[inline(always)]
-    fn colour_with(&self, x: f32, y: f32, shadowed: bool, alb: impl Fn(f32, f32) -> V3) -> V3 {
+    fn colour_with(&self, x: f32, y: f32, shadow: f32, alb: impl Fn(f32, f32) -> V3) -> V3 {
         let [d00, ddx, ddy] = self.ray;
         let d = [
             d00[0] + ddx[0] * x + ddy[0] * y,
@@ -649,7 +692,10 @@ impl TableShade {
         ];
         let t = self.drop / d[2];
         let base = alb(self.eye[0] + d[0] * t, self.eye[1] + d[1] * t);
-        let k = if shadowed { self.unlit } else { self.lit };
+        // `shadow` is the fraction of the pixel's table samples in shadow:
+        // blending the light factors shades the base colour only once.
+        let lit = 1.0 - shadow;
+        let k = [0, 1, 2].map(|i| self.lit[i] * lit + self.unlit[i] * shadow);
         let mut c = mul(base, k);
         let it = &self.info;
         if it.ks > 0.0 && self.to_light[2] > 0.0 {
@@ -661,45 +707,44 @@ impl TableShade {
                 self.to_light[2] - d[2] * inv,
             ];
             let (nh, hh) = (h[2], dot(h, h));
-            let keep = !shadowed && nh > 0.0 && nh * nh >= it.cut2 * hh;
+            let keep = nh > 0.0 && nh * nh >= it.cut2 * hh;
             let s = shade::pow_unit(nh / hh.sqrt(), it.shininess);
-            let s = if keep { it.ks * s } else { 0.0 };
+            let s = if keep { lit * it.ks * s } else { 0.0 };
             c = add(c, scale(self.direct, s));
         }
         c
     }
 
-    /// Colour at one sample-grid point.
-    fn colour(&self, x: f32, y: f32, shadowed: bool) -> V3 {
-        let m = &self.info.material;
-        match m.pattern {
-            Pattern::Plain => self.colour_with(x, y, shadowed, |_, _| m.albedo),
-            Pattern::Wood => self.colour_with(x, y, shadowed, |u, v| shade::wood(m.albedo, u, v)),
-            _ => self.colour_with(x, y, shadowed, |u, v| albedo(m, [u, v, 0.0], self.info.half)),
-        }
-    }
-
-    /// Colours a row's run of whole-table pixels `(px, shadowed)` at
-    /// sample-grid row `y` into `out` (the row's linear RGB).
-    fn shade_run(&self, y: f32, run: &[(u32, bool)], ss: usize, out: &mut [f32]) {
+    /// Adds a row's table shares at sample-grid row `y` to `out` (the row's
+    /// linear RGB), each coloured at its pixel centre.
+    fn shade_run(&self, y: f32, run: &[TableShare], ss: usize, out: &mut [f32]) {
         let m = &self.info.material;
         match m.pattern {
             Pattern::Plain => self.run_with(y, run, ss, out, |_, _| m.albedo),
             Pattern::Wood => self.run_with(y, run, ss, out, |u, v| shade::wood(m.albedo, u, v)),
-            _ => self.run_with(y, run, ss, out, |u, v| albedo(m, [u, v, 0.0], self.info.half)),
+            _ => self.run_with(y, run, ss, out, |u, v| {
+                albedo(m, [u, v, 0.0], self.info.half)
+            }),
         }
     }
 
     #[inline(always)]
-    fn run_with(&self, y: f32, run: &[(u32, bool)], ss: usize, out: &mut [f32], alb: impl Fn(f32, f32) -> V3 + Copy) {
+    fn run_with(
+        &self,
+        y: f32,
+        run: &[TableShare],
+        ss: usize,
+        out: &mut [f32],
+        alb: impl Fn(f32, f32) -> V3 + Copy,
+    ) {
         // Lanes of eight independent pixels: straight-line code the compiler
         // turns into SIMD.
         const L: usize = 8;
         let half = 0.5 * ss as f32;
         for chunk in run.chunks(L) {
             let mut xs = [0.0f32; L];
-            let mut sh = [false; L];
-            for (i, &(px, s)) in chunk.iter().enumerate() {
+            let mut sh = [0.0f32; L];
+            for (i, &(px, s, _)) in chunk.iter().enumerate() {
                 xs[i] = (px as usize * ss) as f32 + half;
                 sh[i] = s;
             }
@@ -710,10 +755,12 @@ impl TableShade {
                 g[i] = c[1];
                 b[i] = c[2];
             }
-            for (i, &(px, _)) in chunk.iter().enumerate() {
+            for (i, &(px, _, weight)) in chunk.iter().enumerate() {
                 let px = px as usize;
                 if let Some(o) = out.get_mut(3 * px..3 * px + 3) {
-                    o.copy_from_slice(&[r[i], g[i], b[i]]);
+                    o[0] += weight * r[i];
+                    o[1] += weight * g[i];
+                    o[2] += weight * b[i];
                 }
             }
         }
@@ -730,8 +777,11 @@ impl TableShade {
 ///   is not finite, are skipped.
 /// - **Sampling.** `opts.supersample` (clamped to `1..=4`) samples per pixel
 ///   along each axis on a regular grid, box-filtered in linear RGB. Coverage is
-///   exact (fixed-point edge functions, top-left rule). A pixel whose samples
-///   all see the same surface is shaded once, at its centre.
+///   exact (fixed-point edge functions, top-left rule). Shading is per
+///   surface per pixel (as in multisampling): a pixel whose samples all see
+///   one surface is shaded once, at its centre; an edge pixel once per
+///   surface, weighted by its samples. Textures are therefore not
+///   supersampled, silhouettes and shadow edges are.
 /// - **Shading.** Linear RGB: `albedo·tint·(ambient + intensity·max(0, n·l))`
 ///   plus a Blinn-Phong highlight `tint·intensity·specular·(n·h)^shininess`.
 ///   Surfaces facing away from the light get ambient only (objects do not
@@ -739,20 +789,24 @@ impl TableShade {
 ///   perspective-correct object-local position.
 /// - **Table.** A rectangle at `table.z` (id `table.id`), seen from above
 ///   only; outside it, and wherever nothing is drawn, `opts.background`
-///   shows. Pattern coordinates on the table are relative to its centre.
+///   shows. Pattern coordinates on the table are relative to its centre; it
+///   is coloured at pixel centres.
 /// - **Shadows.** With `opts.shadows`, each item with `casts_shadow` casts a
 ///   planar projected shadow along `light.direction` onto the table top, and
 ///   only the table receives shadows: table samples inside the shadow get
-///   ambient light only. Shadows need a light travelling downward and a camera
-///   above the table. Edges are as soft as the supersampling makes them.
+///   ambient light only. The shadow is the union of the item's faces toward
+///   the light, so it is whole for closed meshes (all [`Mesh`] constructors).
+///   Shadows need a light travelling downward and a camera above the table.
+///   Edges are as soft as the supersampling makes them.
 /// - **Ids.** Per pixel, the id of the surface at the pixel-centre sample. For
 ///   an even `supersample`, where no sample sits at the centre, it is the id
 ///   held by most of the four samples around the centre, ties going to the
 ///   nearest surface.
 /// - **Output.** sRGB-encoded 8-bit (linear values clamped to `[0, 1]`), then
 ///   additive noise of std `opts.noise_std` levels per channel (approximately
-///   Gaussian: a sum of four uniforms), rounded and clamped. The noise stream
-///   depends only on `opts.noise_seed`; `noise_std = 0` adds none.
+///   Gaussian: a sum of four uniforms), clamped and rounded (ties to even).
+///   The noise stream depends only on `opts.noise_seed`; `noise_std = 0` adds
+///   none.
 ///
 /// The result is a pure function of the arguments.
 pub fn render(
@@ -762,106 +816,181 @@ pub fn render(
     items: &[DrawItem<'_>],
     opts: &RenderOptions,
 ) -> Frame {
-    let (width, height) = (camera.width, camera.height);
-    let (w, h) = (width as usize, height as usize);
-    if w.saturating_mul(h) == 0 {
-        return Frame {
-            width,
-            height,
-            rgb: Vec::new(),
-            ids: Vec::new(),
-        };
-    }
-    let ss = opts.supersample.clamp(1, 4) as usize;
-    let (sw, sh) = (w * ss, h * ss);
-    let view = View::new(camera, ss as u32);
-    let lighting = Lighting::new(light, view.eye);
-    let table = table.filter(|t| {
-        t.z.is_finite()
-            && t.min.iter().chain(&t.max).all(|c| c.is_finite())
-            && t.max[0] > t.min[0]
-            && t.max[1] > t.min[1]
-    });
-    let tri_estimate: usize = items.iter().map(|i| i.mesh.triangles.len()).sum::<usize>() / 2 + 8;
-    let mut r = Raster {
-        view,
-        sw,
-        sh,
-        depth: vec![0.0; sw * sh],
-        tri_of: vec![NONE; sw * sh],
-        verts: Vec::new(),
-        tris: Vec::with_capacity(tri_estimate),
-        proj: Projected::default(),
-        shared_index: None,
-    };
-    // Shadows need a light that comes down onto the table, seen from above.
-    let shadow_dir = match (opts.shadows, table, normalize(light.direction)) {
-        (true, Some(tb), Some(d)) if d[2] < -1e-3 && lighting.direct != [0.0; 3] && view.eye[2] > tb.z => Some(d),
-        _ => None,
-    };
-    let mut mask = if shadow_dir.is_some() {
-        vec![false; sw * sh]
-    } else {
-        Vec::new()
-    };
+    Renderer::new().render(camera, light, table, items, opts)
+}
 
-    let mut info = Vec::with_capacity(items.len());
-    for item in items {
-        let t = item.pose.translation;
-        let Some(rot) = quat_to_mat(item.pose.rotation).filter(|_| finite3(t)) else {
-            continue;
-        };
-        let index = info.len() as u32;
-        let base = r.verts.len();
-        let (lo, hi) = r.draw_mesh(item.mesh, &rot, t, index);
-        info.push(ItemInfo::new(&item.material, item.id, lo, hi));
-        if let (Some(dir), Some(tb)) = (shadow_dir, table)
-            && item.casts_shadow
-        {
-            r.cast_shadow(base, item.mesh, dir, tb.z, &mut mask);
+/// Takes a buffer for reuse, leaving an empty one behind.
+fn emptied<T>(v: &mut Vec<T>) -> Vec<T> {
+    let mut v = std::mem::take(v);
+    v.clear();
+    v
+}
+
+/// [`render`] with working memory kept between calls.
+///
+/// A frame needs several sample-sized buffers (about 0.6 MB at 128×128 with
+/// supersample 2). Allocated afresh per call they come back from the kernel
+/// as new pages, and the page faults cost a noticeable share of a small
+/// frame; a `Renderer` reuses them. Its output is bit-identical to
+/// [`render`]'s for the same arguments: nothing of one call's scene carries
+/// into the next.
+#[derive(Debug, Default)]
+pub struct Renderer {
+    depth: Vec<f32>,
+    tri_of: Vec<u32>,
+    verts: Vec<SVert>,
+    tris: Vec<TriRec>,
+    proj: Vec<Proj>,
+    shadow: Vec<i16>,
+}
+
+impl Renderer {
+    /// A renderer with no buffers yet (they grow on first use).
+    pub fn new() -> Renderer {
+        Renderer::default()
+    }
+
+    /// Renders one camera image of the scene; see [`render`].
+    pub fn render(
+        &mut self,
+        camera: &Camera,
+        light: &Light,
+        table: Option<&Table>,
+        items: &[DrawItem<'_>],
+        opts: &RenderOptions,
+    ) -> Frame {
+        let (width, height) = (camera.width, camera.height);
+        let (w, h) = (width as usize, height as usize);
+        if w.saturating_mul(h) == 0 {
+            return Frame {
+                width,
+                height,
+                rgb: Vec::new(),
+                ids: Vec::new(),
+            };
         }
-    }
-    // The table goes last: most of it is then rejected by depth under
-    // objects, and its triangles are the ones from `table_first` on. It is
-    // rasterised for coverage and depth only; `TableShade` colours it.
-    let table_first = r.tris.len() as u32;
-    let table_shade = table.map(|tb| {
-        let (hx, hy) = (0.5 * (tb.max[0] - tb.min[0]), 0.5 * (tb.max[1] - tb.min[1]));
-        let n = [0.0, 0.0, 1.0];
-        let top = Mesh {
-            positions: vec![[-hx, -hy, 0.0], [hx, -hy, 0.0], [hx, hy, 0.0], [-hx, hy, 0.0]],
-            normals: vec![n; 4],
-            triangles: vec![[0, 1, 2], [0, 2, 3]],
+        let ss = opts.supersample.clamp(1, 4) as usize;
+        let (sw, sh) = (w * ss, h * ss);
+        let view = View::new(camera, ss as u32);
+        let lighting = Lighting::new(light, view.eye);
+        let table = table.filter(|t| {
+            t.z.is_finite()
+                && t.min.iter().chain(&t.max).all(|c| c.is_finite())
+                && t.max[0] > t.min[0]
+                && t.max[1] > t.min[1]
+        });
+        let mut depth = std::mem::take(&mut self.depth);
+        depth.clear();
+        depth.resize(sw * sh, 0.0);
+        let mut tri_of = std::mem::take(&mut self.tri_of);
+        tri_of.clear();
+        tri_of.resize(sw * sh, NONE);
+        let mut r = Raster {
+            view,
+            sw,
+            sh,
+            depth,
+            tri_of,
+            verts: emptied(&mut self.verts),
+            tris: emptied(&mut self.tris),
+            proj: emptied(&mut self.proj),
+            shared_index: None,
         };
-        let centre = [tb.min[0] + hx, tb.min[1] + hy, tb.z];
-        let identity = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
-        r.shared_index = Some(table_first);
-        r.draw_mesh(&top, &identity, centre, u32::MAX);
-        TableShade::new(tb, &r.view, &lighting)
-    });
-    Resolve {
-        r: &r,
-        info: &info,
-        light: &lighting,
-        table: table_shade.as_ref(),
-        table_first,
-        mask: &mask,
-        ss,
+        r.verts
+            .reserve(items.iter().map(|i| i.mesh.positions.len()).sum::<usize>() + 64);
+        r.tris
+            .reserve(items.iter().map(|i| i.mesh.triangles.len()).sum::<usize>() / 2 + 8);
+        // Shadows need a light that comes down onto the table, seen from above.
+        let shadow_dir = match (opts.shadows, table, normalize(light.direction)) {
+            (true, Some(tb), Some(d))
+                if d[2] < -1e-3 && lighting.direct != [0.0; 3] && view.eye[2] > tb.z =>
+            {
+                Some(d)
+            }
+            _ => None,
+        };
+        let shadow_w = if shadow_dir.is_some() { sw } else { 0 };
+        let mut shadow = Winding::new(shadow_w, sh, std::mem::take(&mut self.shadow));
+
+        let mut info = Vec::with_capacity(items.len());
+        for item in items {
+            let t = item.pose.translation;
+            let Some(rot) = quat_to_mat(item.pose.rotation).filter(|_| finite3(t)) else {
+                continue;
+            };
+            let index = info.len() as u32;
+            let base = r.verts.len();
+            let (lo, hi) = r.draw_mesh(item.mesh, &rot, t, index);
+            info.push(ItemInfo::new(&item.material, item.id, lo, hi));
+            if let (Some(dir), Some(tb)) = (shadow_dir, table)
+                && item.casts_shadow
+            {
+                r.cast_shadow(base, item.mesh, dir, tb.z, &mut shadow);
+            }
+        }
+        // The table goes last: most of it is then rejected by depth under
+        // objects, and its triangles are the ones from `table_first` on. It
+        // is rasterised for coverage and depth only; `TableShade` colours it.
+        let table_first = r.tris.len() as u32;
+        let table_shade = table.map(|tb| {
+            let (hx, hy) = (0.5 * (tb.max[0] - tb.min[0]), 0.5 * (tb.max[1] - tb.min[1]));
+            let n = [0.0, 0.0, 1.0];
+            let top = Mesh {
+                positions: vec![
+                    [-hx, -hy, 0.0],
+                    [hx, -hy, 0.0],
+                    [hx, hy, 0.0],
+                    [-hx, hy, 0.0],
+                ],
+                normals: vec![n; 4],
+                triangles: vec![[0, 1, 2], [0, 2, 3]],
+            };
+            let centre = [tb.min[0] + hx, tb.min[1] + hy, tb.z];
+            let identity = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+            r.shared_index = Some(table_first);
+            r.draw_mesh(&top, &identity, centre, u32::MAX);
+            TableShade::new(tb, &r.view, &lighting)
+        });
+        shadow.finish();
+        let frame = Resolve {
+            r: &r,
+            info: &info,
+            light: &lighting,
+            table: table_shade.as_ref(),
+            table_first,
+            mask: &shadow.counts,
+            ss,
+        }
+        .frame(w, h, opts);
+        self.depth = r.depth;
+        self.tri_of = r.tri_of;
+        self.verts = r.verts;
+        self.tris = r.tris;
+        self.proj = r.proj;
+        self.shadow = shadow.counts;
+        frame
     }
-    .frame(w, h, opts)
 }
 
-/// Key of a sample that sees the table (plus one when in shadow).
-const TABLE_KEY: u64 = ((NONE as u64 - 1) << 1) & !1;
-/// Key of a sample that sees nothing.
-const EMPTY_KEY: u64 = (NONE as u64) << 1;
+/// Resolve key of a sample that sees the table (whichever of its triangles);
+/// samples that see nothing have key [`NONE`], items their triangle index.
+const TABLE_KEY: u32 = NONE - 1;
 
-/// Per-pixel working space of [`Resolve::mixed`].
+/// Per-pixel working space of [`Resolve::mixed`]: the distinct surfaces a
+/// pixel's samples see.
 struct Scratch {
-    keys: [u64; 16],
-    cols: [V3; 16],
-    idx: [usize; 16],
+    /// Distinct keys with their sample counts, first sample and id.
+    keys: [u32; 16],
+    count: [u32; 16],
+    first: [u8; 16],
+    ids: [u16; 16],
+    /// Which distinct key each sample saw.
+    which: [u8; 16],
 }
+
+/// A pixel's share of table to colour in the row's batch: pixel column, the
+/// fraction of those table samples in shadow, and their weight in the pixel.
+type TableShare = (u32, f32, f32);
 
 /// Shading, filtering, encoding and noise: sample buffers → output frame.
 struct Resolve<'a> {
@@ -871,48 +1000,49 @@ struct Resolve<'a> {
     table: Option<&'a TableShade>,
     /// Triangles from this index on are the table's.
     table_first: u32,
-    /// Shadow mask (empty without shadows).
-    mask: &'a [bool],
+    /// Shadow winding numbers, non-zero in shadow (empty without shadows).
+    mask: &'a [i16],
     ss: usize,
 }
 
 impl Resolve<'_> {
-    /// What a sample sees: an item triangle (doubled), the table (plus one in
-    /// shadow), or nothing.
+    /// What a sample sees: an item triangle, the table, or nothing.
     #[inline]
-    fn key(&self, idx: usize) -> u64 {
+    fn key(&self, idx: usize) -> u32 {
         let t = self.r.tri_of[idx];
-        if t == NONE {
-            EMPTY_KEY
-        } else if t >= self.table_first {
-            TABLE_KEY | self.mask.get(idx).copied().unwrap_or(false) as u64
+        if t != NONE && t >= self.table_first {
+            TABLE_KEY
         } else {
-            (t as u64) << 1
+            t
         }
     }
 
+    /// How many of the pixel's samples lie in shadow (all of them table
+    /// samples when the pixel is wholly table).
     #[inline]
-    fn colour(&self, key: u64, x: f32, y: f32, background: V3) -> V3 {
-        if key == EMPTY_KEY {
-            background
-        } else if key & !1 == TABLE_KEY {
-            match self.table {
-                Some(t) => t.colour(x, y, key & 1 == 1),
-                None => background,
-            }
-        } else {
-            self.r.shade((key >> 1) as u32, x, y, self.info, self.light)
+    fn shadow_count(&self, corner: usize) -> u32 {
+        if self.mask.is_empty() {
+            return 0;
         }
+        let (m, sw, ss) = (self.mask, self.r.sw, self.ss);
+        (0..ss)
+            .map(|sy| {
+                m[corner + sy * sw..corner + sy * sw + ss]
+                    .iter()
+                    .map(|&c| (c != 0) as u32)
+                    .sum::<u32>()
+            })
+            .sum()
     }
 
     #[inline]
-    fn id(&self, key: u64) -> u16 {
-        if key == EMPTY_KEY {
+    fn id(&self, key: u32) -> u16 {
+        if key == NONE {
             NO_ID
-        } else if key & !1 == TABLE_KEY {
+        } else if key == TABLE_KEY {
             self.table.map_or(NO_ID, |t| t.info.id)
         } else {
-            self.info[self.r.tris[(key >> 1) as usize].item as usize].id
+            self.info[self.r.tris[key as usize].item as usize].id
         }
     }
 
@@ -920,53 +1050,63 @@ impl Resolve<'_> {
         let (ss, sw) = (self.ss, self.r.sw);
         let background = opts.background.map(|c| if c.is_finite() { c } else { 0.0 });
         let inv_n = 1.0 / (ss * ss) as f32;
-        let mut lin = vec![0.0f32; w * h * 3];
+        let mut row_lin = vec![0.0f32; w * 3];
+        let mut rgb = vec![0u8; w * h * 3];
+        let mut noise = Noise::new(opts);
         let mut ids = vec![NO_ID; w * h];
         let mut scratch = Scratch {
             keys: [0; 16],
-            cols: [[0.0; 3]; 16],
-            idx: [0; 16],
+            count: [0; 16],
+            first: [0; 16],
+            ids: [0; 16],
+            which: [0; 16],
         };
-        // Pixels of a row wholly on the (lit or shadowed) table, shaded
-        // together afterwards in one tight loop.
-        let mut table_run: Vec<(u32, bool)> = Vec::with_capacity(w);
+        // The table parts of a row, coloured together afterwards in one
+        // tight (vectorised) loop at the pixel centres.
+        let mut table_run: Vec<TableShare> = Vec::with_capacity(2 * w);
         let half = 0.5 * ss as f32;
         for py in 0..h {
             table_run.clear();
-            let row_lin = &mut lin[py * w * 3..(py + 1) * w * 3];
+            row_lin.fill(0.0);
             for px in 0..w {
                 let corner = py * ss * sw + px * ss;
                 let out = py * w + px;
                 // Most pixels see one surface with all their samples: shade
                 // those once, at the pixel centre.
-                if let Some(t) = self.uniform(corner) {
-                    let c = if t == NONE {
-                        background
-                    } else if t < self.table_first {
+                let c = match self.uniform(corner) {
+                    Some(NONE) => background,
+                    Some(t) if t < self.table_first => {
                         ids[out] = self.info[self.r.tris[t as usize].item as usize].id;
                         let (x, y) = ((px * ss) as f32 + half, (py * ss) as f32 + half);
                         self.r.shade(t, x, y, self.info, self.light)
-                    } else if let Some((tb, shadowed)) = self.table.zip(self.uniform_shadow(corner)) {
-                        ids[out] = tb.info.id;
-                        table_run.push((px as u32, shadowed));
+                    }
+                    Some(_) if self.table.is_some() => {
+                        ids[out] = self.table.map_or(NO_ID, |t| t.info.id);
+                        table_run.push((px as u32, self.shadow_count(corner) as f32 * inv_n, 1.0));
                         continue;
-                    } else {
-                        self.mixed(px, py, corner, &mut ids[out], &mut scratch, background, inv_n)
-                    };
-                    row_lin[3 * px..3 * px + 3].copy_from_slice(&c);
-                    continue;
-                }
-                let c = self.mixed(px, py, corner, &mut ids[out], &mut scratch, background, inv_n);
+                    }
+                    _ => self.mixed(
+                        px,
+                        py,
+                        corner,
+                        &mut ids[out],
+                        &mut scratch,
+                        &mut table_run,
+                        background,
+                        inv_n,
+                    ),
+                };
                 row_lin[3 * px..3 * px + 3].copy_from_slice(&c);
             }
             if let Some(t) = self.table {
-                t.shade_run((py * ss) as f32 + half, &table_run, ss, row_lin);
+                t.shade_run((py * ss) as f32 + half, &table_run, ss, &mut row_lin);
             }
+            noise.encode(&row_lin, &mut rgb[py * w * 3..(py + 1) * w * 3]);
         }
         Frame {
             width: w as u32,
             height: h as u32,
-            rgb: encode_with_noise(&lin, opts),
+            rgb,
             ids,
         }
     }
@@ -980,74 +1120,93 @@ impl Resolve<'_> {
         let same = if self.ss == 2 {
             t[corner + 1] == t0 && t[corner + sw] == t0 && t[corner + sw + 1] == t0
         } else {
-            (0..self.ss).all(|sy| t[corner + sy * sw..corner + sy * sw + self.ss].iter().all(|&x| x == t0))
+            (0..self.ss).all(|sy| {
+                t[corner + sy * sw..corner + sy * sw + self.ss]
+                    .iter()
+                    .all(|&x| x == t0)
+            })
         };
         same.then_some(t0)
     }
 
-    /// Whether the pixel is wholly in shadow (`Some(true)`), wholly lit
-    /// (`Some(false)`) or split (`None`).
-    #[inline]
-    fn uniform_shadow(&self, corner: usize) -> Option<bool> {
-        if self.mask.is_empty() {
-            return Some(false);
-        }
-        let (m, sw, ss) = (self.mask, self.r.sw, self.ss);
-        let m0 = m[corner];
-        (0..ss)
-            .all(|sy| m[corner + sy * sw..corner + sy * sw + ss].iter().all(|&x| x == m0))
-            .then_some(m0)
-    }
-
-    /// A pixel whose samples see different surfaces (or lit and shadowed
-    /// table): its colour, and its id written to `id`.
+    /// A pixel whose samples see different surfaces: the box-filtered colour of its item and background samples,
+    /// with its table share queued in `run`; its id is written to `id`.
+    /// Each distinct item triangle is shaded once, at the first of its
+    /// samples (so inside it).
     #[allow(clippy::too_many_arguments)]
-    fn mixed(&self, px: usize, py: usize, corner: usize, id: &mut u16, s: &mut Scratch, background: V3, inv_n: f32) -> V3 {
+    fn mixed(
+        &self,
+        px: usize,
+        py: usize,
+        corner: usize,
+        id: &mut u16,
+        s: &mut Scratch,
+        run: &mut Vec<TableShare>,
+        background: V3,
+        inv_n: f32,
+    ) -> V3 {
         let (ss, sw) = (self.ss, self.r.sw);
-        let n = ss * ss;
-        for k in 0..n {
-            s.idx[k] = corner + (k / ss) * sw + k % ss;
-            s.keys[k] = self.key(s.idx[k]);
-        }
-        *id = self.centre_id(&s.idx[..n], &s.keys[..n]);
-        self.blend(px, py, &s.keys[..n], &mut s.cols, background, inv_n)
-    }
-
-    /// Box filter over a pixel's samples, shading each distinct surface once
-    /// (at the first of its samples, so always inside its triangle).
-    fn blend(&self, px: usize, py: usize, keys: &[u64], cols: &mut [V3; 16], background: V3, inv_n: f32) -> V3 {
-        let ss = self.ss;
-        let mut acc = [0.0f32; 3];
-        for (k, &key) in keys.iter().enumerate() {
-            let c = match keys[..k].iter().position(|&e| e == key) {
-                Some(j) => cols[j],
+        let mut nd = 0;
+        let mut shadowed = 0;
+        for k in 0..ss * ss {
+            let idx = corner + (k / ss) * sw + k % ss;
+            let key = self.key(idx);
+            if key == TABLE_KEY {
+                shadowed += self.mask.get(idx).is_some_and(|&c| c != 0) as u32;
+            }
+            let j = match s.keys[..nd].iter().position(|&d| d == key) {
+                Some(j) => j,
                 None => {
-                    let x = (px * ss + k % ss) as f32 + 0.5;
-                    let y = (py * ss + k / ss) as f32 + 0.5;
-                    self.colour(key, x, y, background)
+                    s.keys[nd] = key;
+                    s.count[nd] = 0;
+                    s.first[nd] = k as u8;
+                    nd += 1;
+                    nd - 1
                 }
             };
-            cols[k] = c;
-            acc = add(acc, c);
+            s.count[j] += 1;
+            s.which[k] = j as u8;
         }
-        scale(acc, inv_n)
+        let mut acc = [0.0f32; 3];
+        for j in 0..nd {
+            let key = s.keys[j];
+            let weight = s.count[j] as f32 * inv_n;
+            s.ids[j] = self.id(key);
+            let c = if key == NONE {
+                background
+            } else if key == TABLE_KEY {
+                run.push((px as u32, shadowed as f32 / s.count[j] as f32, weight));
+                continue;
+            } else {
+                let k = s.first[j] as usize;
+                let (x, y) = (
+                    (px * ss + k % ss) as f32 + 0.5,
+                    (py * ss + k / ss) as f32 + 0.5,
+                );
+                self.r.shade(key, x, y, self.info, self.light)
+            };
+            acc = add(acc, scale(c, weight));
+        }
+        *id = self.centre_id(corner, s);
+        acc
     }
 
     /// The id at the pixel centre: the centre sample for odd supersampling,
     /// else the majority of the four central samples, ties to the nearest.
-    fn centre_id(&self, idx: &[usize], keys: &[u64]) -> u16 {
-        let ss = self.ss;
+    fn centre_id(&self, corner: usize, s: &Scratch) -> u16 {
+        let (ss, sw) = (self.ss, self.r.sw);
         let c = ss / 2;
+        let id_of = |k: usize| s.ids[s.which[k] as usize];
         if ss % 2 == 1 {
-            return self.id(keys[c * ss + c]);
+            return id_of(c * ss + c);
         }
-        let at = |k: usize| (self.id(keys[k]), self.r.depth[idx[k]]);
         let cand = [
-            at((c - 1) * ss + c - 1),
-            at((c - 1) * ss + c),
-            at(c * ss + c - 1),
-            at(c * ss + c),
-        ];
+            (c - 1) * ss + c - 1,
+            (c - 1) * ss + c,
+            c * ss + c - 1,
+            c * ss + c,
+        ]
+        .map(|k| (id_of(k), self.r.depth[corner + (k / ss) * sw + k % ss]));
         let votes = |id: u16| cand.iter().filter(|c| c.0 == id).count();
         let mut best = cand[0];
         let mut best_votes = votes(best.0);
@@ -1062,41 +1221,54 @@ impl Resolve<'_> {
     }
 }
 
-/// Linear RGB → sRGB 8-bit with sensor noise, channel by channel in one
-/// sequence from the seed.
-fn encode_with_noise(lin: &[f32], opts: &RenderOptions) -> Vec<u8> {
-    // Clamp, then round to nearest (ties to even) by the float-bits trick:
-    // exact, and unlike a saturating cast it vectorises. NaN clamps to 0.
-    #[inline(always)]
-    fn quantise(v: f32) -> u8 {
-        ((v.max(0.0).min(255.0) + 12_582_912.0).to_bits() & 0xff) as u8
-    }
-    let mut rgb = vec![0u8; lin.len()];
-    let std = if opts.noise_std.is_finite() && opts.noise_std > 0.0 {
-        opts.noise_std
-    } else {
-        0.0
-    };
-    if std == 0.0 {
-        for (o, &v) in rgb.iter_mut().zip(lin) {
-            *o = quantise(encode(v));
-        }
-        return rgb;
-    }
-    // The generator is inherently sequential: draw a block of deviates
-    // first, so the encoding loop over the block is free to vectorise.
-    const BLOCK: usize = 64;
-    let mut rng = SplitMix(opts.noise_seed);
-    let mut noise = [0.0f32; BLOCK];
-    for (out, inp) in rgb.chunks_mut(BLOCK).zip(lin.chunks(BLOCK)) {
-        for p in noise.chunks_exact_mut(2).take(inp.len().div_ceil(2)) {
-            let (a, b) = rng.normal_pair();
-            p[0] = std * a;
-            p[1] = std * b;
-        }
-        for ((o, &v), &z) in out.iter_mut().zip(inp).zip(&noise) {
-            *o = quantise(encode(v) + z);
+/// Linear RGB → sRGB 8-bit with sensor noise: one stream of deviates from
+/// the seed, consumed channel by channel, row by row.
+struct Noise {
+    std: f32,
+    rng: SplitMix,
+}
+
+impl Noise {
+    fn new(opts: &RenderOptions) -> Noise {
+        let std = if opts.noise_std.is_finite() && opts.noise_std > 0.0 {
+            opts.noise_std
+        } else {
+            0.0
+        };
+        Noise {
+            std,
+            rng: SplitMix(opts.noise_seed),
         }
     }
-    rgb
+
+    fn encode(&mut self, lin: &[f32], out: &mut [u8]) {
+        // Clamp, then round to nearest (ties to even) by the float-bits
+        // trick: exact, and unlike a saturating cast it vectorises. NaN
+        // clamps to 0.
+        #[inline(always)]
+        #[allow(clippy::manual_clamp)] // `clamp` would keep NaN; max/min map it to 0.
+        fn quantise(v: f32) -> u8 {
+            ((v.max(0.0).min(255.0) + 12_582_912.0).to_bits() & 0xff) as u8
+        }
+        if self.std == 0.0 {
+            for (o, &v) in out.iter_mut().zip(lin) {
+                *o = quantise(encode(v));
+            }
+            return;
+        }
+        // The generator is inherently sequential: draw a block of deviates
+        // first, so the encoding loop over the block is free to vectorise.
+        const BLOCK: usize = 64;
+        let mut z = [0.0f32; BLOCK];
+        for (out, inp) in out.chunks_mut(BLOCK).zip(lin.chunks(BLOCK)) {
+            for p in z.chunks_exact_mut(2).take(inp.len().div_ceil(2)) {
+                let (a, b) = self.rng.normal_pair();
+                p[0] = self.std * a;
+                p[1] = self.std * b;
+            }
+            for ((o, &v), &n) in out.iter_mut().zip(inp).zip(&z) {
+                *o = quantise(encode(v) + n);
+            }
+        }
+    }
 }

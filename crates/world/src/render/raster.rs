@@ -44,7 +44,11 @@ impl View {
     pub fn new(camera: &Camera, scale: u32) -> View {
         let w = camera.width as f32 * scale as f32;
         let h = camera.height as f32 * scale as f32;
-        let eye = if finite3(camera.eye) { camera.eye } else { [0.0; 3] };
+        let eye = if finite3(camera.eye) {
+            camera.eye
+        } else {
+            [0.0; 3]
+        };
         let target = if finite3(camera.target) {
             camera.target
         } else {
@@ -85,7 +89,7 @@ impl View {
 
     /// World → view: `[right, up, forward depth]`.
     #[inline]
-    pub fn to_view(&self, p: V3) -> V3 {
+    pub fn world_to_view(&self, p: V3) -> V3 {
         let d = sub(p, self.eye);
         [dot(d, self.right), dot(d, self.up), dot(d, self.fwd)]
     }
@@ -95,9 +99,8 @@ impl View {
     /// `[d00, dx, dy]`.
     pub fn ray_basis(&self) -> [V3; 3] {
         let inv_f = 1.0 / self.focal;
-        let d00 = [0, 1, 2].map(|k| {
-            self.fwd[k] - self.right[k] * self.cx * inv_f + self.up[k] * self.cy * inv_f
-        });
+        let d00 = [0, 1, 2]
+            .map(|k| self.fwd[k] - self.right[k] * self.cx * inv_f + self.up[k] * self.cy * inv_f);
         [
             d00,
             self.right.map(|c| c * inv_f),
@@ -231,7 +234,7 @@ impl Setup {
     /// which is a negative area on the y-down sample grid. `None` for back
     /// faces, no area, or no sample centre covered. Vertices 1 and 2 are
     /// swapped internally to make the area positive.
-    #[inline]
+    #[inline(always)]
     pub fn new(v: [[i32; 2]; 3], sw: usize, sh: usize) -> Option<Setup> {
         let mut v = v.map(|p| [p[0] as i64, p[1] as i64]);
         let orient = |a: [i64; 2], b: [i64; 2], c: [i64; 2]| {
@@ -295,8 +298,8 @@ impl Setup {
         if width < 8 {
             for y in self.y0..=self.y1 {
                 f(y, self.x0, self.x1, e_row);
-                for k in 0..3 {
-                    e_row[k] += self.dy[k];
+                for (e, d) in e_row.iter_mut().zip(self.dy) {
+                    *e += d;
                 }
             }
             return;
@@ -326,8 +329,8 @@ impl Setup {
                 let e = [0, 1, 2].map(|k| e_row[k] + self.dx[k] * lo);
                 f(y, self.x0 + lo as usize, self.x0 + hi as usize, e);
             }
-            for k in 0..3 {
-                e_row[k] += self.dy[k];
+            for (e, d) in e_row.iter_mut().zip(self.dy) {
+                *e += d;
             }
         }
     }
@@ -371,22 +374,92 @@ impl Setup {
         });
         wrote
     }
+}
 
-    /// Marks the covered samples in `mask`.
-    #[inline]
-    pub fn fill_mask(&self, sw: usize, mask: &mut [bool]) {
-        let dx = self.dx;
-        self.for_each_span(|y, xa, xb, [mut e0, mut e1, mut e2]| {
-            let row = y * sw;
-            let Some(mr) = mask.get_mut(row + xa..row + xb + 1) else {
-                return;
-            };
-            for m in mr.iter_mut() {
-                *m |= (e0 | e1 | e2) >= 0;
-                e0 += dx[0];
-                e1 += dx[1];
-                e2 += dx[2];
+/// Shadow coverage as winding numbers: every polygon added contributes the
+/// same sign inside itself, so the union of all of them is where the sum is
+/// non-zero. Each polygon costs one walk down its edges (a ±1 per sample
+/// row at the crossing) instead of a scan of its bounding box, and an edge
+/// shared by two polygons cancels exactly: both compute it from the same
+/// canonically ordered endpoints.
+#[derive(Debug)]
+pub(crate) struct Winding {
+    sw: usize,
+    sh: usize,
+    /// Per sample: crossings until [`Winding::finish`], winding numbers after.
+    pub counts: Vec<i16>,
+    /// Rows touched so far, `first..last`.
+    rows: (usize, usize),
+}
+
+impl Winding {
+    /// `counts` is recycled storage (any contents).
+    pub fn new(sw: usize, sh: usize, mut counts: Vec<i16>) -> Winding {
+        counts.clear();
+        counts.resize(sw * sh, 0);
+        Winding {
+            sw,
+            sh,
+            counts,
+            rows: (sh, 0),
+        }
+    }
+
+    /// Adds the closed polygon `v` (snapped sample-grid positions). Callers
+    /// add polygons of one orientation only.
+    pub fn add_polygon(&mut self, v: &[[i32; 2]]) {
+        for k in 0..v.len() {
+            self.add_edge(v[k], v[(k + 1) % v.len()]);
+        }
+    }
+
+    fn add_edge(&mut self, a: [i32; 2], b: [i32; 2]) {
+        let (p, q, dir) = match a[1].cmp(&b[1]) {
+            std::cmp::Ordering::Less => (a, b, 1i16),
+            std::cmp::Ordering::Greater => (b, a, -1i16),
+            std::cmp::Ordering::Equal => return,
+        };
+        let (p, q) = ([p[0] as i64, p[1] as i64], [q[0] as i64, q[1] as i64]);
+        let half = SUB / 2;
+        // Sample rows whose centres lie in [p.y, q.y): half-open, so a vertex
+        // shared by two edges of a boundary is crossed once.
+        let j0 = ((p[1] - half + SUB - 1) >> SUB_BITS).max(0) as usize;
+        let j1 = ((q[1] - half + SUB - 1) >> SUB_BITS).clamp(0, self.sh as i64) as usize;
+        if j0 >= j1 {
+            return;
+        }
+        self.rows = (self.rows.0.min(j0), self.rows.1.max(j1));
+        // The crossing's x in 1/2^16 of a fixed-point unit, stepped by an
+        // exact integer per row: no division or float in the row loop.
+        const FRAC: u32 = 16;
+        // A float division: a 64-bit integer one costs several times more,
+        // and this is just as deterministic.
+        let step = (((q[0] - p[0]) << FRAC) as f64 / (q[1] - p[1]) as f64) as i64;
+        let yc0 = j0 as i64 * SUB + half;
+        let mut x = (p[0] << FRAC) + (yc0 - p[1]) * step;
+        // First sample whose centre is at or right of the crossing:
+        // ceil((x − SUB/2) / SUB).
+        let bias = ((SUB << FRAC) - 1) - (half << FRAC);
+        let shift = SUB_BITS + FRAC;
+        let sw = self.sw as i64;
+        for j in j0..j1 {
+            let i = (x + bias) >> shift;
+            if i < sw {
+                let k = j * self.sw + i.max(0) as usize;
+                self.counts[k] = self.counts[k].wrapping_add(dir);
             }
-        });
+            x += step * SUB;
+        }
+    }
+
+    /// Turns the per-row crossings into winding numbers.
+    pub fn finish(&mut self) {
+        for j in self.rows.0..self.rows.1 {
+            let mut acc = 0i16;
+            for c in &mut self.counts[j * self.sw..(j + 1) * self.sw] {
+                acc = acc.wrapping_add(*c);
+                *c = acc;
+            }
+        }
     }
 }

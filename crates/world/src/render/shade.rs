@@ -7,7 +7,6 @@
 use super::math::{V3, add, dot, floor_i, normalize, round_f, scale, sub};
 use super::{Light, Material, Pattern};
 
-
 /// A light prepared for shading: sanitised and pre-multiplied.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct Lighting {
@@ -46,12 +45,12 @@ impl Lighting {
     pub fn specular(&self, n: V3, world: V3, cut2: f32, shininess: f32) -> f32 {
         let e = sub(self.eye, world);
         let d2 = dot(e, e);
-        if !(d2 > 0.0) {
+        if d2.is_nan() || d2 <= 0.0 {
             return 0.0;
         }
         let h = add(self.to_light, scale(e, 1.0 / d2.sqrt()));
         let nh = dot(n, h);
-        if !(nh > 0.0) {
+        if nh.is_nan() || nh <= 0.0 {
             return 0.0;
         }
         let hh = dot(h, h);
@@ -230,9 +229,11 @@ pub(crate) fn wood(a: V3, x: f32, y: f32) -> V3 {
     let tone = 0.9 + 0.2 * unit(ph);
     // Each plank's rings are offset and bent differently; the fine streaks
     // come from an incommensurate high-frequency wave.
+    // Periods of 3–5 cm keep the grain from aliasing at 64 px, where the
+    // table is shaded once per pixel of about a centimetre.
     let bend = 1.8 * wave(x * 1.7 + unit(ph.rotate_left(11)));
-    let ring = wave(y * 55.0 + bend + 0.6 * wave(x * 5.3 + y * 9.1));
-    let streak = wave(x * 61.0 + y * 7.3);
+    let ring = wave(y * 30.0 + bend + 0.6 * wave(x * 4.3 + y * 7.1));
+    let streak = wave(x * 23.0 + y * 5.3);
     let grain = tone * (0.74 + 0.26 * ring) * (0.95 + 0.08 * streak);
     let seam = fy.abs() > 0.48;
     let f = if seam { 0.5 * tone } else { grain };
@@ -269,7 +270,11 @@ pub(crate) fn encode(v: f32) -> f32 {
     let u = x.sqrt().sqrt();
     let c = SRGB_POLY;
     let p = c[0] + u * (c[1] + u * (c[2] + u * (c[3] + u * (c[4] + u * c[5]))));
-    if x <= 0.003_130_8 { 12.92 * 255.0 * x } else { p }
+    if x <= 0.003_130_8 {
+        12.92 * 255.0 * x
+    } else {
+        p
+    }
 }
 
 // ---------------------------------------------------------------------------
@@ -353,7 +358,10 @@ mod tests {
             for k in 0..=1000 {
                 let t = k as f32 / 1000.0;
                 let (got, want) = (pow_unit(t, s), t.powf(s));
-                assert!((got - want).abs() <= 2e-4 * want + 1e-7, "{t}^{s}: {got} vs {want}");
+                assert!(
+                    (got - want).abs() <= 2e-4 * want + 1e-7,
+                    "{t}^{s}: {got} vs {want}"
+                );
             }
         }
         assert_eq!(pow_unit(-0.5, 8.0), 0.0);
@@ -381,49 +389,3 @@ mod tests {
         assert_eq!(l.specular(up, [0.5, 0.0, 0.0], 0.99, 32.0), 0.0);
     }
 }
-
-// THROWAWAY-BEGIN
-#[cfg(test)]
-mod tmp_bench {
-    use super::*;
-    fn cpu_ns() -> f64 {
-        let s = std::fs::read_to_string("/proc/thread-self/schedstat").unwrap();
-        s.split_whitespace().next().unwrap().parse().unwrap()
-    }
-    #[test]
-    #[ignore]
-    fn tmp_micro() {
-        let m = Material { albedo: [0.45, 0.27, 0.13], pattern: Pattern::Wood, specular: 0.15, shininess: 30.0 };
-        let n = 10_000_000;
-        let t = cpu_ns();
-        let mut acc = 0.0f32;
-        for i in 0..n {
-            let x = (i % 4096) as f32 * 0.0002 - 0.4;
-            let y = (i / 4096) as f32 * 0.00003 - 0.3;
-            let c = albedo(std::hint::black_box(&m), [x, y, 0.0], [0.4, 0.3, 1e-6]);
-            acc += c[0] + c[1] + c[2];
-        }
-        eprintln!("wood albedo {:.1} ns/call ({acc})", (cpu_ns() - t) / n as f64);
-        let t = cpu_ns();
-        let mut acc = 0.0f32;
-        for i in 0..n {
-            acc += pow_unit(std::hint::black_box(0.5 + (i % 1000) as f32 * 0.0005), 30.0);
-        }
-        eprintln!("pow_unit {:.1} ns/call ({acc})", (cpu_ns() - t) / n as f64);
-        let t = cpu_ns();
-        let mut acc = 0.0f32;
-        for i in 0..n {
-            acc += encode(std::hint::black_box((i % 1000) as f32 * 0.001));
-        }
-        eprintln!("encode {:.1} ns/call ({acc})", (cpu_ns() - t) / n as f64);
-        let t = cpu_ns();
-        let mut acc = 0.0f32;
-        let mut r = SplitMix(1);
-        for _ in 0..n {
-            let (a, b) = r.normal_pair();
-            acc += a + b;
-        }
-        eprintln!("normal_pair {:.1} ns/call ({acc})", (cpu_ns() - t) / n as f64);
-    }
-}
-// THROWAWAY-END

@@ -198,15 +198,15 @@ fn same_inputs_give_same_bytes_and_the_seed_moves_the_noise() {
         &light(),
         Some(&t),
         &items,
-        &RenderOptions {
-            noise_seed: 8,
-            ..o
-        },
+        &RenderOptions { noise_seed: 8, ..o },
     );
     assert_ne!(a.rgb, c.rgb);
     assert_eq!(a.ids, c.ids);
     // Without noise the seed does nothing.
-    let quiet = RenderOptions { noise_std: 0.0, ..o };
+    let quiet = RenderOptions {
+        noise_std: 0.0,
+        ..o
+    };
     let d = render(&camera, &light(), Some(&t), &items, &quiet);
     let e = render(
         &camera,
@@ -229,6 +229,53 @@ fn same_inputs_give_same_bytes_and_the_seed_moves_the_noise() {
         .collect();
     let var = diffs.iter().map(|d| d * d).sum::<f32>() / diffs.len() as f32;
     assert!((var.sqrt() - 2.0).abs() < 0.3, "noise std {}", var.sqrt());
+}
+
+#[test]
+fn a_reused_renderer_matches_a_fresh_render() {
+    let (camera, meshes, o) = busy_scene(48);
+    let items = busy_items(&meshes);
+    let t = wood_table();
+    let mut r = Renderer::new();
+    // A bigger, different frame first, so stale buffer contents would show.
+    let big = Camera {
+        width: 80,
+        height: 60,
+        ..camera
+    };
+    let first = r.render(
+        &big,
+        &light(),
+        Some(&t),
+        &items[..3],
+        &RenderOptions {
+            supersample: 3,
+            ..o
+        },
+    );
+    assert_eq!(
+        first,
+        render(
+            &big,
+            &light(),
+            Some(&t),
+            &items[..3],
+            &RenderOptions {
+                supersample: 3,
+                ..o
+            }
+        )
+    );
+    let again = r.render(&camera, &light(), Some(&t), &items, &o);
+    assert_eq!(again, render(&camera, &light(), Some(&t), &items, &o));
+    let no_shadow = RenderOptions {
+        shadows: false,
+        ..o
+    };
+    assert_eq!(
+        r.render(&camera, &light(), None, &items[4..], &no_shadow),
+        render(&camera, &light(), None, &items[4..], &no_shadow)
+    );
 }
 
 #[test]
@@ -331,13 +378,14 @@ fn table_luma(p: [f32; 3], cube_z: f32, shadows: bool, casts: bool) -> f32 {
         casts_shadow: casts,
         ..item(&cube, [0.0, 0.0, cube_z], RED, 1)
     }];
-    let o = RenderOptions {
-        shadows,
-        ..opts(2)
-    };
+    let o = RenderOptions { shadows, ..opts(2) };
     let f = render(&camera, &light(), Some(&table()), &items, &o);
     let px = camera.project(p).unwrap();
-    assert_eq!(f.id(px[0] as u32, px[1] as u32), Some(100), "{p:?} is not table");
+    assert_eq!(
+        f.id(px[0] as u32, px[1] as u32),
+        Some(100),
+        "{p:?} is not table"
+    );
     luma(&f, px)
 }
 
@@ -392,7 +440,13 @@ fn qr_pattern_has_black_and_white_cells() {
     let f = render(&camera, &bright, Some(&table()), &items, &opts(2));
     let face: Vec<f32> = (0..128 * 128)
         .filter(|&k| f.ids[k] == 1)
-        .map(|k| f.rgb[3 * k..3 * k + 3].iter().map(|&v| v as f32).sum::<f32>() / 3.0)
+        .map(|k| {
+            f.rgb[3 * k..3 * k + 3]
+                .iter()
+                .map(|&v| v as f32)
+                .sum::<f32>()
+                / 3.0
+        })
         .collect();
     assert!(face.len() > 1000);
     let black = face.iter().filter(|&&l| l < 50.0).count();
@@ -415,10 +469,7 @@ fn patterns_change_the_surface() {
     let camera = top_camera(96);
     let slab = Mesh::cuboid([0.15, 0.15, 0.01]);
     let render_with = |pattern| {
-        let m = Material {
-            pattern,
-            ..GREY
-        };
+        let m = Material { pattern, ..GREY };
         let items = [item(&slab, [0.0, 0.0, 0.01], m, 1)];
         let f = render(&camera, &light(), None, &items, &opts(2));
         // The middle of the top face, clear of the edges.
@@ -507,7 +558,14 @@ fn broken_geometry_is_skipped_without_panicking() {
             [0.0, 0.0, 1.2],
         ],
         normals: vec![[nan; 3]; 3],
-        triangles: vec![[0, 1, 2], [3, 4, 5], [1, 2, 9], [3, 4, 1], [6, 1, 2], [1, 1, 1]],
+        triangles: vec![
+            [0, 1, 2],
+            [3, 4, 5],
+            [1, 2, 9],
+            [3, 4, 1],
+            [6, 1, 2],
+            [1, 1, 1],
+        ],
     };
     let cube = Mesh::cuboid([0.05; 3]);
     let mut items = vec![item(&bad, [0.0; 3], RED, 1)];
@@ -638,7 +696,13 @@ fn shared_edges_leave_no_cracks() {
         m.triangles.push([0, 1 + i, 1 + (i + 1) % n]);
     }
     let camera = top_camera(64);
-    let f = render(&camera, &light(), None, &[item(&m, [0.0; 3], RED, 1)], &opts(1));
+    let f = render(
+        &camera,
+        &light(),
+        None,
+        &[item(&m, [0.0; 3], RED, 1)],
+        &opts(1),
+    );
     let centre = f.pixel(32, 32).unwrap();
     for y in 16..48 {
         for x in 16..48 {
@@ -651,98 +715,3 @@ fn shared_edges_leave_no_cracks() {
         }
     }
 }
-
-// THROWAWAY-BEGIN
-fn tmp_cpu_ns() -> f64 {
-    let s = std::fs::read_to_string("/proc/thread-self/schedstat").unwrap();
-    s.split_whitespace().next().unwrap().parse::<f64>().unwrap()
-}
-
-/// CPU time (not wall) per call of each closure, in microseconds: rounds
-/// interleave the cases so load changes hit them alike; best round wins.
-fn tmp_times(cases: &[(&str, &dyn Fn() -> Frame)], n: usize, rounds: usize) -> Vec<(String, f64)> {
-    let mut best = vec![f64::MAX; cases.len()];
-    for _ in 0..rounds {
-        for (k, (_, f)) in cases.iter().enumerate() {
-            let start = tmp_cpu_ns();
-            for _ in 0..n {
-                std::hint::black_box(f());
-            }
-            best[k] = best[k].min((tmp_cpu_ns() - start) / 1e3 / n as f64);
-        }
-    }
-    cases.iter().zip(best).map(|((name, _), b)| (name.to_string(), b)).collect()
-}
-
-#[test]
-#[ignore]
-fn tmp_timing() {
-    for size in [64u32, 128] {
-        let (camera, meshes, o) = busy_scene(size);
-        let items = busy_items(&meshes);
-        let tris: usize = items.iter().map(|i| i.mesh.triangle_count()).sum();
-        let t = wood_table();
-        let l = light();
-        let plain_t = Table { material: GREY, ..t };
-        let n = if size == 64 { 100 } else { 30 };
-        let r = tmp_times(
-            &[
-                ("full", &|| render(&camera, &l, Some(&t), &items, &o)),
-                ("noshadow", &|| render(&camera, &l, Some(&t), &items, &RenderOptions { shadows: false, ..o })),
-                ("nonoise", &|| render(&camera, &l, Some(&t), &items, &RenderOptions { noise_std: 0.0, ..o })),
-                ("ss1", &|| render(&camera, &l, Some(&t), &items, &RenderOptions { supersample: 1, ..o })),
-                ("table-only", &|| render(&camera, &l, Some(&t), &[], &o)),
-                ("plain-table", &|| render(&camera, &l, Some(&plain_t), &[], &o)),
-                ("nothing", &|| render(&camera, &l, None, &[], &o)),
-            ],
-            n,
-            15,
-        );
-        let s: Vec<String> = r.iter().map(|(k, v)| format!("{k} {v:.0}")).collect();
-        eprintln!("size {size} ({} items, {tris} tris): {}", items.len(), s.join(" | "));
-    }
-}
-
-#[test]
-#[ignore]
-fn tmp_profile() {
-    let which = std::env::var("TMP_CASE").unwrap_or_default();
-    let size: u32 = std::env::var("TMP_SIZE").ok().and_then(|s| s.parse().ok()).unwrap_or(64);
-    let (camera, meshes, o) = busy_scene(size);
-    let all = busy_items(&meshes);
-    let t = wood_table();
-    let (table, items): (Option<&Table>, &[DrawItem<'_>]) = match which.as_str() {
-        "nothing" => (None, &[]),
-        "table" => (Some(&t), &[]),
-        _ => (Some(&t), &all),
-    };
-    let n: usize = std::env::var("TMP_N").ok().and_then(|s| s.parse().ok()).unwrap_or(3000);
-    let o = match which.as_str() {
-        "noshadow" => RenderOptions { shadows: false, ..o },
-        "nonoise" => RenderOptions { noise_std: 0.0, ..o },
-        _ => o,
-    };
-    for _ in 0..n {
-        std::hint::black_box(render(&camera, &light(), table, items, &o));
-    }
-}
-
-#[test]
-#[ignore]
-fn tmp_dump() {
-    for size in [64u32, 128, 256] {
-        let (camera, meshes, o) = busy_scene(size);
-        let items = busy_items(&meshes);
-        let f = render(&camera, &light(), Some(&wood_table()), &items, &o);
-        let mut out = format!("P6 {} {} 255\n", f.width, f.height).into_bytes();
-        out.extend_from_slice(&f.rgb);
-        std::fs::write(format!("/tmp/asor_render_{size}.ppm"), out).unwrap();
-        let mut ids = format!("P6 {} {} 255\n", f.width, f.height).into_bytes();
-        for &i in &f.ids {
-            let h = (i as u32).wrapping_mul(2654435761);
-            ids.extend_from_slice(&[(h >> 24) as u8, (h >> 16) as u8, (h >> 8) as u8]);
-        }
-        std::fs::write(format!("/tmp/asor_ids_{size}.ppm"), ids).unwrap();
-    }
-}
-// THROWAWAY-END

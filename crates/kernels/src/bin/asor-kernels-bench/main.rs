@@ -3,16 +3,21 @@
 //! and PyTorch (via `bench/torch_step.py`) — and prints medians, ratios to
 //! PyTorch and achieved GFLOP/s against the machine's fp32 peak.
 //!
+//! The three are timed in interleaved rounds (ours, PyTorch, stock, ours, …;
+//! PyTorch runs as a long-lived child process taking one step per request),
+//! so on a shared machine all three see the same background load.
+//!
 //! Usage: `asor-kernels-bench [--runs N] [--stock-runs N] [--threads N]
 //! [--nets vae,vae64,ea] [--ea-per-stream N] [--no-torch]`
 
 mod nets;
 
-use std::process::Command;
+use std::io::{BufRead, BufReader, Write};
+use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
 use std::time::Instant;
 
 use candle_core::{DType, Device, Result, Tensor};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
+use candle_nn::{Optimizer, ParamsAdamW, VarBuilder, VarMap};
 
 struct Args {
     runs: usize,
@@ -25,7 +30,7 @@ struct Args {
 
 fn parse_args() -> std::result::Result<Args, String> {
     let mut a = Args {
-        runs: 5,
+        runs: 7,
         stock_runs: 2,
         threads: 2,
         nets: vec!["vae".into(), "vae64".into(), "ea".into()],
@@ -59,14 +64,21 @@ fn parse_args() -> std::result::Result<Args, String> {
     Ok(a)
 }
 
-fn median(v: &mut [f64]) -> f64 {
+fn median(v: &[f64]) -> f64 {
+    let mut v = v.to_vec();
     v.sort_by(f64::total_cmp);
     let n = v.len();
-    if n % 2 == 1 {
+    if n == 0 {
+        f64::NAN
+    } else if n % 2 == 1 {
         v[n / 2]
     } else {
         0.5 * (v[n / 2 - 1] + v[n / 2])
     }
+}
+
+fn min(v: &[f64]) -> f64 {
+    v.iter().copied().fold(f64::INFINITY, f64::min)
 }
 
 /// fp32 peak of `threads` cores: 2 FMA units × lanes × 2 flops × GHz.
@@ -107,31 +119,14 @@ fn cpu_seconds() -> f64 {
     (tick(11) + tick(12)) / 100.0
 }
 
-/// Times `runs` calls of `step` after one warm-up; returns the wall times and
-/// the CPU seconds per step.
-fn time_steps(
-    runs: usize,
-    mut step: Box<dyn FnMut() -> Result<()> + '_>,
-) -> Result<(Vec<f64>, f64)> {
-    step()?;
-    let mut t = Vec::with_capacity(runs);
-    let c0 = cpu_seconds();
-    for _ in 0..runs {
-        let s = Instant::now();
-        step()?;
-        t.push(s.elapsed().as_secs_f64());
-    }
-    Ok((t, (cpu_seconds() - c0) / runs as f64))
-}
-
 /// candle_nn's AdamW for the stock column, the fused one for ours.
 enum Opt {
-    Stock(AdamW),
+    Stock(candle_nn::AdamW),
     Ours(asor_kernels::AdamW),
 }
 
 impl Opt {
-    fn new(vars: Vec<candle_core::Var>, lr: f64) -> Result<Self> {
+    fn new(vars: Vec<candle_core::Var>, lr: f64, ours: bool) -> Result<Self> {
         let p = ParamsAdamW {
             lr,
             beta1: 0.9,
@@ -139,10 +134,10 @@ impl Opt {
             eps: 1e-8,
             weight_decay: 1e-5,
         };
-        Ok(if asor_kernels::enabled() {
+        Ok(if ours {
             Opt::Ours(asor_kernels::AdamW::new(vars, p)?)
         } else {
-            Opt::Stock(AdamW::new(vars, p)?)
+            Opt::Stock(candle_nn::AdamW::new(vars, p)?)
         })
     }
     fn step(&mut self, g: &candle_core::backprop::GradStore) -> Result<()> {
@@ -153,27 +148,180 @@ impl Opt {
     }
 }
 
-/// Times `runs` steps with the kernels on or off.
-fn time_mode<'a>(
-    on: bool,
-    runs: usize,
-    make: impl Fn() -> Result<Box<dyn FnMut() -> Result<()> + 'a>> + Copy,
-) -> Result<(Vec<f64>, f64)> {
+/// One training step of a network, run with the kernels on or off.
+type Step<'a> = Box<dyn FnMut() -> Result<()> + 'a>;
+
+/// Wall and CPU seconds of each timed step of one column.
+#[derive(Default)]
+struct Times {
+    wall: Vec<f64>,
+    cpu: Vec<f64>,
+}
+
+impl Times {
+    fn push(&mut self, wall: f64, cpu: f64) {
+        self.wall.push(wall);
+        self.cpu.push(cpu);
+    }
+    fn show(&self, name: &str) {
+        let runs: Vec<String> = self.wall.iter().map(|t| format!("{t:.3}")).collect();
+        println!(
+            "   {name:<6} runs: {}  (median {:.3}, min {:.3}; CPU s/step {:.3})",
+            runs.join(" "),
+            median(&self.wall),
+            min(&self.wall),
+            median(&self.cpu)
+        );
+    }
+}
+
+fn timed(on: bool, step: &mut Step<'_>) -> Result<(f64, f64)> {
     asor_kernels::set_enabled(on);
-    let step = make()?;
-    let r = time_steps(runs, step);
+    let (t, c) = (Instant::now(), cpu_seconds());
+    let r = step();
     asor_kernels::set_enabled(true);
-    r
+    r?;
+    Ok((t.elapsed().as_secs_f64(), cpu_seconds() - c))
+}
+
+/// The PyTorch twin as a child process that takes one step per request.
+struct Torch {
+    child: Child,
+    stdin: ChildStdin,
+    stdout: BufReader<ChildStdout>,
+}
+
+impl Torch {
+    fn spawn(a: &Args, extra: &[&str]) -> Option<Self> {
+        if !a.torch {
+            println!("   PyTorch column skipped (--no-torch)");
+            return None;
+        }
+        let script = concat!(env!("CARGO_MANIFEST_DIR"), "/bench/torch_step.py");
+        let threads = a.threads.to_string();
+        let spawned = Command::new("python3")
+            .arg(script)
+            .args(["--serve", "--threads", &threads])
+            .args(extra)
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn();
+        let mut child = match spawned {
+            Ok(c) => c,
+            Err(e) => {
+                println!("   torch not installed: PyTorch column skipped (python3: {e})");
+                return None;
+            }
+        };
+        let (stdin, stdout) = (child.stdin.take()?, child.stdout.take()?);
+        let mut t = Torch {
+            child,
+            stdin,
+            stdout: BufReader::new(stdout),
+        };
+        loop {
+            let line = t.line()?;
+            if line.starts_with("TORCH_MISSING") {
+                println!(
+                    "   torch not installed: PyTorch column skipped ({})",
+                    line.trim()
+                );
+                return None;
+            }
+            if let Some(info) = line.strip_prefix('#') {
+                println!("   torch {}", info.trim());
+            }
+            if line.starts_with("READY") {
+                return Some(t);
+            }
+        }
+    }
+    fn line(&mut self) -> Option<String> {
+        let mut s = String::new();
+        match self.stdout.read_line(&mut s) {
+            Ok(n) if n > 0 => Some(s),
+            _ => {
+                println!("   PyTorch column skipped: the script stopped (see its error above)");
+                None
+            }
+        }
+    }
+    /// One timed PyTorch step: (wall, CPU) seconds as the script measured them.
+    fn step(&mut self) -> Option<(f64, f64)> {
+        writeln!(self.stdin, "step").ok()?;
+        self.stdin.flush().ok()?;
+        let l = self.line()?;
+        let mut it = l
+            .strip_prefix("T ")?
+            .split_whitespace()
+            .map(|v| v.parse::<f64>().ok());
+        Some((it.next()??, it.next()??))
+    }
+}
+
+impl Drop for Torch {
+    fn drop(&mut self) {
+        let _ = writeln!(self.stdin, "quit");
+        let _ = self.child.wait();
+    }
 }
 
 /// One network's measurements.
 struct Row {
     name: String,
     flops: f64,
-    stock: Option<f64>,
-    ours: f64,
-    torch: Option<f64>,
-    runs: (usize, usize, usize),
+    stock: Times,
+    ours: Times,
+    torch: Times,
+}
+
+/// Warms every column up, counts FLOPs, then runs the interleaved rounds.
+fn compare(
+    a: &Args,
+    name: String,
+    mut ours: Step<'_>,
+    mut stock: Step<'_>,
+    torch_args: &[&str],
+) -> Result<Row> {
+    nets::reset_flops();
+    timed(true, &mut ours)?;
+    let flops = 3.0 * nets::flops();
+    if a.stock_runs > 0 {
+        timed(false, &mut stock)?;
+    }
+    let mut torch = Torch::spawn(a, torch_args);
+    let mut row = Row {
+        name,
+        flops,
+        stock: Times::default(),
+        ours: Times::default(),
+        torch: Times::default(),
+    };
+    asor_kernels::cpu::profile::report();
+    for round in 0..a.runs {
+        let (w, c) = timed(true, &mut ours)?;
+        row.ours.push(w, c);
+        if let Some(t) = torch.as_mut() {
+            match t.step() {
+                Some((w, c)) => row.torch.push(w, c),
+                None => torch = None,
+            }
+        }
+        if round < a.stock_runs {
+            let (w, c) = timed(false, &mut stock)?;
+            row.stock.push(w, c);
+        }
+    }
+    print_profile(a.runs + a.stock_runs.min(a.runs));
+    row.ours.show("ours");
+    if !row.torch.wall.is_empty() {
+        row.torch.show("torch");
+    }
+    if !row.stock.wall.is_empty() {
+        row.stock.show("stock");
+    }
+    Ok(row)
 }
 
 fn bench_vae(width: usize, a: &Args) -> Result<Row> {
@@ -183,40 +331,19 @@ fn bench_vae(width: usize, a: &Args) -> Result<Row> {
     let batch = 32;
     println!("\n== {}", net.describe(batch));
     let x = Tensor::rand(-1f32, 1f32, (batch, 3, 64, 64), &dev)?;
-    let make = || -> Result<Box<dyn FnMut() -> Result<()> + '_>> {
-        let mut opt = Opt::new(vm.all_vars(), 1e-4)?;
+    let make = |ours: bool| -> Result<Step<'_>> {
+        let mut opt = Opt::new(vm.all_vars(), 1e-4, ours)?;
         let (net, x) = (&net, &x);
         Ok(Box::new(move || opt.step(&net.loss(x)?.backward()?)))
     };
-    nets::reset_flops();
-    asor_kernels::cpu::profile::report();
-    let ours = time_mode(true, a.runs, make)?;
-    print_profile(a.runs + 1);
-    let flops = 3.0 * nets::flops() / (a.runs + 1) as f64;
-    let stock = if a.stock_runs > 0 {
-        Some(time_mode(false, a.stock_runs, make)?)
-    } else {
-        None
-    };
-    let torch = run_torch(
+    let w = width.to_string();
+    compare(
         a,
-        &[
-            "--net",
-            "vae",
-            "--width",
-            &width.to_string(),
-            "--batch",
-            &batch.to_string(),
-        ],
-    );
-    Ok(finish(
         format!("VAE w{width} b{batch}"),
-        flops,
-        stock,
-        ours,
-        torch,
-        a,
-    ))
+        make(true)?,
+        make(false)?,
+        &["--net", "vae", "--width", &w, "--batch", "32"],
+    )
 }
 
 fn bench_ea(a: &Args) -> Result<Row> {
@@ -236,9 +363,9 @@ fn bench_ea(a: &Args) -> Result<Row> {
     )?;
     println!("\n== {}", net.describe());
     let b = net.batch(&dev)?;
-    let make = || -> Result<Box<dyn FnMut() -> Result<()> + '_>> {
-        let mut opt_net = Opt::new(vm_net.all_vars(), 1e-5)?;
-        let mut opt_dis = Opt::new(vm_dis.all_vars(), 1e-5)?;
+    let make = |ours: bool| -> Result<Step<'_>> {
+        let mut opt_net = Opt::new(vm_net.all_vars(), 1e-5, ours)?;
+        let mut opt_dis = Opt::new(vm_dis.all_vars(), 1e-5, ours)?;
         let (net, b) = (&net, &b);
         Ok(Box::new(move || {
             let (loss_net, loss_dis) = net.losses(b)?;
@@ -246,62 +373,18 @@ fn bench_ea(a: &Args) -> Result<Row> {
             opt_dis.step(&loss_dis.backward()?)
         }))
     };
-    nets::reset_flops();
-    asor_kernels::cpu::profile::report();
-    let ours = time_mode(true, a.runs, make)?;
-    print_profile(a.runs + 1);
-    let flops = 3.0 * nets::flops() / (a.runs + 1) as f64;
-    let stock = if a.stock_runs > 0 {
-        Some(time_mode(false, a.stock_runs, make)?)
-    } else {
-        None
-    };
-    let torch = run_torch(a, &["--net", "ea", "--per-stream", &per.to_string()]);
-    Ok(finish(
-        format!("ASOR-EA {}x5", per),
-        flops,
-        stock,
-        ours,
-        torch,
+    let p = per.to_string();
+    compare(
         a,
-    ))
+        format!("ASOR-EA {per}x5"),
+        make(true)?,
+        make(false)?,
+        &["--net", "ea", "--per-stream", &p],
+    )
 }
 
-fn finish(
-    name: String,
-    flops: f64,
-    stock: Option<(Vec<f64>, f64)>,
-    ours: (Vec<f64>, f64),
-    torch: Option<(f64, usize)>,
-    a: &Args,
-) -> Row {
-    let fmt = |v: &[f64]| {
-        v.iter()
-            .map(|t| format!("{t:.3}"))
-            .collect::<Vec<_>>()
-            .join(" ")
-    };
-    let (mut ours, ours_cpu) = ours;
-    println!("   ours  runs: {}  (CPU s/step {ours_cpu:.3})", fmt(&ours));
-    let stock = stock.map(|(mut s, cpu)| {
-        println!("   stock runs: {}  (CPU s/step {cpu:.3})", fmt(&s));
-        median(&mut s)
-    });
-    Row {
-        name,
-        flops,
-        stock,
-        ours: median(&mut ours),
-        torch: torch.map(|t| t.0),
-        runs: (
-            if stock.is_some() { a.stock_runs } else { 0 },
-            a.runs,
-            torch.map_or(0, |t| t.1),
-        ),
-    }
-}
-
-/// Prints the kernel phase times per step when `ASOR_KERNEL_PROFILE` is set.
+/// Prints the kernel phase times per step when `ASOR_KERNEL_PROFILE` is set
+/// (summed over threads).
 fn print_profile(steps: usize) {
     let r = asor_kernels::cpu::profile::report();
     if r.iter().any(|(_, t)| *t > 0.0) {
@@ -309,74 +392,50 @@ fn print_profile(steps: usize) {
             .iter()
             .map(|(n, t)| format!("{n} {:.1} ms", 1e3 * t / steps as f64))
             .collect();
-        println!("   ours kernel phases per step: {}", parts.join(", "));
-    }
-}
-
-/// Runs the PyTorch twin; `None` (with a message) when torch is unavailable.
-fn run_torch(a: &Args, extra: &[&str]) -> Option<(f64, usize)> {
-    if !a.torch {
-        println!("   PyTorch column skipped (--no-torch)");
-        return None;
-    }
-    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/bench/torch_step.py");
-    let runs = a.runs.to_string();
-    let threads = a.threads.to_string();
-    let mut args = vec![script, "--runs", &runs, "--threads", &threads];
-    args.extend_from_slice(extra);
-    let out = match Command::new("python3").args(&args).output() {
-        Ok(o) => o,
-        Err(e) => {
-            println!("   torch not installed: PyTorch column skipped (python3: {e})");
-            return None;
-        }
-    };
-    let text = String::from_utf8_lossy(&out.stdout);
-    if text.contains("TORCH_MISSING") {
-        println!("   torch not installed: PyTorch column skipped");
-        return None;
-    }
-    for l in text.lines().filter(|l| l.starts_with('#')) {
-        println!("   torch {l}");
-    }
-    let med = text
-        .lines()
-        .find_map(|l| l.strip_prefix("MEDIAN_S "))
-        .and_then(|v| v.trim().parse().ok());
-    if med.is_none() {
         println!(
-            "   PyTorch column skipped: script failed: {}",
-            String::from_utf8_lossy(&out.stderr)
-                .lines()
-                .last()
-                .unwrap_or("")
+            "   kernel phases per step (thread-seconds, ours and stock rounds): {}",
+            parts.join(", ")
         );
     }
-    med.map(|m| (m, a.runs))
 }
 
-/// candle's element-wise ops run on their own spinning, core-pinned thread
-/// pool, which fights rayon (gemm and these kernels) for the two cores; with
-/// `CANDLE_NUM_THREADS=1` they run on the calling thread and both candle
-/// columns get faster. candle reads the variable once, at pool creation, so
-/// the benchmark re-runs itself with it set unless the caller chose a value.
-fn reexec_with_candle_threads() -> Option<std::process::ExitCode> {
-    if std::env::var_os("CANDLE_NUM_THREADS").is_some() {
+/// Process settings the benchmark runs under (for all three columns; the
+/// PyTorch child inherits them), unless the caller set them:
+///
+/// * `CANDLE_NUM_THREADS=1`: candle's element-wise ops otherwise run on their
+///   own spinning, core-pinned thread pool, which fights rayon (gemm and these
+///   kernels) for the two cores; both candle columns get faster without it.
+/// * `GLIBC_TUNABLES` raising malloc's mmap and trim thresholds: every op
+///   allocates its output, and glibc otherwise hands multi-MB blocks back to
+///   the kernel and page-faults them in again on the next step (~10% of the
+///   CPU time of a step).
+///
+/// Both are read once at start-up, so the benchmark re-runs itself with them.
+fn reexec_with_settings() -> Option<std::process::ExitCode> {
+    if std::env::var_os("ASOR_BENCH_CHILD").is_some() {
         return None;
     }
     let exe = std::env::current_exe().ok()?;
-    let status = Command::new(exe)
-        .args(std::env::args().skip(1))
-        .env("CANDLE_NUM_THREADS", "1")
-        .status()
-        .ok()?;
+    let mut cmd = Command::new(exe);
+    cmd.args(std::env::args().skip(1))
+        .env("ASOR_BENCH_CHILD", "1");
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        cmd.env("CANDLE_NUM_THREADS", "1");
+    }
+    if std::env::var_os("GLIBC_TUNABLES").is_none() {
+        cmd.env(
+            "GLIBC_TUNABLES",
+            "glibc.malloc.mmap_threshold=33554432:glibc.malloc.trim_threshold=2147483648:glibc.malloc.top_pad=67108864",
+        );
+    }
+    let status = cmd.status().ok()?;
     Some(std::process::ExitCode::from(
         status.code().unwrap_or(1).clamp(0, 255) as u8,
     ))
 }
 
 fn main() -> std::process::ExitCode {
-    if let Some(code) = reexec_with_candle_threads() {
+    if let Some(code) = reexec_with_settings() {
         return code;
     }
     let a = match parse_args() {
@@ -392,23 +451,23 @@ fn main() -> std::process::ExitCode {
     {
         eprintln!("rayon pool: {e}");
     }
-    match std::env::var("RAYON_NUM_THREADS") {
-        Ok(v) if v != a.threads.to_string() => {
-            println!(
-                "warning: RAYON_NUM_THREADS={v} differs from --threads {}; candle's matmul follows RAYON_NUM_THREADS",
-                a.threads
-            )
-        }
-        _ => {}
+    if let Ok(v) = std::env::var("RAYON_NUM_THREADS")
+        && v != a.threads.to_string()
+    {
+        println!(
+            "warning: RAYON_NUM_THREADS={v} differs from --threads {}; candle's matmul follows RAYON_NUM_THREADS",
+            a.threads
+        );
     }
     let (peak, desc) = peak_gflops(a.threads);
     println!("machine: {desc}");
     println!(
-        "threads: {} (rayon pool, asor-kernels {}, candle gemm {}); CANDLE_NUM_THREADS={} (candle element-wise pool)",
+        "threads: {} (rayon pool, asor-kernels {}, candle gemm {}); CANDLE_NUM_THREADS={}; GLIBC_TUNABLES={}",
         a.threads,
         asor_kernels::num_threads(),
         candle_core::utils::get_num_threads(),
-        std::env::var("CANDLE_NUM_THREADS").unwrap_or_default()
+        std::env::var("CANDLE_NUM_THREADS").unwrap_or_default(),
+        std::env::var("GLIBC_TUNABLES").unwrap_or_default()
     );
     let mut rows = Vec::new();
     for n in &a.nets {
@@ -430,50 +489,58 @@ fn main() -> std::process::ExitCode {
         }
     }
     println!(
-        "\nmedian step time in s (runs), ratio to PyTorch, model GFLOP/s (3 x forward conv+linear FLOPs) and % of peak"
+        "\nmedian step time in s (runs, interleaved rounds), ratio to PyTorch (median; min in brackets), model GFLOP/s"
     );
     println!(
-        "{:<18} {:>10} {:>16} {:>16} {:>16} {:>9} {:>9}",
+        "{:<14} {:>7} {:>13} {:>13} {:>13} {:>15} {:>15}",
         "network", "GFLOP", "stock candle", "asor-kernels", "PyTorch", "stock/pt", "ours/pt"
     );
     for r in &rows {
         let gf = r.flops / 1e9;
-        let cell = |t: Option<f64>, n: usize| match t {
-            Some(t) => format!("{t:.3} ({n})"),
-            None => "-".into(),
+        let cell = |t: &Times| {
+            if t.wall.is_empty() {
+                "-".to_string()
+            } else {
+                format!("{:.3} ({})", median(&t.wall), t.wall.len())
+            }
         };
-        let ratio = |t: Option<f64>| match (t, r.torch) {
-            (Some(t), Some(p)) => format!("{:.2}x", t / p),
-            _ => "-".into(),
+        let ratio = |t: &Times| {
+            if t.wall.is_empty() || r.torch.wall.is_empty() {
+                "-".to_string()
+            } else {
+                format!(
+                    "{:.2}x ({:.2}x)",
+                    median(&t.wall) / median(&r.torch.wall),
+                    min(&t.wall) / min(&r.torch.wall)
+                )
+            }
         };
         println!(
-            "{:<18} {:>10.2} {:>16} {:>16} {:>16} {:>9} {:>9}",
+            "{:<14} {:>7.2} {:>13} {:>13} {:>13} {:>15} {:>15}",
             r.name,
             gf,
-            cell(r.stock, r.runs.0),
-            cell(Some(r.ours), r.runs.1),
-            cell(r.torch, r.runs.2),
-            ratio(r.stock),
-            ratio(Some(r.ours))
+            cell(&r.stock),
+            cell(&r.ours),
+            cell(&r.torch),
+            ratio(&r.stock),
+            ratio(&r.ours)
         );
-        let pct = |t: f64| {
+        let pct = |t: &Times| {
+            let s = median(&t.wall);
             format!(
                 "{:.1} GFLOP/s = {:.1}% of peak",
-                gf / t,
-                100.0 * gf / t / peak
+                gf / s,
+                100.0 * gf / s / peak
             )
         };
-        println!(
-            "{:<18} ours {}{}{}",
-            "",
-            pct(r.ours),
-            r.stock
-                .map(|t| format!("; stock {}", pct(t)))
-                .unwrap_or_default(),
-            r.torch
-                .map(|t| format!("; PyTorch {}", pct(t)))
-                .unwrap_or_default()
-        );
+        let mut line = format!("{:<14} ours {}", "", pct(&r.ours));
+        if !r.stock.wall.is_empty() {
+            line += &format!("; stock {}", pct(&r.stock));
+        }
+        if !r.torch.wall.is_empty() {
+            line += &format!("; PyTorch {}", pct(&r.torch));
+        }
+        println!("{line}");
     }
     std::process::ExitCode::SUCCESS
 }

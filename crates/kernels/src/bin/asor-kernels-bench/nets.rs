@@ -4,7 +4,7 @@
 
 use std::cell::Cell;
 
-use asor_kernels::{Conv2d, ConvCfg, ConvTranspose2d, batch_norm, leaky_relu};
+use asor_kernels::{Conv2d, ConvCfg, ConvTranspose2d, batch_norm, batch_norm_act, leaky_relu};
 use candle_core::{D, DType, Device, IndexOp, Module, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
 
@@ -51,7 +51,13 @@ impl Conv {
         }))
     }
     fn fwd(&self, x: &Tensor) -> Result<Tensor> {
-        let y = self.0.forward(x)?;
+        self.count(self.0.forward(x)?)
+    }
+    /// Convolution with a fused leaky ReLU.
+    fn fwd_act(&self, x: &Tensor, slope: f64) -> Result<Tensor> {
+        self.count(self.0.forward_act(x, slope)?)
+    }
+    fn count(&self, y: Tensor) -> Result<Tensor> {
         let (n, o, oh, ow) = y.dims4()?;
         let k: usize = self.0.weight().dims()[1..].iter().product();
         add_flops(2.0 * (n * o * oh * ow * k) as f64);
@@ -73,10 +79,17 @@ impl Deconv {
         )?))
     }
     fn fwd(&self, x: &Tensor) -> Result<Tensor> {
-        let (n, cin, h, w) = x.dims4()?;
-        let kk: usize = self.0.weight().dims()[1..].iter().product();
-        add_flops(2.0 * (n * cin * h * w * kk) as f64);
+        self.count(x);
         self.0.forward(x)
+    }
+    /// Transposed convolution with a fused leaky ReLU.
+    fn fwd_act(&self, x: &Tensor, slope: f64) -> Result<Tensor> {
+        self.count(x);
+        self.0.forward_act(x, slope)
+    }
+    fn count(&self, x: &Tensor) {
+        let kk: usize = self.0.weight().dims()[1..].iter().product();
+        add_flops(2.0 * (x.elem_count() * kk) as f64);
     }
 }
 
@@ -116,6 +129,10 @@ impl Bn {
     }
     fn fwd(&self, x: &Tensor) -> Result<Tensor> {
         batch_norm(x, &self.gamma, &self.beta, BN_EPS)
+    }
+    /// Batch norm with a fused leaky ReLU (0 = ReLU).
+    fn fwd_act(&self, x: &Tensor, slope: f64) -> Result<Tensor> {
+        batch_norm_act(x, &self.gamma, &self.beta, BN_EPS, Some(slope))
     }
 }
 
@@ -245,13 +262,16 @@ impl Vae {
         let n = x.dim(0)?;
         let mut h = x.clone();
         for c in &self.enc {
-            h = lrelu(&c.fwd(&h)?)?;
+            h = c.fwd_act(&h, SLOPE)?;
         }
         let z = self.enc_fc.fwd(&h.flatten_from(1)?)?;
         let mut h = relu(&self.dec_fc.fwd(&z)?)?.reshape((n, 8 * self.w, 4, 4))?;
         for (i, d) in self.dec.iter().enumerate() {
-            h = d.fwd(&h)?;
-            h = if i == 3 { h.tanh()? } else { relu(&h)? };
+            h = if i == 3 {
+                d.fwd(&h)?.tanh()?
+            } else {
+                d.fwd_act(&h, 0.0)?
+            };
         }
         mse(&h, x)
     }
@@ -271,7 +291,7 @@ impl Cbl {
         })
     }
     fn fwd(&self, x: &Tensor) -> Result<Tensor> {
-        lrelu(&self.bn.fwd(&self.conv.fwd(x)?)?)
+        self.bn.fwd_act(&self.conv.fwd(x)?, SLOPE)
     }
 }
 
@@ -302,8 +322,8 @@ impl Trunk {
         })
     }
     fn fwd(&self, x: &Tensor) -> Result<Tensor> {
-        let h = lrelu(&self.dc1.fwd(x)?)?;
-        let h = lrelu(&self.dc1_.fwd(&h)?)?;
+        let h = self.dc1.fwd_act(x, SLOPE)?;
+        let h = self.dc1_.fwd_act(&h, SLOPE)?;
         let h2 = self.dc2.fwd(&h)?;
         let h2_ = self.dc2_.fwd(&h2)?;
         let h2pp = (&h2_ + self.dc2p.fwd(&h2_)?)?;
@@ -360,10 +380,10 @@ impl Attention {
     fn fwd(&self, x: &Tensor, task: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
         let h4 = self.dc4.fwd(&self.trunk.fwd(x)?)?;
         let (n, c4, a, _) = h4.dims4()?;
-        let f = lrelu(&self.v0_bn.fwd(&self.v0.fwd(&h4)?)?)?;
-        let f = lrelu(&self.v1_bn.fwd(&self.v1.fwd(&f)?)?)?;
+        let f = self.v0_bn.fwd_act(&self.v0.fwd(&h4)?, SLOPE)?;
+        let f = self.v1_bn.fwd_act(&self.v1.fwd(&f)?, SLOPE)?;
         let f3 = self.v2.fwd(&f)?;
-        let s = lrelu(&self.t0_bn.fwd(&self.t0.fwd(task)?)?)?;
+        let s = self.t0_bn.fwd_act(&self.t0.fwd(task)?, SLOPE)?;
         let s2 = self.t1.fwd(&s)?.unsqueeze(2)?.unsqueeze(3)?;
         let m3 = self.mix_bn.fwd(&f3.broadcast_add(&s2)?)?.tanh()?;
         let logit = self.mix.fwd(&m3)?.reshape((n, a * a))?;
@@ -420,7 +440,7 @@ impl Dbr {
         })
     }
     fn fwd(&self, x: &Tensor) -> Result<Tensor> {
-        relu(&self.bn.fwd(&self.d.fwd(x)?)?)
+        self.bn.fwd_act(&self.d.fwd(x)?, 0.0)
     }
 }
 
@@ -477,7 +497,7 @@ impl Generator {
     }
     fn fwd(&self, z: &Tensor) -> Result<Tensor> {
         let n = z.dim(0)?;
-        let h = relu(&self.g1_bn.fwd(&self.g1.fwd(&normalize(z)?)?)?)?;
+        let h = self.g1_bn.fwd_act(&self.g1.fwd(&normalize(z)?)?, 0.0)?;
         let mut h = h.reshape((n, 8 * self.w, self.a, self.a))?;
         for i in 0..2 {
             h = self.ups[i].fwd(&h)?;
@@ -521,7 +541,7 @@ impl Discriminator {
         })
     }
     fn fwd(&self, x: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
-        let h = lrelu(&self.dc1.fwd(x)?)?;
+        let h = self.dc1.fwd_act(x, SLOPE)?;
         let h = self.dc2.fwd(&h)?;
         let h = (&h + self.dc2_.fwd(&h)?)?;
         let h = (&h + self.dc2p.fwd(&h)?)?;

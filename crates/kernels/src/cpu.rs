@@ -78,6 +78,7 @@ impl Geom {
 
     /// Range of output columns `ow` whose input column `ow·s − p + j·d` lies in
     /// `[0, len)`, for kernel offset `j`.
+    #[inline(always)]
     fn valid_range(&self, j: usize, len: usize, out: usize) -> (usize, usize) {
         let off = (j * self.dil) as isize - self.pad as isize;
         let s = self.stride as isize;
@@ -176,8 +177,17 @@ fn threads() -> usize {
 }
 
 /// Unfolds the image into the column matrix `[c·kh·kw, n·oh·ow]` (sequential:
-/// callers parallelise over sample groups).
+/// callers parallelise over sample groups). Compiled for the best vector ISA
+/// the CPU has (the crate itself targets baseline x86-64).
 pub fn im2col(g: &Geom, img: &[f32], col: &mut [f32]) {
+    pulp::Arch::new().dispatch(
+        #[inline(always)]
+        || im2col_impl(g, img, col),
+    )
+}
+
+#[inline(always)]
+fn im2col_impl(g: &Geom, img: &[f32], col: &mut [f32]) {
     let np = g.np();
     let p = g.p();
     let hw = g.h * g.w;
@@ -245,7 +255,7 @@ pub fn im2col(g: &Geom, img: &[f32], col: &mut [f32]) {
 }
 
 /// `d[t] = src[t · s]`, with the common strides written so they vectorise.
-#[inline]
+#[inline(always)]
 fn gather(d: &mut [f32], src: &[f32], s: usize) {
     let n = d.len();
     if n == 0 {
@@ -270,7 +280,7 @@ fn gather(d: &mut [f32], src: &[f32], s: usize) {
 }
 
 /// `d[t · s] += src[t]`, the adjoint of [`gather`].
-#[inline]
+#[inline(always)]
 fn scatter_add(d: &mut [f32], src: &[f32], s: usize) {
     let n = src.len();
     if n == 0 {
@@ -297,8 +307,16 @@ fn scatter_add(d: &mut [f32], src: &[f32], s: usize) {
 }
 
 /// Folds the column matrix back onto the image, summing overlaps (the adjoint
-/// of [`im2col`]). `img` is overwritten. Sequential, like [`im2col`].
+/// of [`im2col`]). `img` is overwritten. Sequential and ISA-dispatched, like [`im2col`].
 pub fn col2im(g: &Geom, col: &[f32], img: &mut [f32]) {
+    pulp::Arch::new().dispatch(
+        #[inline(always)]
+        || col2im_impl(g, col, img),
+    )
+}
+
+#[inline(always)]
+fn col2im_impl(g: &Geom, col: &[f32], img: &mut [f32]) {
     let np = g.np();
     let p = g.p();
     let hw = g.h * g.w;
@@ -464,6 +482,14 @@ fn sub(g: &Geom, n: usize) -> Geom {
 
 /// Leaky ReLU in place (`slope` 0 is ReLU).
 pub fn leaky_relu_inplace(x: &mut [f32], slope: f32) {
+    pulp::Arch::new().dispatch(
+        #[inline(always)]
+        || leaky_relu_impl(x, slope),
+    )
+}
+
+#[inline(always)]
+fn leaky_relu_impl(x: &mut [f32], slope: f32) {
     for v in x.iter_mut() {
         if *v < 0.0 {
             *v *= slope;

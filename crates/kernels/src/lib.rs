@@ -6,8 +6,10 @@
 //!   for dtypes other than f32, they fall back to candle's own ops, so a model
 //!   written against this crate runs unchanged (same weights, same results)
 //!   on a GPU.
-//! * [`leaky_relu`], [`batch_norm`] and the [`AdamW`] optimizer are fused,
-//!   threaded versions of what showed up hot next to the convolutions.
+//! * [`conv2d_act`] / [`conv_transpose2d_act`] / [`batch_norm_act`] fuse a
+//!   following leaky ReLU (or ReLU) into the op; [`leaky_relu`],
+//!   [`batch_norm`] and the [`AdamW`] optimizer are fused, threaded versions
+//!   of what showed up hot next to the convolutions.
 //! * [`set_enabled`] switches the fast path off globally (the benchmark uses
 //!   it to time stock candle with the very same network code).
 //! * The thread count comes from `ASOR_KERNEL_THREADS`, else rayon's pool size

@@ -10,6 +10,13 @@ use rayon::prelude::*;
 
 use crate::KernelError;
 
+/// Runs `f` compiled for the best vector ISA the CPU has (the crate itself
+/// targets baseline x86-64, i.e. SSE2).
+#[inline(always)]
+pub(crate) fn simd<R>(f: impl FnOnce() -> R) -> R {
+    pulp::Arch::new().dispatch(f)
+}
+
 /// Elements per parallel chunk for element-wise maps: large enough to amortise
 /// rayon's scheduling, small enough to split a 64 KiB tensor over two cores.
 const CHUNK: usize = 16 * 1024;
@@ -42,9 +49,11 @@ impl CustomOp1 for LeakyRelu {
             y.par_chunks_mut(CHUNK)
                 .zip(x.par_chunks(CHUNK))
                 .for_each(|(y, x)| {
-                    for (y, &x) in y.iter_mut().zip(x) {
-                        *y = if x > 0.0 { x } else { a * x };
-                    }
+                    simd(|| {
+                        for (y, &x) in y.iter_mut().zip(x) {
+                            *y = if x > 0.0 { x } else { a * x };
+                        }
+                    })
                 })
         });
         Ok((CpuStorage::F32(y), l.shape().clone()))
@@ -81,9 +90,11 @@ impl candle_core::CustomOp2 for LeakyReluBwd {
         d.par_chunks_mut(CHUNK)
             .zip(x.par_chunks(CHUNK).zip(g.par_chunks(CHUNK)))
             .for_each(|(d, (x, g))| {
-                for ((d, &x), &g) in d.iter_mut().zip(x).zip(g) {
-                    *d = if x > 0.0 { g } else { a * g };
-                }
+                simd(|| {
+                    for ((d, &x), &g) in d.iter_mut().zip(x).zip(g) {
+                        *d = if x > 0.0 { g } else { a * g };
+                    }
+                })
             });
         Ok((CpuStorage::F32(d), l1.shape().clone()))
     }
@@ -109,7 +120,7 @@ fn ncp(dims: &[usize]) -> std::result::Result<(usize, usize, usize), KernelError
 /// Σ f(a[i], b[i]) with 16 independent f32 lanes per 1024-element block
 /// (so it vectorises; a single f64 chain was latency-bound and showed up in
 /// profiles) and f64 across blocks (so long sums keep their precision).
-#[inline]
+#[inline(always)]
 fn lane_sum(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32) -> f64 {
     let mut total = 0f64;
     for (ab, bb) in a.chunks(1024).zip(b.chunks(1024)) {
@@ -135,11 +146,13 @@ fn channel_stats(n: usize, c: usize, p: usize, x: &[f32], eps: f64) -> (Vec<f32>
         .into_par_iter()
         .map(|ci| {
             let plane = |b: usize| &x[(b * c + ci) * p..(b * c + ci + 1) * p];
-            let s: f64 = (0..n).map(|b| lane_sum(plane(b), plane(b), |v, _| v)).sum();
+            let s: f64 = simd(|| (0..n).map(|b| lane_sum(plane(b), plane(b), |v, _| v)).sum());
             let mean = (s / m) as f32;
-            let s2: f64 = (0..n)
-                .map(|b| lane_sum(plane(b), plane(b), |v, _| (v - mean) * (v - mean)))
-                .sum();
+            let s2: f64 = simd(|| {
+                (0..n)
+                    .map(|b| lane_sum(plane(b), plane(b), |v, _| (v - mean) * (v - mean)))
+                    .sum()
+            });
             let var = s2 / m;
             (mean, (1.0 / (var + eps).sqrt()) as f32)
         })
@@ -185,9 +198,11 @@ impl CustomOp3 for BatchNorm {
                 let ci = i % c;
                 let scale = rstd[ci] * gamma[ci];
                 let shift = beta[ci] - mean[ci] * scale;
-                for (y, &x) in y.iter_mut().zip(x) {
-                    *y = x * scale + shift;
-                }
+                simd(|| {
+                    for (y, &x) in y.iter_mut().zip(x) {
+                        *y = x * scale + shift;
+                    }
+                });
                 if let Some(a) = act {
                     crate::cpu::leaky_relu_inplace(y, a);
                 }
@@ -253,12 +268,15 @@ impl CustomOp3 for BatchNormBwd {
             .into_par_iter()
             .map(|ci| {
                 let (mu, rs) = (mean[ci], rstd[ci]);
-                let (mut sd, mut sdx) = (0f64, 0f64);
-                for b in 0..n {
-                    let r = (b * c + ci) * p..(b * c + ci + 1) * p;
-                    sd += lane_sum(&dy[r.clone()], &dy[r.clone()], |d, _| d);
-                    sdx += lane_sum(&dy[r.clone()], &x[r], |d, v| d * (v - mu));
-                }
+                let (sd, sdx) = simd(|| {
+                    let (mut sd, mut sdx) = (0f64, 0f64);
+                    for b in 0..n {
+                        let r = (b * c + ci) * p..(b * c + ci + 1) * p;
+                        sd += lane_sum(&dy[r.clone()], &dy[r.clone()], |d, _| d);
+                        sdx += lane_sum(&dy[r.clone()], &x[r], |d, v| d * (v - mu));
+                    }
+                    (sd, sdx)
+                });
                 (sd, sdx * rs as f64)
             })
             .collect();
@@ -274,10 +292,12 @@ impl CustomOp3 for BatchNormBwd {
                 let k = gamma[ci] * rstd[ci];
                 let mdy = sums[ci].0 as f32 / m;
                 let mdyx = sums[ci].1 as f32 / m;
-                for ((dx, &x), &dy) in dx.iter_mut().zip(x).zip(dy) {
-                    let xh = (x - mean[ci]) * rstd[ci];
-                    *dx = k * (dy - mdy - xh * mdyx);
-                }
+                simd(|| {
+                    for ((dx, &x), &dy) in dx.iter_mut().zip(x).zip(dy) {
+                        let xh = (x - mean[ci]) * rstd[ci];
+                        *dx = k * (dy - mdy - xh * mdyx);
+                    }
+                })
             });
         for ci in 0..c {
             tail[ci] = sums[ci].1 as f32;

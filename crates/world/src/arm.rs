@@ -51,7 +51,7 @@ pub const SAFE_RANGE: [(u16, u16, u16); CHANNELS] = [
 /// Maximum joint speeds in rad/s (and opening fraction per second for the
 /// gripper). The AL5D's servos are faster unloaded; these match the smooth
 /// motions of the teleoperated demonstrations.
-pub const MAX_SPEED: [f32; CHANNELS] = [1.8, 1.4, 1.6, 2.2, 2.6, 2.5];
+pub const MAX_SPEED: [f32; CHANNELS] = [1.8, 1.4, 1.6, 2.2, 2.6, 1.2];
 
 /// Joint state in radians (and the gripper opening fraction).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]

@@ -41,6 +41,9 @@ enum Phase {
     Done,
 }
 
+/// Height of the grasp point while travelling over the table.
+const TRAVEL_HEIGHT: f32 = 0.13;
+
 /// Wrist-rotate limits in radians (from the safe pulse range 600..2400 about 1350).
 const ROLL_MIN: f32 = -67.0 * PI / 180.0;
 const ROLL_MAX: f32 = 94.0 * PI / 180.0;
@@ -65,9 +68,18 @@ fn round_object(shape: Shape) -> bool {
 fn grasp_at(p: &Placement, z_center: f32) -> ([f32; 3], f32) {
     let g = p.kind.grasp();
     if round_object(p.kind.shape) {
-        // Take the rim at the point nearest the arm's base.
-        let theta = (-p.y).atan2(-p.x);
+        // Take the rim at a side of the object as seen from the base, so the
+        // fingers close across the wall with the wrist near its centre roll.
         let rho = -g.point[0];
+        let b = p.x.atan2(p.y);
+        let theta = [-b, std::f32::consts::PI - b]
+            .into_iter()
+            .min_by(|a, c| {
+                (p.x + rho * a.cos())
+                    .abs()
+                    .total_cmp(&(p.x + rho * c.cos()).abs())
+            })
+            .unwrap_or(-b);
         (
             [
                 p.x + rho * theta.cos(),
@@ -325,12 +337,14 @@ impl Expert {
                 if let Some(c) = self.cmd.as_mut() {
                     c.roll = roll_for(closing, base);
                 }
-                let goal = [
-                    grasp[0] + self.jitter[0],
-                    grasp[1] + self.jitter[1],
-                    grasp[2] + self.hover,
-                ];
-                if self.move_toward(goal, v, dt) && self.arm_caught_up(sim) {
+                // Travel high over the clutter, then come down over the target.
+                let (gx, gy) = (grasp[0] + self.jitter[0], grasp[1] + self.jitter[1]);
+                let far = self
+                    .cmd
+                    .is_some_and(|c| (c.position[0] - gx).hypot(c.position[1] - gy) > 0.015);
+                let z = grasp[2] + self.hover;
+                let goal = [gx, gy, if far { z.max(TRAVEL_HEIGHT) } else { z }];
+                if self.move_toward(goal, v, dt) && !far && self.arm_caught_up(sim) {
                     self.next_phase(Phase::Descend);
                 }
             }

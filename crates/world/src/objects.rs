@@ -252,11 +252,15 @@ impl ObjectKind {
         match self.shape {
             // Pinch the rim wall, fingers closing radially.
             Shape::Plate => GraspSpec {
-                point: [-(PLATE_R - PLATE_WALL / 2.0), 0.0, hz - 0.008],
+                point: [-(PLATE_R - PLATE_WALL / 2.0), 0.0, hz - 0.005],
                 closing_yaw: 0.0,
             },
             Shape::Bowl => GraspSpec {
-                point: [-(BOWL_RIM - BOWL_WALL), 0.0, hz - 0.012],
+                point: [
+                    -(BOWL_BASE + (BOWL_RIM - BOWL_BASE) * 0.45),
+                    0.0,
+                    -hz + 0.45 * BOWL_H,
+                ],
                 closing_yaw: 0.0,
             },
             Shape::Ring => GraspSpec {

@@ -17,6 +17,9 @@ pub const TABLE_THICKNESS: f32 = 0.04;
 /// The floor an object lands on when it falls off the table.
 pub const FLOOR_Z: f32 = -0.75;
 
+/// Distance at which a finger counts as touching an object (m).
+pub const TOUCH_DISTANCE: f32 = 0.003;
+
 /// Fastest an object may move (m/s), see [`Physics::step`].
 pub const MAX_OBJECT_SPEED: f32 = 0.6;
 /// Fastest an object may spin (rad/s).
@@ -34,7 +37,7 @@ pub mod links {
     /// Palm (gripper body between wrist and fingers) half extents.
     pub const PALM_HALF: [f32; 3] = [0.048, 0.022, 0.012];
     /// Finger half extents.
-    pub const FINGER_HALF: [f32; 3] = [0.004, 0.022, 0.009];
+    pub const FINGER_HALF: [f32; 3] = [0.004, 0.022, 0.007];
     /// How far the fingertips reach beyond the grasp point.
     pub const FINGERTIP_BEYOND: f32 = 0.006;
 }
@@ -170,6 +173,9 @@ impl Physics {
         let mut world = PhysicsWorld::new();
         world.gravity = Vector::new(0.0, 0.0, -9.81);
         world.integration_parameters.dt = dt;
+        // rapier's default 2 cm contact prediction lets a closing finger act
+        // on an object it has not reached yet; tabletop speeds need far less.
+        world.integration_parameters.normalized_prediction_distance = 0.003;
         let hx = (TABLE_MAX[0] - TABLE_MIN[0]) / 2.0;
         let hy = (TABLE_MAX[1] - TABLE_MIN[1]) / 2.0;
         world.insert(
@@ -250,11 +256,14 @@ impl Physics {
     /// Whether both fingers touch object `i`.
     pub fn pinched(&self, i: usize) -> bool {
         let obj = self.objects[i].1;
+        // rapier reports contacts up to its prediction distance (2 cm);
+        // touching means within a millimetre.
         let touching = |f: ColliderHandle| {
             self.world
                 .narrow_phase
                 .contact_pair(f, obj)
-                .is_some_and(|p| p.has_any_active_contact())
+                .and_then(|p| p.find_deepest_contact())
+                .is_some_and(|(_, c)| c.dist <= TOUCH_DISTANCE)
         };
         touching(self.arm.finger_l_col) && touching(self.arm.finger_r_col)
     }

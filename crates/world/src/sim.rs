@@ -350,3 +350,89 @@ impl Sim {
         self.rejected_commands
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::expert::{Expert, run_episode};
+    use crate::scene::Clutter;
+
+    fn record(seed: u64) -> (Vec<u8>, Vec<Pulses>, Outcome) {
+        let task = TaskSpec::PAPER[9];
+        let spec = SceneSpec::for_task(task, Clutter::PAPER, seed).unwrap();
+        let mut sim = Sim::new(&spec, SimConfig::default());
+        let mut expert = Expert::new(task, seed);
+        let mut bytes = Vec::new();
+        let mut cmds = Vec::new();
+        let out = run_episode(&mut sim, &mut expert, |sim, act| {
+            bytes.extend(sim.render(32).rgb);
+            cmds.push(act.pulses);
+        });
+        (bytes, cmds, out)
+    }
+
+    #[test]
+    fn same_seed_same_bytes_and_commands() {
+        let a = record(5);
+        let b = record(5);
+        assert_eq!(a.0, b.0, "frames differ between identical runs");
+        assert_eq!(a.1, b.1);
+        assert_eq!(a.2, b.2);
+        assert!(a.2.success);
+        let c = record(6);
+        assert_ne!(a.0, c.0);
+    }
+
+    #[test]
+    fn an_idle_arm_succeeds_at_nothing_and_bad_pulses_are_refused() {
+        for task in [TaskSpec::PAPER[0], TaskSpec::PAPER[6]] {
+            let spec = SceneSpec::for_task(task, Clutter::NONE, 1).unwrap();
+            let mut sim = Sim::new(&spec, SimConfig::default());
+            let before = sim.target();
+            // Channel 0 below its safe range, the others valid: only channel 0 is refused.
+            let mut p = before.to_pulses();
+            p.0[0] = 100;
+            p.0[5] = 1000;
+            assert_eq!(sim.command(&p), 1);
+            assert_eq!(sim.target().to_pulses().0[0], before.to_pulses().0[0]);
+            assert_eq!(sim.target().to_pulses().0[5], 1000);
+            for _ in 0..30 {
+                sim.step();
+            }
+            let o = sim.outcome();
+            assert!(!o.success, "{task}: {o:?}");
+            assert!(
+                o.on_table && !o.held && o.dx.abs() < 0.01 && o.lift.abs() < 0.005,
+                "{o:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn a_grasped_object_rises_with_the_gripper() {
+        let task = TaskSpec::PAPER[1];
+        let spec = SceneSpec::for_task(task, Clutter::NONE, 3).unwrap();
+        let mut sim = Sim::new(&spec, SimConfig::default());
+        let mut expert = Expert::new(task, 3);
+        let out = run_episode(&mut sim, &mut expert, |_, _| {});
+        assert!(
+            out.success && out.held && out.lift >= LIFT_SUCCESS,
+            "{out:?}"
+        );
+        // Opening the gripper drops it back onto the table.
+        let mut p = sim.target().to_pulses();
+        p.0[5] = 1000;
+        let refused = sim.command(&p);
+        for _ in 0..20 {
+            sim.step();
+        }
+        assert_eq!(
+            sim.held(),
+            None,
+            "refused {refused}, target {:?}, joints {:?}",
+            sim.target(),
+            sim.joints()
+        );
+        assert!(sim.object_lift(0) < 0.01, "lift {}", sim.object_lift(0));
+    }
+}

@@ -385,7 +385,7 @@ impl Raster {
         }
         let eye = self.view.eye;
         for tri in &mesh.triangles {
-            let [a, b, c] = tri.map(|i| i as usize);
+            let [a, b, c] = [tri[0] as usize, tri[1] as usize, tri[2] as usize];
             if a >= count || b >= count || c >= count {
                 continue;
             }
@@ -431,7 +431,7 @@ impl Raster {
         }
         let mut out = [[0.0f32; 12]; 9];
         let n = self.view.clip(rec, &mut out);
-        if n < 3 || !out[..n].iter().flatten().all(|c| c.is_finite()) {
+        if n < 3 || !out[..n].iter().all(|r| r.iter().all(|c| c.is_finite())) {
             return;
         }
         let mut scr = [[0.0f32; 3]; 9];
@@ -550,7 +550,7 @@ impl Raster {
             ));
         }
         for tri in &mesh.triangles {
-            let [a, b, c] = tri.map(|i| i as usize);
+            let [a, b, c] = [tri[0] as usize, tri[1] as usize, tri[2] as usize];
             if a >= count || b >= count || c >= count {
                 continue;
             }
@@ -648,6 +648,7 @@ impl Raster {
 /// The table top shaded analytically: the ray through a sample meets the
 /// plane, so no triangle data is needed, and the normal and diffuse term are
 /// constants of the frame.
+#[derive(Debug, Clone)]
 struct TableShade {
     info: ItemInfo,
     /// Eye relative to the table centre, and the plane's height below the eye.
@@ -679,11 +680,18 @@ impl TableShade {
         }
     }
 
-    /// Colour at sample-grid point `(x, y)` given the albedo at table-local
-    /// `(x, y)`. Branch-free apart from loop-invariant tests, so a loop over
-    /// pixels vectorises.
+    /// Whether the table gets a highlight at all (loop-invariant).
     #[inline(always)]
-    fn colour_with(&self, x: f32, y: f32, shadow: f32, alb: impl Fn(f32, f32) -> V3) -> V3 {
+    fn has_specular(&self) -> bool {
+        self.info.ks > 0.0 && self.to_light[2] > 0.0
+    }
+
+    /// The parts of the colour at sample-grid point `(x, y)` that do not
+    /// depend on shadow: the albedo at table-local `(x, y)` and the
+    /// highlight factor (0 where it is dropped). Branch-free apart from
+    /// loop-invariant tests, so a loop over pixels vectorises.
+    #[inline(always)]
+    fn parts_with(&self, x: f32, y: f32, alb: impl Fn(f32, f32) -> V3) -> (V3, f32) {
         let [d00, ddx, ddy] = self.ray;
         let d = [
             d00[0] + ddx[0] * x + ddy[0] * y,
@@ -692,13 +700,9 @@ impl TableShade {
         ];
         let t = self.drop / d[2];
         let base = alb(self.eye[0] + d[0] * t, self.eye[1] + d[1] * t);
-        // `shadow` is the fraction of the pixel's table samples in shadow:
-        // blending the light factors shades the base colour only once.
-        let lit = 1.0 - shadow;
-        let k = [0, 1, 2].map(|i| self.lit[i] * lit + self.unlit[i] * shadow);
-        let mut c = mul(base, k);
         let it = &self.info;
-        if it.ks > 0.0 && self.to_light[2] > 0.0 {
+        let mut sp = 0.0;
+        if self.has_specular() {
             // n = +Z, v = −d/|d|.
             let inv = 1.0 / dot(d, d).sqrt();
             let h = [
@@ -709,60 +713,77 @@ impl TableShade {
             let (nh, hh) = (h[2], dot(h, h));
             let keep = nh > 0.0 && nh * nh >= it.cut2 * hh;
             let s = shade::pow_unit(nh / hh.sqrt(), it.shininess);
-            let s = if keep { lit * it.ks * s } else { 0.0 };
+            sp = if keep { s } else { 0.0 };
+        }
+        (base, sp)
+    }
+
+    /// Colour from [`TableShade::parts_with`]'s albedo and highlight, with
+    /// `shadow` the fraction of the pixel's table samples in shadow:
+    /// blending the light factors shades the base colour only once.
+    #[inline(always)]
+    fn colour(&self, base: V3, sp: f32, shadow: f32) -> V3 {
+        let lit = 1.0 - shadow;
+        let k = [0, 1, 2].map(|i| self.lit[i] * lit + self.unlit[i] * shadow);
+        let mut c = mul(base, k);
+        if self.has_specular() {
+            let s = lit * self.info.ks * sp;
             c = add(c, scale(self.direct, s));
         }
         c
     }
 
-    /// Adds a row's table shares at sample-grid row `y` to `out` (the row's
-    /// linear RGB), each coloured at its pixel centre.
-    fn shade_run(&self, y: f32, run: &[TableShare], ss: usize, out: &mut [f32]) {
+    /// Fills `base` and `spec` with [`TableShade::parts_with`] at every
+    /// pixel centre of a `w × h` image (row-major).
+    fn fill_parts(&self, w: usize, h: usize, ss: usize, base: &mut Vec<V3>, spec: &mut Vec<f32>) {
+        base.clear();
+        base.resize(w * h, [0.0; 3]);
+        spec.clear();
+        spec.resize(w * h, 0.0);
         let m = &self.info.material;
         match m.pattern {
-            Pattern::Plain => self.run_with(y, run, ss, out, |_, _| m.albedo),
-            Pattern::Wood => self.run_with(y, run, ss, out, |u, v| shade::wood(m.albedo, u, v)),
-            _ => self.run_with(y, run, ss, out, |u, v| {
+            Pattern::Plain => self.fill_with(w, ss, base, spec, |_, _| m.albedo),
+            Pattern::Wood => self.fill_with(w, ss, base, spec, |u, v| shade::wood(m.albedo, u, v)),
+            _ => self.fill_with(w, ss, base, spec, |u, v| {
                 albedo(m, [u, v, 0.0], self.info.half)
             }),
         }
     }
 
     #[inline(always)]
-    fn run_with(
+    fn fill_with(
         &self,
-        y: f32,
-        run: &[TableShare],
+        w: usize,
         ss: usize,
-        out: &mut [f32],
+        base: &mut [V3],
+        spec: &mut [f32],
         alb: impl Fn(f32, f32) -> V3 + Copy,
     ) {
-        // Lanes of eight independent pixels: straight-line code the compiler
-        // turns into SIMD.
-        const L: usize = 8;
         let half = 0.5 * ss as f32;
-        for chunk in run.chunks(L) {
-            let mut xs = [0.0f32; L];
-            let mut sh = [0.0f32; L];
-            for (i, &(px, s, _)) in chunk.iter().enumerate() {
-                xs[i] = (px as usize * ss) as f32 + half;
-                sh[i] = s;
+        for (py, (brow, srow)) in base.chunks_mut(w).zip(spec.chunks_mut(w)).enumerate() {
+            let y = (py * ss) as f32 + half;
+            for (px, (b, s)) in brow.iter_mut().zip(srow.iter_mut()).enumerate() {
+                let (c, sp) = self.parts_with((px * ss) as f32 + half, y, alb);
+                *b = c;
+                *s = sp;
             }
-            let (mut r, mut g, mut b) = ([0.0f32; L], [0.0f32; L], [0.0f32; L]);
-            for i in 0..L {
-                let c = self.colour_with(xs[i], y, sh[i], alb);
-                r[i] = c[0];
-                g[i] = c[1];
-                b[i] = c[2];
-            }
-            for (i, &(px, _, weight)) in chunk.iter().enumerate() {
-                let px = px as usize;
-                if let Some(o) = out.get_mut(3 * px..3 * px + 3) {
-                    o[0] += weight * r[i];
-                    o[1] += weight * g[i];
-                    o[2] += weight * b[i];
-                }
-            }
+        }
+    }
+
+    /// Adds a row's table shares to `out` (the row's linear RGB), each
+    /// coloured at its pixel centre from the row's cached parts.
+    fn shade_run(&self, base: &[V3], spec: &[f32], run: &[TableShare], out: &mut [f32]) {
+        for &(px, s, weight) in run {
+            let px = px as usize;
+            let (Some(&b), Some(&sp), Some(o)) =
+                (base.get(px), spec.get(px), out.get_mut(3 * px..3 * px + 3))
+            else {
+                continue;
+            };
+            let c = self.colour(b, sp, s);
+            o[0] += weight * c[0];
+            o[1] += weight * c[1];
+            o[2] += weight * c[2];
         }
     }
 }
@@ -833,7 +854,10 @@ fn emptied<T>(v: &mut Vec<T>) -> Vec<T> {
 /// as new pages, and the page faults cost a noticeable share of a small
 /// frame; a `Renderer` reuses them. Its output is bit-identical to
 /// [`render`]'s for the same arguments: nothing of one call's scene carries
-/// into the next.
+/// into the next. It also keeps what depends only on the camera, light,
+/// table and supersampling (the table's coverage, depth and shading at each
+/// pixel), recomputed whenever any of those inputs differs bitwise from the
+/// last call, so reuse only saves time.
 #[derive(Debug, Default)]
 pub struct Renderer {
     depth: Vec<f32>,
@@ -842,6 +866,142 @@ pub struct Renderer {
     tris: Vec<TriRec>,
     proj: Vec<Proj>,
     shadow: Vec<i16>,
+    fixed: Fixed,
+}
+
+/// Words of a [`Fixed::key`].
+const KEY_LEN: usize = 36;
+
+/// The bits of everything [`Fixed`] depends on: camera, light, table and
+/// supersampling. Compared bitwise, so a cached result is only reused for
+/// inputs that would compute it identically.
+fn fixed_key(camera: &Camera, light: &Light, table: Option<&Table>, ss: usize) -> [u32; KEY_LEN] {
+    let mut k = [0u32; KEY_LEN];
+    let mut n = 0;
+    let mut put = |v: u32| {
+        k[n] = v;
+        n += 1;
+    };
+    for c in camera.eye.iter().chain(&camera.target).chain(&camera.up) {
+        put(c.to_bits());
+    }
+    put(camera.fovy_deg.to_bits());
+    put(camera.width);
+    put(camera.height);
+    for c in light.direction.iter().chain(&light.colour) {
+        put(c.to_bits());
+    }
+    put(light.intensity.to_bits());
+    put(light.ambient.to_bits());
+    put(ss as u32);
+    if let Some(t) = table {
+        put(1);
+        for c in t.min.iter().chain(&t.max).chain(&[t.z]) {
+            put(c.to_bits());
+        }
+        let m = &t.material;
+        for c in &m.albedo {
+            put(c.to_bits());
+        }
+        let (tag, seed) = match m.pattern {
+            Pattern::Plain => (0, 0),
+            Pattern::Qr { seed } => (1, seed),
+            Pattern::Bubbles => (2, 0),
+            Pattern::TowelFolds => (3, 0),
+            Pattern::Wood => (4, 0),
+        };
+        put(tag);
+        put(seed);
+        put(m.specular.to_bits());
+        put(m.shininess.to_bits());
+        put(t.id as u32);
+    }
+    k
+}
+
+/// What of a frame depends only on the camera, light, table and
+/// supersampling (constant over an episode), computed once for them: the
+/// sample buffers with only the table drawn, the table's shading set-up,
+/// and its albedo and highlight at every pixel centre.
+#[derive(Debug, Default)]
+struct Fixed {
+    key: Option<[u32; KEY_LEN]>,
+    depth: Vec<f32>,
+    tri_of: Vec<u32>,
+    table: Option<TableShade>,
+    base: Vec<V3>,
+    spec: Vec<f32>,
+    /// The colour of each pixel wholly of unshadowed table, as the resolve
+    /// would accumulate it.
+    lit: Vec<V3>,
+}
+
+impl Fixed {
+    /// Recomputes everything for a `w × h` image with `ss`² samples per pixel.
+    fn build(
+        &mut self,
+        view: &View,
+        lighting: &Lighting,
+        table: Option<&Table>,
+        (w, h, ss): (usize, usize, usize),
+    ) {
+        let (sw, sh) = (w * ss, h * ss);
+        let mut depth = emptied(&mut self.depth);
+        depth.resize(sw * sh, 0.0);
+        let mut tri_of = emptied(&mut self.tri_of);
+        tri_of.resize(sw * sh, NONE);
+        let mut r = Raster {
+            view: *view,
+            sw,
+            sh,
+            depth,
+            tri_of,
+            verts: Vec::new(),
+            tris: Vec::new(),
+            proj: Vec::new(),
+            shared_index: Some(TABLE_KEY),
+        };
+        // The table is rasterised for coverage and depth only; `TableShade`
+        // colours it. Both its triangles write `TABLE_KEY`, so the resolve
+        // sees one surface.
+        self.table = table.map(|tb| {
+            let (hx, hy) = (0.5 * (tb.max[0] - tb.min[0]), 0.5 * (tb.max[1] - tb.min[1]));
+            let n = [0.0, 0.0, 1.0];
+            let top = Mesh {
+                positions: vec![
+                    [-hx, -hy, 0.0],
+                    [hx, -hy, 0.0],
+                    [hx, hy, 0.0],
+                    [-hx, hy, 0.0],
+                ],
+                normals: vec![n; 4],
+                triangles: vec![[0, 1, 2], [0, 2, 3]],
+            };
+            let centre = [tb.min[0] + hx, tb.min[1] + hy, tb.z];
+            let identity = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+            r.draw_mesh(&top, &identity, centre, u32::MAX);
+            TableShade::new(tb, &r.view, lighting)
+        });
+        self.depth = r.depth;
+        self.tri_of = r.tri_of;
+        match &self.table {
+            Some(t) => {
+                t.fill_parts(w, h, ss, &mut self.base, &mut self.spec);
+                self.lit.clear();
+                self.lit
+                    .extend(self.base.iter().zip(&self.spec).map(|(&b, &sp)| {
+                        let c = t.colour(b, sp, 0.0);
+                        // `TableShade::shade_run` adds with weight 1 to zero.
+                        c.map(|v| 0.0 + 1.0 * v)
+                    }));
+            }
+            None => {
+                self.base.clear();
+                self.spec.clear();
+                self.lit.clear();
+            }
+        }
+    }
 }
 
 impl Renderer {
@@ -879,12 +1039,18 @@ impl Renderer {
                 && t.max[0] > t.min[0]
                 && t.max[1] > t.min[1]
         });
-        let mut depth = std::mem::take(&mut self.depth);
-        depth.clear();
-        depth.resize(sw * sh, 0.0);
-        let mut tri_of = std::mem::take(&mut self.tri_of);
-        tri_of.clear();
-        tri_of.resize(sw * sh, NONE);
+        let key = fixed_key(camera, light, table, ss);
+        if self.fixed.key != Some(key) {
+            self.fixed.key = None;
+            self.fixed.build(&view, &lighting, table, (w, h, ss));
+            self.fixed.key = Some(key);
+        }
+        let fixed = &self.fixed;
+        // Start from the table alone: items then win where strictly nearer.
+        let mut depth = emptied(&mut self.depth);
+        depth.extend_from_slice(&fixed.depth);
+        let mut tri_of = emptied(&mut self.tri_of);
+        tri_of.extend_from_slice(&fixed.tri_of);
         let mut r = Raster {
             view,
             sw,
@@ -928,35 +1094,18 @@ impl Renderer {
                 r.cast_shadow(base, item.mesh, dir, tb.z, &mut shadow);
             }
         }
-        // The table goes last: most of it is then rejected by depth under
-        // objects, and its triangles are the ones from `table_first` on. It
-        // is rasterised for coverage and depth only; `TableShade` colours it.
+        // Table samples hold `TABLE_KEY`, above every item triangle.
         let table_first = r.tris.len() as u32;
-        let table_shade = table.map(|tb| {
-            let (hx, hy) = (0.5 * (tb.max[0] - tb.min[0]), 0.5 * (tb.max[1] - tb.min[1]));
-            let n = [0.0, 0.0, 1.0];
-            let top = Mesh {
-                positions: vec![
-                    [-hx, -hy, 0.0],
-                    [hx, -hy, 0.0],
-                    [hx, hy, 0.0],
-                    [-hx, hy, 0.0],
-                ],
-                normals: vec![n; 4],
-                triangles: vec![[0, 1, 2], [0, 2, 3]],
-            };
-            let centre = [tb.min[0] + hx, tb.min[1] + hy, tb.z];
-            let identity = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
-            r.shared_index = Some(table_first);
-            r.draw_mesh(&top, &identity, centre, u32::MAX);
-            TableShade::new(tb, &r.view, &lighting)
-        });
+        let table_shade = fixed.table.as_ref();
         shadow.finish();
         let frame = Resolve {
             r: &r,
             info: &info,
             light: &lighting,
-            table: table_shade.as_ref(),
+            table: table_shade,
+            base: &fixed.base,
+            spec: &fixed.spec,
+            lit: &fixed.lit,
             table_first,
             mask: &shadow.counts,
             ss,
@@ -998,6 +1147,11 @@ struct Resolve<'a> {
     info: &'a [ItemInfo],
     light: &'a Lighting,
     table: Option<&'a TableShade>,
+    /// The table's albedo and highlight per pixel centre (row-major).
+    base: &'a [V3],
+    spec: &'a [f32],
+    /// The colour of a pixel wholly of unshadowed table.
+    lit: &'a [V3],
     /// Triangles from this index on are the table's.
     table_first: u32,
     /// Shadow winding numbers, non-zero in shadow (empty without shadows).
@@ -1082,8 +1236,14 @@ impl Resolve<'_> {
                     }
                     Some(_) if self.table.is_some() => {
                         ids[out] = self.table.map_or(NO_ID, |t| t.info.id);
-                        table_run.push((px as u32, self.shadow_count(corner) as f32 * inv_n, 1.0));
-                        continue;
+                        let shadowed = self.shadow_count(corner);
+                        match self.lit.get(out) {
+                            Some(&c) if shadowed == 0 => c,
+                            _ => {
+                                table_run.push((px as u32, shadowed as f32 * inv_n, 1.0));
+                                continue;
+                            }
+                        }
                     }
                     _ => self.mixed(
                         px,
@@ -1099,7 +1259,10 @@ impl Resolve<'_> {
                 row_lin[3 * px..3 * px + 3].copy_from_slice(&c);
             }
             if let Some(t) = self.table {
-                t.shade_run((py * ss) as f32 + half, &table_run, ss, &mut row_lin);
+                let row = py * w..(py + 1) * w;
+                if let (Some(b), Some(sp)) = (self.base.get(row.clone()), self.spec.get(row)) {
+                    t.shade_run(b, sp, &table_run, &mut row_lin);
+                }
             }
             noise.encode(&row_lin, &mut rgb[py * w * 3..(py + 1) * w * 3]);
         }
@@ -1148,8 +1311,11 @@ impl Resolve<'_> {
         let (ss, sw) = (self.ss, self.r.sw);
         let mut nd = 0;
         let mut shadowed = 0;
-        for k in 0..ss * ss {
-            let idx = corner + (k / ss) * sw + k % ss;
+        for (k, (sy, sx)) in (0..ss)
+            .flat_map(|sy| (0..ss).map(move |sx| (sy, sx)))
+            .enumerate()
+        {
+            let idx = corner + sy * sw + sx;
             let key = self.key(idx);
             if key == TABLE_KEY {
                 shadowed += self.mask.get(idx).is_some_and(|&c| c != 0) as u32;
@@ -1200,13 +1366,8 @@ impl Resolve<'_> {
         if ss % 2 == 1 {
             return id_of(c * ss + c);
         }
-        let cand = [
-            (c - 1) * ss + c - 1,
-            (c - 1) * ss + c,
-            c * ss + c - 1,
-            c * ss + c,
-        ]
-        .map(|k| (id_of(k), self.r.depth[corner + (k / ss) * sw + k % ss]));
+        let at = |sy: usize, sx: usize| (id_of(sy * ss + sx), self.r.depth[corner + sy * sw + sx]);
+        let cand = [at(c - 1, c - 1), at(c - 1, c), at(c, c - 1), at(c, c)];
         let votes = |id: u16| cand.iter().filter(|c| c.0 == id).count();
         let mut best = cand[0];
         let mut best_votes = votes(best.0);

@@ -408,8 +408,12 @@ impl Winding {
     /// Adds the closed polygon `v` (snapped sample-grid positions). Callers
     /// add polygons of one orientation only.
     pub fn add_polygon(&mut self, v: &[[i32; 2]]) {
-        for k in 0..v.len() {
-            self.add_edge(v[k], v[(k + 1) % v.len()]);
+        if let Some(&last) = v.last() {
+            let mut prev = last;
+            for &p in v {
+                self.add_edge(prev, p);
+                prev = p;
+            }
         }
     }
 

@@ -309,7 +309,10 @@ impl SplitMix {
         // Mean 4·127.5; variance 4·(256² − 1)/12.
         const MEAN: f32 = 510.0;
         const INV_STD: f32 = 1.0 / 147.804_6;
-        ((a as f32 - MEAN) * INV_STD, (b as f32 - MEAN) * INV_STD)
+        // Through i32: the sums fit, and signed conversion is one
+        // instruction where an unsigned 64-bit one is a branchy sequence.
+        let (a, b) = (a as i32 as f32, b as i32 as f32);
+        ((a - MEAN) * INV_STD, (b - MEAN) * INV_STD)
     }
 }
 

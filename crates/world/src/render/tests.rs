@@ -715,3 +715,90 @@ fn shared_edges_leave_no_cracks() {
         }
     }
 }
+
+#[test]
+fn a_renderer_recomputes_what_it_caches_when_any_input_changes() {
+    // The renderer keeps what depends only on camera, light, table and
+    // supersampling between calls: every change, however small, must show.
+    let (camera, meshes, o) = busy_scene(40);
+    let items = busy_items(&meshes);
+    let t = wood_table();
+    let nudge = |x: f32| f32::from_bits(x.to_bits() + 1);
+    let mut tinted = t;
+    tinted.material.albedo[1] = nudge(tinted.material.albedo[1]);
+    let mut moved = camera;
+    moved.eye[0] += 0.01;
+    let mut dimmer = light();
+    dimmer.ambient = nudge(dimmer.ambient);
+    let mut zero = camera;
+    zero.target[0] = -0.0;
+    let cases: [(Camera, Light, Option<Table>, u32); 8] = [
+        (camera, light(), Some(t), 2),
+        (camera, light(), Some(tinted), 2),
+        (moved, light(), Some(t), 2),
+        (camera, dimmer, Some(t), 2),
+        (camera, light(), None, 2),
+        (camera, light(), Some(t), 1),
+        (zero, light(), Some(t), 2),
+        (camera, light(), Some(t), 2),
+    ];
+    let mut r = Renderer::new();
+    for (k, (c, l, tb, ss)) in cases.iter().enumerate() {
+        let opts = RenderOptions {
+            supersample: *ss,
+            noise_seed: k as u64,
+            ..o
+        };
+        let got = r.render(c, l, tb.as_ref(), &items, &opts);
+        assert_eq!(got, render(c, l, tb.as_ref(), &items, &opts), "case {k}");
+    }
+    // The nudged inputs really are different scenes.
+    let quiet = RenderOptions {
+        noise_std: 0.0,
+        ..o
+    };
+    let a = r.render(&camera, &light(), Some(&t), &items, &quiet);
+    let b = r.render(&moved, &light(), Some(&t), &items, &quiet);
+    assert_ne!(a.rgb, b.rgb);
+    assert_eq!(a, render(&camera, &light(), Some(&t), &items, &quiet));
+}
+
+/// The benchmark's scene (`benches/sim.rs`), rendered `n` times at `size`²;
+/// returns an FNV-1a hash of every frame's bytes and ids.
+fn bench_scene_hash(size: u32, n: usize) -> u64 {
+    let spec = crate::SceneSpec::for_task(
+        asor_proto::TaskSpec::PAPER[0],
+        crate::Clutter { min: 3, max: 3 },
+        11,
+    )
+    .expect("scene");
+    let mut sim = crate::Sim::new(&spec, crate::SimConfig::default());
+    let mut h = 0xcbf2_9ce4_8422_2325u64;
+    for _ in 0..n {
+        let f = std::hint::black_box(sim.render(size));
+        for b in f
+            .rgb
+            .iter()
+            .copied()
+            .chain(f.ids.iter().flat_map(|i| i.to_le_bytes()))
+        {
+            h = (h ^ b as u64).wrapping_mul(0x0100_0000_01b3);
+        }
+    }
+    h
+}
+
+/// Instruction-count probes for callgrind (`--toggle-collect` on
+/// `Renderer::render`): twenty frames of the benchmark scene. They print
+/// the frames' hash, to compare outputs across changes.
+#[test]
+#[ignore]
+fn probe_bench_scene_64() {
+    println!("hash64 {:016x}", bench_scene_hash(64, 20));
+}
+
+#[test]
+#[ignore]
+fn probe_bench_scene_128() {
+    println!("hash128 {:016x}", bench_scene_hash(128, 20));
+}

@@ -49,6 +49,17 @@ pub struct Summary {
     pub failures: usize,
 }
 
+impl Summary {
+    /// A still set of `count` frames.
+    fn stills(count: usize) -> Summary {
+        Summary {
+            written: count,
+            frames: count,
+            failures: 0,
+        }
+    }
+}
+
 fn objects_of(spec: &SceneSpec) -> Vec<SceneObject> {
     spec.objects.iter().map(scene_object).collect()
 }
@@ -183,11 +194,7 @@ pub fn record_empty(
         progress(i as u64 + 1, count as u64);
     }
     w.finish()?;
-    Ok(Summary {
-        written: count,
-        frames: count,
-        failures: 0,
-    })
+    Ok(Summary::stills(count))
 }
 
 fn label(task: Option<TaskSpec>, sim: &Sim, spec: &SceneSpec) -> StillLabel {
@@ -231,11 +238,7 @@ pub fn record_real_clutter(
         progress(i as u64 + 1, count as u64);
     }
     w.finish()?;
-    Ok(Summary {
-        written: count,
-        frames: count,
-        failures: 0,
-    })
+    Ok(Summary::stills(count))
 }
 
 /// Renders the cut-out of `kind` at grid cell `cell`: the object alone under

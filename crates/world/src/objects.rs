@@ -130,6 +130,15 @@ impl ObjectKind {
         }
     }
 
+    /// Angular damping: the foam dumbbell's round bells would otherwise roll
+    /// away from the slightest touch, which real foam does not.
+    pub fn angular_damping(&self) -> f32 {
+        match self.shape {
+            Shape::Dumbbell => 6.0,
+            _ => 0.6,
+        }
+    }
+
     /// Surface appearance.
     pub fn material(&self) -> Material {
         let albedo = match self.colour {

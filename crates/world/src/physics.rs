@@ -198,7 +198,7 @@ impl Physics {
                         .pose(to_rapier(pose))
                         .can_sleep(false)
                         .linear_damping(0.3)
-                        .angular_damping(0.6),
+                        .angular_damping(kind.angular_damping()),
                     object_collider(kind),
                 )
             })

@@ -169,8 +169,8 @@ impl ObjectKind {
         let [hx, hy, hz] = self.half_extents();
         match self.shape {
             Shape::Plate => {
-                let floor = Mesh::cylinder(PLATE_R - PLATE_WALL, PLATE_FLOOR / 2.0, 20);
-                let rim = Mesh::ring(PLATE_R, PLATE_R - PLATE_WALL, PLATE_H / 2.0, 20);
+                let floor = Mesh::cylinder(PLATE_R - PLATE_WALL, PLATE_FLOOR / 2.0, 16);
+                let rim = Mesh::ring(PLATE_R, PLATE_R - PLATE_WALL, PLATE_H / 2.0, 16);
                 Mesh::merge(&[
                     (&floor, at([0.0, 0.0, -PLATE_H / 2.0 + PLATE_FLOOR / 2.0])),
                     (&rim, Pose::IDENTITY),
@@ -179,9 +179,9 @@ impl ObjectKind {
             Shape::Box | Shape::QrBox => Mesh::cuboid([hx, hy, hz]),
             Shape::BubbleWrap => Mesh::cuboid([hx, hy, hz]),
             Shape::Towel => Mesh::towel([hx, hy, hz], 3),
-            Shape::Bowl => Mesh::bowl(BOWL_RIM, BOWL_BASE, BOWL_H, BOWL_WALL, 18),
+            Shape::Bowl => Mesh::bowl(BOWL_RIM, BOWL_BASE, BOWL_H, BOWL_WALL, 14),
             Shape::Dumbbell => Mesh::dumbbell(DB_BAR_HALF, DB_BAR_R, DB_BELL_R, DB_BELL_HALF, 12),
-            Shape::Ring => Mesh::ring(RING_OUT, RING_IN, RING_H / 2.0, 20),
+            Shape::Ring => Mesh::ring(RING_OUT, RING_IN, RING_H / 2.0, 16),
         }
     }
 

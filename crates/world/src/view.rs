@@ -124,7 +124,7 @@ pub struct ArmMeshes {
 impl ArmMeshes {
     /// Builds the meshes from the link dimensions the physics uses.
     pub fn new() -> ArmMeshes {
-        let base = Mesh::cylinder(links::BASE_RADIUS, crate::arm::BASE_HEIGHT / 2.0, 16);
+        let base = Mesh::cylinder(links::BASE_RADIUS, crate::arm::BASE_HEIGHT / 2.0, 12);
         ArmMeshes {
             base,
             humerus: Mesh::cuboid(links::HUMERUS_HALF),

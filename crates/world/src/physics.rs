@@ -117,11 +117,9 @@ pub fn link_poses(f: &ArmFrames) -> LinkPoses {
     let close = axis * cr + g_nrm * sr;
     let g_z = -axis * sr + g_nrm * cr;
     let tool = v3(f.tool);
-    let wrist = v3(f.wrist);
     let finger_c = tool - g_dir * (links::FINGER_HALF[1] - links::FINGERTIP_BEYOND);
     let off = f.gap / 2.0 + links::FINGER_HALF[0];
     let palm_c = finger_c - g_dir * (links::FINGER_HALF[1] + links::PALM_HALF[1]);
-    let _ = wrist;
     LinkPoses {
         base: frame_pose(Vector::new(0.0, 0.0, BASE_HEIGHT / 2.0), axis, out, up),
         humerus: seg(f.shoulder, f.elbow, f.humerus_pitch),

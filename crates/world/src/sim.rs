@@ -143,7 +143,8 @@ impl Sim {
     /// Sets new servo targets. Channels outside their safe range keep their
     /// previous target; returns how many channels were refused.
     pub fn command(&mut self, pulses: &Pulses) -> usize {
-        let mut cur = self.target.to_pulses().0;
+        let old = self.target.to_pulses().0;
+        let mut cur = old;
         let mut refused = 0;
         for ch in 0..CHANNELS {
             let (lo, _, hi) = SAFE_RANGE[ch];
@@ -161,7 +162,6 @@ impl Sim {
         // commands do not drift by rounding.
         let mut t = self.target.to_array();
         let n = next.to_array();
-        let old = self.target.to_pulses().0;
         for ch in 0..CHANNELS {
             if cur[ch] != old[ch] {
                 t[ch] = n[ch];

@@ -4,5 +4,6 @@
 mod cli;
 mod crash;
 mod expert;
+mod learn;
 mod premise;
 mod rrd;

@@ -6,17 +6,19 @@ use std::process::{Child, Command, Output};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
-/// Path of the `asor` binary of this build profile, building it if needed.
+/// Path of the `asor` binary of this build profile, built (once per test
+/// process) so the tests never run a stale binary: `cargo test` does not
+/// rebuild another package's binaries by itself.
 pub fn asor_bin() -> PathBuf {
-    let exe = std::env::current_exe().expect("test executable path");
-    // target/<profile>/deps/it-<hash> -> target/<profile>/asor
-    let profile_dir = exe
-        .parent()
-        .and_then(Path::parent)
-        .expect("target profile dir")
-        .to_path_buf();
-    let bin = profile_dir.join(format!("asor{}", std::env::consts::EXE_SUFFIX));
-    if !bin.exists() {
+    static BIN: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    BIN.get_or_init(|| {
+        let exe = std::env::current_exe().expect("test executable path");
+        // target/<profile>/deps/it-<hash> -> target/<profile>/asor
+        let profile_dir = exe
+            .parent()
+            .and_then(Path::parent)
+            .expect("target profile dir")
+            .to_path_buf();
         let mut cmd = Command::new(env!("CARGO"));
         cmd.args(["build", "-p", "asor-cli", "--bin", "asor"]);
         if profile_dir.file_name().is_some_and(|n| n == "release") {
@@ -26,8 +28,9 @@ pub fn asor_bin() -> PathBuf {
             .status()
             .expect("running cargo build for the asor binary");
         assert!(status.success(), "building the asor binary failed");
-    }
-    bin
+        profile_dir.join(format!("asor{}", std::env::consts::EXE_SUFFIX))
+    })
+    .clone()
 }
 
 /// A fresh, empty scratch directory, unique per test and process.

@@ -2,11 +2,15 @@
 //! Rerun, checking the expert, importing the authors' data, and measuring the
 //! pasted-versus-rendered gap ASOR relies on.
 
+pub mod evaluate;
 pub mod expert_check;
 pub mod frames;
+pub mod inspect;
+pub mod policy;
 pub mod premise;
 pub mod record;
 pub mod rrd;
+pub mod train;
 
 use anyhow::{Context, Result, bail};
 use asor_proto::TaskSpec;
@@ -60,6 +64,101 @@ enum Command {
         #[command(subcommand)]
         command: SimCommand,
     },
+    /// Train one method's networks on a data directory (as `quickstart` lays it out).
+    Train(TrainArgs),
+    /// Run trained checkpoints closed-loop in the simulator and tabulate success.
+    Eval(EvalArgs),
+    /// Picture what a checkpoint's vision sees: frame, attention, masked frame, reconstruction.
+    Inspect {
+        /// Run or checkpoint directory.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// Data directory (real-clutter/ and demos-clean/).
+        #[arg(long)]
+        data: PathBuf,
+        /// PNG to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// Frames of each kind.
+        #[arg(long, default_value_t = 4)]
+        rows: usize,
+    },
+}
+
+/// `asor train`.
+#[derive(Debug, clap::Args)]
+struct TrainArgs {
+    /// no-attention, tfa, asor-ia or asor-ea.
+    #[arg(long, default_value = "asor-ea")]
+    method: String,
+    /// Network size: cpu (64², trains here), paper (128², the authors' widths) or tiny (tests).
+    #[arg(long, default_value = "cpu")]
+    config: String,
+    /// Data directory: demos-clean/, empty/, cutouts/, real-clutter/.
+    #[arg(long)]
+    data: Option<PathBuf>,
+    /// Run directory (checkpoint/, train.rrd, metrics.csv).
+    #[arg(long)]
+    out: PathBuf,
+    /// Joint training steps.
+    #[arg(long)]
+    steps: Option<u64>,
+    /// Motor fine-tuning steps on cached latents afterwards.
+    #[arg(long)]
+    motor_steps: Option<u64>,
+    /// Sequences per batch.
+    #[arg(long, default_value_t = 2)]
+    seqs: usize,
+    /// Learning rate (all networks but D).
+    #[arg(long, default_value_t = 2e-4)]
+    lr: f64,
+    /// Discriminator learning rate.
+    #[arg(long, default_value_t = 2e-4)]
+    dis_lr: f64,
+    /// Seed.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Steps between checkpoints.
+    #[arg(long, default_value_t = 250)]
+    checkpoint_every: u64,
+    /// Steps between logged pictures.
+    #[arg(long, default_value_t = 100)]
+    image_every: u64,
+    /// Continue the run in --out exactly where its checkpoint left off.
+    #[arg(long)]
+    resume: bool,
+}
+
+/// `asor eval`.
+#[derive(Debug, clap::Args)]
+struct EvalArgs {
+    /// Run or checkpoint directories, comma separated (one report each, plus a comparison).
+    #[arg(long)]
+    checkpoint: String,
+    /// `all`, or task sentences separated by commas.
+    #[arg(long, default_value = "all")]
+    tasks: String,
+    /// Clutter conditions separated by commas.
+    #[arg(long, default_value = "none,2-3")]
+    clutter: String,
+    /// Trials per task and clutter condition.
+    #[arg(long, default_value_t = 20)]
+    trials: usize,
+    /// Seed.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Output directory for the tables and the chart.
+    #[arg(long)]
+    out: PathBuf,
+    /// Record the first N trials of each cell to .rrd files under OUT/rrd.
+    #[arg(long, default_value_t = 0)]
+    record: usize,
+    /// Worker threads (0: one per core).
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
+    /// Time limit per trial in simulated seconds.
+    #[arg(long, default_value_t = 120.0)]
+    max_seconds: f32,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -254,7 +353,101 @@ pub fn run(args: impl IntoIterator<Item = OsString>) -> Result<()> {
             episodes,
         } => quickstart(&out, size, episodes),
         Command::Sim { command } => sim(command),
+        Command::Train(a) => train_cmd(a),
+        Command::Eval(a) => eval_cmd(a),
+        Command::Inspect {
+            checkpoint,
+            data,
+            out,
+            rows,
+        } => {
+            let ck = evaluate::resolve_checkpoint(&checkpoint)?;
+            inspect::inspect(&ck, &data, &out, rows, 2)?;
+            println!("wrote {}", out.display());
+            Ok(())
+        }
     }
+}
+
+fn train_cmd(a: TrainArgs) -> Result<()> {
+    let cl = command_line();
+    let plan = match &a.data {
+        Some(data) => {
+            let method: asor_model::Method = a.method.parse()?;
+            let mut p = train::default_plan(method, &a.config, data)?;
+            p.seqs = a.seqs;
+            p.lr = a.lr;
+            p.dis_lr = a.dis_lr;
+            p.seed = a.seed;
+            p.checkpoint_every = a.checkpoint_every.max(1);
+            p.image_every = a.image_every.max(1);
+            if let Some(s) = a.steps {
+                p.steps = s;
+            }
+            if let Some(s) = a.motor_steps {
+                p.motor_steps = s;
+            }
+            Some(p)
+        }
+        None if a.resume => None,
+        None => bail!("--data is required for a new run"),
+    };
+    if a.resume && plan.is_none() && (a.steps.is_some() || a.motor_steps.is_some()) {
+        bail!("--resume with new --steps also needs the run's --data and settings");
+    }
+    let pb = bar("train");
+    let t = Instant::now();
+    let ck = train::train(&a.out, plan, a.resume, &cl, &mut |done, total, msg| {
+        pb.set_length(total);
+        pb.set_position(done);
+        pb.set_message(msg.to_owned());
+    })?;
+    pb.finish_and_clear();
+    println!(
+        "checkpoint: {} ({:.0} s)",
+        ck.display(),
+        t.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+fn eval_cmd(a: EvalArgs) -> Result<()> {
+    let tasks = parse_tasks(&a.tasks)?;
+    let clutter = a
+        .clutter
+        .split(',')
+        .map(|c| parse_clutter(c.trim()))
+        .collect::<Result<Vec<_>>>()?;
+    let dirs: Vec<PathBuf> = a
+        .checkpoint
+        .split(',')
+        .map(|p| PathBuf::from(p.trim()))
+        .collect();
+    let plan = evaluate::EvalPlan {
+        tasks,
+        clutter,
+        trials: a.trials,
+        seed: a.seed,
+        record: a.record,
+        threads: a.threads,
+        max_seconds: a.max_seconds,
+    };
+    let pb = bar("eval");
+    let reports = evaluate::run(&dirs, &plan, &a.out, &|done, total| {
+        pb.set_length(total as u64);
+        pb.set_position(done as u64);
+    })?;
+    pb.finish_and_clear();
+    for r in &reports {
+        for (clutter, tally) in &r.overall {
+            println!(
+                "{}: {clutter}: {}/{} succeeded",
+                r.policy, tally.successes, tally.trials
+            );
+        }
+    }
+    println!("tables and chart: {}", a.out.display());
+    Ok(())
 }
 
 fn sim(command: SimCommand) -> Result<()> {

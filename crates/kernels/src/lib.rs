@@ -28,7 +28,7 @@ pub use conv::{
     Conv2d, ConvCfg, ConvTranspose2d, conv_transpose2d, conv_transpose2d_act, conv2d, conv2d_act,
 };
 pub use ops::{batch_norm, batch_norm_act, leaky_relu};
-pub use optim::AdamW;
+pub use optim::{AdamW, AdamWState};
 
 /// Errors raised by the kernels (surfaced to candle as `candle_core::Error::Wrapped`).
 #[derive(Debug, thiserror::Error)]

@@ -24,6 +24,7 @@ pub struct AdamW {
     slow: candle_nn::AdamW,
     params: ParamsAdamW,
     step_t: usize,
+    slow_len: usize,
 }
 
 struct Step<'a> {
@@ -102,8 +103,10 @@ impl Optimizer for AdamW {
                 (v, vec![0f32; n], vec![0f32; n])
             })
             .collect();
+        let slow_len = slow.len();
         Ok(Self {
             fast,
+            slow_len,
             slow: candle_nn::AdamW::new(slow, params.clone())?,
             params,
             step_t: 0,
@@ -142,5 +145,58 @@ impl Optimizer for AdamW {
     fn set_learning_rate(&mut self, lr: f64) {
         self.params.lr = lr;
         self.slow.set_learning_rate(lr);
+    }
+}
+
+/// The optimiser's resumable state: the step count and, per fast
+/// variable in construction order, the first and second moments.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AdamWState {
+    /// Steps taken.
+    pub step: usize,
+    /// `(m, v)` per variable, in the order the variables were given.
+    pub moments: Vec<(Vec<f32>, Vec<f32>)>,
+}
+
+impl AdamW {
+    /// The state needed to continue exactly where this optimiser is.
+    /// Variables on other devices (the candle fallback) are not covered:
+    /// that is an error.
+    pub fn export_state(&self) -> Result<AdamWState> {
+        if self.slow_len > 0 {
+            return Err(candle_core::Error::wrap(KernelError::Internal(
+                "optimizer state export covers CPU f32 variables only",
+            )));
+        }
+        Ok(AdamWState {
+            step: self.step_t,
+            moments: self
+                .fast
+                .iter()
+                .map(|(_, m, v)| (m.clone(), v.clone()))
+                .collect(),
+        })
+    }
+
+    /// Restores a state exported from an optimiser over the same variables
+    /// (same order and sizes).
+    pub fn import_state(&mut self, state: AdamWState) -> Result<()> {
+        if state.moments.len() != self.fast.len()
+            || state
+                .moments
+                .iter()
+                .zip(&self.fast)
+                .any(|((m, v), (_, m0, _))| m.len() != m0.len() || v.len() != m0.len())
+        {
+            return Err(candle_core::Error::wrap(KernelError::Shape(
+                "optimizer state does not match the variables",
+            )));
+        }
+        self.step_t = state.step;
+        for ((m, v), (_, m0, v0)) in state.moments.into_iter().zip(&mut self.fast) {
+            *m0 = m;
+            *v0 = v;
+        }
+        Ok(())
     }
 }

@@ -275,6 +275,41 @@ impl Pulses {
         let j = self.0.map(|p| f32::from(p) / 2000.0);
         [open, j[0], j[1], j[2], j[3], j[4], 0.0]
     }
+
+    /// Gripper pulse the expert commands when open (grip 1.0).
+    pub const GRIPPER_OPEN: u16 = 1000;
+    /// Gripper pulse the expert commands when closed (grip 0.0).
+    pub const GRIPPER_CLOSED: u16 = 2400;
+
+    /// The inverse of [`Pulses::to_dataset_row`]: servo pulses from the
+    /// authors' row `[open flag, joint1..joint6]` as a policy predicts it.
+    ///
+    /// Joints 1–5 become `round(value · 2000)` µs (clamped to the `u16`
+    /// range; the simulator refuses channels outside their safe range).
+    /// The open flag is thresholded at 0.5, as the expert's gripper is
+    /// binary: at least 0.5 gives [`Pulses::GRIPPER_OPEN`] (1000 µs, grip 1),
+    /// less gives [`Pulses::GRIPPER_CLOSED`] (2400 µs, grip 0). joint6 is
+    /// ignored (always 0 in the data). Returns `None` when any of the seven
+    /// values is not finite.
+    pub fn from_dataset_row(row: &[f32; 7]) -> Option<Pulses> {
+        if !row.iter().all(|v| v.is_finite()) {
+            return None;
+        }
+        let j = |v: f32| (v * 2000.0).round().clamp(0.0, f32::from(u16::MAX)) as u16;
+        let gripper = if row[0] >= 0.5 {
+            Pulses::GRIPPER_OPEN
+        } else {
+            Pulses::GRIPPER_CLOSED
+        };
+        Some(Pulses([
+            j(row[1]),
+            j(row[2]),
+            j(row[3]),
+            j(row[4]),
+            j(row[5]),
+            gripper,
+        ]))
+    }
 }
 
 /// World-frame positions and orientations of the arm's links.
@@ -375,6 +410,37 @@ mod tests {
             Pulses([599, 1500, 1250, 1500, 1350, 2400]).first_unsafe(),
             Some(0)
         );
+    }
+
+    #[test]
+    fn dataset_rows_round_trip_to_pulses() {
+        // Every pulse a servo can take, with the expert's two gripper states.
+        for p in 0..=3000u16 {
+            for (open, grip) in [(1.0, 1.0f32), (0.0, 0.0)] {
+                let g = Joints {
+                    grip,
+                    ..Joints::home()
+                }
+                .to_pulses()
+                .0[5];
+                assert_eq!(g, if open > 0.5 { Pulses::GRIPPER_OPEN } else { Pulses::GRIPPER_CLOSED });
+                let pulses = Pulses([p, 1500, 3000 - p, p / 2 + 600, 2400 - p / 3, g]);
+                let row = pulses.to_dataset_row(open);
+                assert_eq!(Pulses::from_dataset_row(&row), Some(pulses), "{row:?}");
+            }
+        }
+        // The open flag is thresholded; out-of-range joints pass through for the sim to refuse.
+        let p = Pulses::from_dataset_row(&[0.49, 0.75, 0.75, 0.625, 0.75, 0.675, 0.0]).unwrap();
+        assert_eq!(p.0, [1500, 1500, 1250, 1500, 1350, Pulses::GRIPPER_CLOSED]);
+        let p = Pulses::from_dataset_row(&[0.5, -1.0, 40.0, 0.0, 1.2, 0.3, 9.0]).unwrap();
+        assert_eq!(p.0, [0, u16::MAX, 0, 2400, 600, Pulses::GRIPPER_OPEN]);
+        for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+            for i in 0..7 {
+                let mut row = [1.0, 0.75, 0.75, 0.625, 0.75, 0.675, 0.0];
+                row[i] = bad;
+                assert_eq!(Pulses::from_dataset_row(&row), None);
+            }
+        }
     }
 
     #[test]

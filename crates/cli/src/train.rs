@@ -1,0 +1,655 @@
+//! `asor train`: trains one method's networks on a data directory, with
+//! a Rerun recording of the losses and pictures, atomic checkpoints, and an
+//! exact `--resume`.
+//!
+//! Exactness of a resume rests on three things: batch `k` is a pure
+//! function of (data, sampler config, seed, k) (`asor_augment::Sampler`),
+//! the reparameterisation noise of step `k` comes from `Rng::derive(seed,
+//! k)`, and the checkpoint holds the optimisers' moments next to the
+//! weights and running statistics.
+
+use std::collections::HashMap;
+use std::fs;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use asor_augment::{Batch, LiveClutter, Preprocess, Sampler, SamplerConfig, Sources};
+use asor_kernels::{AdamW, AdamWState};
+use asor_model::{
+    AsorModel, DIS_PREFIX, Method, Mode, ModelConfig, Stream, TrainBatch, checkpoint, class_labels,
+    streams_for, task_tensors,
+};
+use asor_world::Rng;
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{Optimizer, ParamsAdamW, VarMap};
+use serde::{Deserialize, Serialize};
+
+use crate::rrd::APP_ID;
+
+/// Everything that defines a training run; stored in the checkpoint so a
+/// resume continues with the same settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainPlan {
+    /// The network configuration.
+    pub model: ModelConfig,
+    /// The data directory (laid out as `asor quickstart` writes it).
+    pub data: PathBuf,
+    /// Joint (vision + motor) training steps.
+    pub steps: u64,
+    /// Sequences per batch (each of `model.seq_len` frames, per stream).
+    pub seqs: usize,
+    /// Learning rate of the attention, encoder, generator and motor networks.
+    pub lr: f64,
+    /// Learning rate of the discriminator.
+    pub dis_lr: f64,
+    /// Weight decay of both optimisers.
+    pub weight_decay: f64,
+    /// The seed of everything random in the run.
+    pub seed: u64,
+    /// Steps between checkpoints.
+    pub checkpoint_every: u64,
+    /// Steps between logged losses.
+    pub log_every: u64,
+    /// Steps between logged pictures.
+    pub image_every: u64,
+    /// Motor fine-tuning steps on cached latents after the joint training.
+    pub motor_steps: u64,
+    /// Motor fine-tuning learning rate (the authors' 1e-3).
+    pub motor_lr: f64,
+    /// Augmented copies per demonstration for the motor fine-tuning (ASOR methods).
+    pub motor_copies: usize,
+}
+
+/// What the checkpoint's `trainer.json` holds.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct TrainerState {
+    plan: TrainPlan,
+    step: u64,
+    motor_done: bool,
+    wall_seconds: f64,
+    command_lines: Vec<String>,
+}
+
+const TRAINER_FILE: &str = "trainer.json";
+const OPT_NET_FILE: &str = "optimizer-net.safetensors";
+const OPT_DIS_FILE: &str = "optimizer-dis.safetensors";
+/// The checkpoint directory inside a run directory.
+pub const CHECKPOINT_DIR: &str = "checkpoint";
+
+/// A progress callback: (done, total, message).
+pub type Progress<'a> = &'a mut dyn FnMut(u64, u64, &str);
+
+/// The training inputs of a batch as tensors.
+pub fn to_tensors(
+    b: &Batch,
+    cfg: &ModelConfig,
+    seqs: usize,
+    seed: u64,
+    step: u64,
+    dev: &Device,
+) -> Result<TrainBatch> {
+    let n = seqs * cfg.seq_len;
+    let s = cfg.size;
+    let streams = streams_for(cfg);
+    let img = |v: &Vec<f32>| Tensor::from_slice(v, (n, 3, s, s), dev);
+    let mut images = Vec::new();
+    for st in &streams {
+        let data = match st {
+            Stream::D => &b.d,
+            Stream::Da => &b.da,
+            Stream::Ea => &b.ea,
+            Stream::Eac => &b.eac,
+            Stream::Rc => &b.rc,
+        };
+        images.push((*st, img(data)?));
+    }
+    let (task13, task17) = task_tensors(&b.tasks, dev)?;
+    let (shape, colour) = class_labels(&b.tasks, dev)?;
+    let joints: Vec<f32> = b.joints.iter().flatten().copied().collect();
+    let mut rng = Rng::derive(seed ^ 0x6e6f_6973_65, step);
+    let mut normal = |k: usize| -> Vec<f32> { (0..k).map(|_| rng.normal()).collect() };
+    let noise = normal(streams.len() * n * cfg.dz);
+    let prior = normal(n * cfg.dz);
+    Ok(TrainBatch {
+        images,
+        task13,
+        task17,
+        shape,
+        colour,
+        joints: Tensor::from_vec(joints, (seqs, cfg.seq_len, 7), dev)?,
+        noise: Tensor::from_vec(noise, (streams.len() * n, cfg.dz), dev)?,
+        prior_z: Tensor::from_vec(prior, (n, cfg.dz), dev)?,
+    })
+}
+
+/// A trainable model: seeded initial weights, or a checkpoint's.
+pub fn init_model(
+    cfg: &ModelConfig,
+    seed: u64,
+    from: Option<&Path>,
+    dev: &Device,
+) -> Result<(VarMap, AsorModel)> {
+    let (varmap, model) = checkpoint::trainable(cfg, None, dev)?;
+    match from {
+        Some(dir) => {
+            let mut vm = varmap.clone();
+            vm.load(checkpoint::weights_path(dir))
+                .with_context(|| format!("loading {}", dir.display()))?;
+        }
+        None => seed_weights(&varmap, seed)?,
+    }
+    Ok((varmap, model))
+}
+
+/// Draws every weight matrix / kernel (the variables candle initialised
+/// from Normal(0.02)) again from the run's seed, so a seed means the same
+/// initial network (candle's CPU generator cannot be seeded). Each
+/// variable's values come from a generator derived from its name, so they
+/// do not depend on construction order.
+fn seed_weights(vm: &VarMap, seed: u64) -> Result<()> {
+    let data = vm.data().lock().expect("varmap lock");
+    for (name, var) in data.iter() {
+        if !name.ends_with("weight") {
+            continue;
+        }
+        let tag = name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+            (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3)
+        });
+        let mut rng = Rng::derive(seed, tag);
+        let n = var.elem_count();
+        let v: Vec<f32> = (0..n)
+            .map(|_| rng.normal() * asor_model::layers::INIT_STD as f32)
+            .collect();
+        var.set(&Tensor::from_vec(v, var.shape(), var.device())?)?;
+    }
+    Ok(())
+}
+
+/// The trainable variables, sorted by name: (everything but D, D).
+fn split_vars(vm: &VarMap) -> (Vec<Var>, Vec<Var>) {
+    let data = vm.data().lock().expect("varmap lock");
+    let mut names: Vec<&String> = data.keys().filter(|k| !k.contains("running_")).collect();
+    names.sort();
+    let mut net = Vec::new();
+    let mut dis = Vec::new();
+    for k in names {
+        if k.starts_with(DIS_PREFIX) {
+            dis.push(data[k].clone());
+        } else {
+            net.push(data[k].clone());
+        }
+    }
+    (net, dis)
+}
+
+fn optimizer(vars: Vec<Var>, lr: f64, wd: f64) -> Result<AdamW> {
+    Ok(AdamW::new(
+        vars,
+        ParamsAdamW {
+            lr,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            weight_decay: wd,
+        },
+    )?)
+}
+
+fn state_bytes(st: &AdamWState) -> Result<Vec<u8>> {
+    let mut map: HashMap<String, Tensor> = HashMap::new();
+    map.insert("step".into(), Tensor::new(&[st.step as u32], &Device::Cpu)?);
+    for (i, (m, v)) in st.moments.iter().enumerate() {
+        map.insert(
+            format!("m.{i:05}"),
+            Tensor::from_slice(m, m.len(), &Device::Cpu)?,
+        );
+        map.insert(
+            format!("v.{i:05}"),
+            Tensor::from_slice(v, v.len(), &Device::Cpu)?,
+        );
+    }
+    let tmp = std::env::temp_dir().join(format!(
+        "asor-opt-{}-{}.safetensors",
+        std::process::id(),
+        st.moments.len()
+    ));
+    candle_core::safetensors::save(&map, &tmp)?;
+    let bytes = fs::read(&tmp)?;
+    let _ = fs::remove_file(&tmp);
+    Ok(bytes)
+}
+
+fn read_state(path: &Path) -> Result<AdamWState> {
+    let map = candle_core::safetensors::load(path, &Device::Cpu)
+        .with_context(|| format!("reading optimizer state {}", path.display()))?;
+    let step = map
+        .get("step")
+        .context("optimizer state without a step")?
+        .to_vec1::<u32>()?[0] as usize;
+    let mut moments = Vec::new();
+    for i in 0.. {
+        let (Some(m), Some(v)) = (map.get(&format!("m.{i:05}")), map.get(&format!("v.{i:05}")))
+        else {
+            break;
+        };
+        moments.push((m.to_vec1::<f32>()?, v.to_vec1::<f32>()?));
+    }
+    Ok(AdamWState { step, moments })
+}
+
+/// Trains a run in `out` (a new run, or `resume` an existing one).
+pub fn train(
+    out: &Path,
+    plan: Option<TrainPlan>,
+    resume: bool,
+    command_line: &str,
+    progress: Progress,
+) -> Result<PathBuf> {
+    let dev = Device::Cpu;
+    let ck = out.join(CHECKPOINT_DIR);
+    let (mut state, from) = if resume {
+        let path = ck.join(TRAINER_FILE);
+        let text = fs::read_to_string(&path)
+            .with_context(|| format!("--resume: no checkpoint at {}", path.display()))?;
+        let mut st: TrainerState =
+            serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+        if let Some(p) = plan {
+            // Only the step budgets may grow on a resume.
+            let mut same = p.clone();
+            same.steps = st.plan.steps;
+            same.motor_steps = st.plan.motor_steps;
+            if same != st.plan {
+                bail!(
+                    "--resume: the run in {} was started with other settings; only --steps and --motor-steps may change",
+                    out.display()
+                );
+            }
+            if p.steps < st.step {
+                bail!(
+                    "--resume: --steps {} is below the {} steps already done",
+                    p.steps,
+                    st.step
+                );
+            }
+            if p.steps > st.plan.steps || p.motor_steps != st.plan.motor_steps {
+                st.motor_done = st.motor_done
+                    && p.steps == st.plan.steps
+                    && p.motor_steps == st.plan.motor_steps;
+            }
+            st.plan.steps = p.steps;
+            st.plan.motor_steps = p.motor_steps;
+        }
+        st.command_lines.push(command_line.to_string());
+        (st, Some(ck.clone()))
+    } else {
+        let Some(p) = plan else {
+            bail!("no training plan")
+        };
+        if out.exists() && fs::read_dir(out)?.next().is_some() {
+            bail!(
+                "{} is not empty (use --resume to continue the run there)",
+                out.display()
+            );
+        }
+        (
+            TrainerState {
+                plan: p,
+                step: 0,
+                motor_done: false,
+                wall_seconds: 0.0,
+                command_lines: vec![command_line.to_string()],
+            },
+            None,
+        )
+    };
+    let plan = state.plan.clone();
+    let cfg = plan.model.clone();
+    cfg.validate()?;
+    // Bad data stops here, before any training.
+    let sources = Sources::open(&plan.data)
+        .with_context(|| format!("opening the training data {}", plan.data.display()))?;
+    if sources.image_size() as usize != cfg.size {
+        bail!(
+            "the data in {} is {}x{} but the {} model takes {}x{}",
+            plan.data.display(),
+            sources.image_size(),
+            sources.image_size(),
+            cfg.method,
+            cfg.size,
+            cfg.size
+        );
+    }
+    let scfg = SamplerConfig {
+        size: cfg.size as u32,
+        seqs: plan.seqs,
+        seq_len: cfg.seq_len,
+        step_size: cfg.step_size,
+        distractors: (1, 2),
+        clutter_eac: (1, 2),
+        jitter_px: (cfg.size as i32 * 10) / 224,
+    };
+    let sampler = Sampler::new(sources, scfg, plan.seed).context("setting up the batch sampler")?;
+    fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+
+    let (varmap, model) = init_model(&cfg, plan.seed, from.as_deref(), &dev)?;
+    let (net_vars, dis_vars) = split_vars(&varmap);
+    let mut opt_net = optimizer(net_vars, plan.lr, plan.weight_decay)?;
+    let mut opt_dis = optimizer(dis_vars, plan.dis_lr, plan.weight_decay)?;
+    if let Some(dir) = &from {
+        opt_net.import_state(read_state(&dir.join(OPT_NET_FILE))?)?;
+        opt_dis.import_state(read_state(&dir.join(OPT_DIS_FILE))?)?;
+    }
+    let rrd_name = if state.step == 0 {
+        "train.rrd".to_string()
+    } else {
+        format!("train-from-{}.rrd", state.step)
+    };
+    let rec = rerun::RecordingStreamBuilder::new(APP_ID)
+        .recording_id(format!("train-{}-{}", cfg.method, plan.seed))
+        .save(out.join(&rrd_name))
+        .context("opening the training recording")?;
+    let mut metrics = fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(out.join("metrics.csv"))
+        .context("opening metrics.csv")?;
+    let t0 = Instant::now();
+    let wall_before = state.wall_seconds;
+    let save = |state: &TrainerState, opt_net: &AdamW, opt_dis: &AdamW| -> Result<()> {
+        let json = serde_json::to_vec_pretty(state)?;
+        checkpoint::save(
+            &ck,
+            &cfg,
+            &varmap,
+            &[
+                (TRAINER_FILE, json),
+                (OPT_NET_FILE, state_bytes(&opt_net.export_state()?)?),
+                (OPT_DIS_FILE, state_bytes(&opt_dis.export_state()?)?),
+            ],
+        )?;
+        Ok(())
+    };
+    let total = plan.steps + plan.motor_steps;
+    while state.step < plan.steps {
+        let k = state.step;
+        let batch = sampler
+            .batch(k)
+            .with_context(|| format!("building batch {k}"))?;
+        let tb = to_tensors(&batch, &cfg, plan.seqs, plan.seed, k, &dev)?;
+        let losses = model.losses(&tb)?;
+        let scalars = losses.scalars()?;
+        if let Some((name, v)) = scalars.iter().find(|(_, v)| !v.is_finite()) {
+            bail!("step {k}: loss {name} is {v}; stopping (the last checkpoint is intact)");
+        }
+        opt_net.step(&losses.net.backward()?)?;
+        opt_dis.step(&losses.dis.backward()?)?;
+        state.step += 1;
+        if k % plan.log_every == 0 || state.step == plan.steps {
+            rec.set_time_sequence("step", k as i64);
+            for (name, v) in &scalars {
+                rec.log(
+                    format!("loss/{name}"),
+                    &rerun::Scalars::single(f64::from(*v)),
+                )?;
+            }
+            let line: Vec<String> = scalars.iter().map(|(_, v)| format!("{v:.6}")).collect();
+            if k == 0 {
+                let head: Vec<&str> = scalars.iter().map(|(n, _)| *n).collect();
+                writeln!(metrics, "step,{}", head.join(","))?;
+            }
+            writeln!(metrics, "{k},{}", line.join(","))?;
+        }
+        if k % plan.image_every == 0 {
+            log_pictures(&rec, &model, &tb, k)?;
+        }
+        state.wall_seconds = wall_before + t0.elapsed().as_secs_f64();
+        if state.step % plan.checkpoint_every == 0 || state.step == plan.steps {
+            save(&state, &opt_net, &opt_dis)?;
+        }
+        let net = scalars[0].1;
+        progress(state.step, total, &format!("loss {net:.3}"));
+    }
+    if !state.motor_done && plan.motor_steps > 0 {
+        finetune_motor(&model, &varmap, &sampler, &plan, &rec, &mut |d, m| {
+            progress(plan.steps + d, total, m)
+        })?;
+        state.motor_done = true;
+        state.wall_seconds = wall_before + t0.elapsed().as_secs_f64();
+        save(&state, &opt_net, &opt_dis)?;
+    }
+    rec.flush_blocking()
+        .context("flushing the training recording")?;
+    Ok(ck)
+}
+
+/// Logs the first sequence's inputs, reconstructions and attention.
+fn log_pictures(
+    rec: &rerun::RecordingStream,
+    model: &AsorModel,
+    tb: &TrainBatch,
+    step: u64,
+) -> Result<()> {
+    rec.set_time_sequence("step", step as i64);
+    let cfg = model.config();
+    let s = cfg.size;
+    let zeros = Tensor::zeros((1, cfg.dz), DType::F32, model.device())?;
+    for (st, imgs) in &tb.images {
+        let x = imgs.narrow(0, 0, 1)?;
+        let v = model.vision(&x, &tb.task13.narrow(0, 0, 1)?, &zeros, Mode::Eval)?;
+        let name = format!("{st:?}").to_lowercase();
+        rec.log(format!("train/{name}/input"), &to_image(&x, s)?)?;
+        rec.log(
+            format!("train/{name}/reconstruction"),
+            &to_image(&v.generated.narrow(1, 0, 3)?, s)?,
+        )?;
+        if let (Some(a), Some(m)) = (&v.attention, &v.masked) {
+            rec.log(format!("train/{name}/masked"), &to_image(m, s)?)?;
+            let side = cfg.att_side();
+            let mask: Vec<f32> = a.mask.flatten_all()?.to_vec1()?;
+            let bytes: Vec<u8> = mask
+                .iter()
+                .map(|v| (v.clamp(0.0, 1.0) * 255.0) as u8)
+                .collect();
+            rec.log(
+                format!("train/{name}/attention"),
+                &rerun::Image::from_l8(bytes, [side as u32, side as u32]),
+            )?;
+        }
+    }
+    Ok(())
+}
+
+/// A `[1, 3, s, s]` tensor in [-1, 1] as a Rerun RGB image.
+fn to_image(x: &Tensor, s: usize) -> Result<rerun::Image> {
+    let v: Vec<f32> = x.flatten_all()?.to_vec1()?;
+    Ok(rerun::Image::from_rgb24(
+        chw_to_rgb(&v, s),
+        [s as u32, s as u32],
+    ))
+}
+
+/// CHW floats in [-1, 1] → interleaved RGB bytes.
+pub fn chw_to_rgb(v: &[f32], s: usize) -> Vec<u8> {
+    let mut out = vec![0u8; 3 * s * s];
+    for c in 0..3 {
+        for i in 0..s * s {
+            out[i * 3 + c] = (((v[c * s * s + i] + 1.0) * 127.5).clamp(0.0, 255.0)) as u8;
+        }
+    }
+    out
+}
+
+/// One demonstration as motor training data: latents every row, targets every row.
+struct MotorSeq {
+    task: asor_proto::TaskSpec,
+    z: Vec<Vec<f32>>,
+    joints: Vec<[f32; 7]>,
+}
+
+/// The authors' offline motor training (`train_lstm_reduction.py`): the
+/// vision networks are frozen, every demonstration frame (and, for the
+/// ASOR methods, augmented copies with synthetic distractors) is encoded
+/// once, and the motor network trains on whole episodes from their start,
+/// at every phase offset of `step_size`, so that at run time it can run a
+/// whole episode from a reset state.
+fn finetune_motor(
+    model: &AsorModel,
+    varmap: &VarMap,
+    sampler: &Sampler,
+    plan: &TrainPlan,
+    rec: &rerun::RecordingStream,
+    progress: &mut dyn FnMut(u64, &str),
+) -> Result<()> {
+    let cfg = model.config();
+    let dev = model.device().clone();
+    let pre = Preprocess {
+        size: cfg.size as u32,
+    };
+    let copies = if cfg.method.asor_streams() {
+        plan.motor_copies
+    } else {
+        0
+    };
+    let mut seqs: Vec<MotorSeq> = Vec::new();
+    let sources = sampler.sources();
+    let mut clutter = LiveClutter::new(sources.cutouts().clone(), (1, 2), plan.seed ^ 0x6d6f_746f);
+    let episodes = sources.episode_count();
+    for ei in 0..episodes {
+        let ep = sources.episode(ei).context("episode index")?;
+        let task = ep.meta().task;
+        let steps = ep.steps();
+        let mut frames = Vec::with_capacity(steps.len());
+        for i in 0..steps.len() {
+            frames.push(
+                ep.frame(i)
+                    .with_context(|| format!("episode {ei} frame {i}"))?,
+            );
+        }
+        for copy in 0..=copies {
+            if copy > 0 {
+                clutter.new_layout(Some(task));
+            }
+            let mut z = Vec::with_capacity(frames.len());
+            for chunk in frames.chunks(64) {
+                let mut x = Vec::with_capacity(chunk.len() * 3 * cfg.size * cfg.size);
+                for f in chunk {
+                    let mut f = f.clone();
+                    if copy > 0 {
+                        clutter.apply(&mut f);
+                    }
+                    x.extend(pre.chw(&f, (0, 0)));
+                }
+                let n = chunk.len();
+                let xt = Tensor::from_vec(x, (n, 3, cfg.size, cfg.size), &dev)?;
+                let (t13, _) = task_tensors(&vec![task; n], &dev)?;
+                let zeros = Tensor::zeros((n, cfg.dz), DType::F32, &dev)?;
+                let input = match model.attend(&xt, &t13, Mode::Eval)? {
+                    Some((_, masked)) => masked,
+                    None => xt,
+                };
+                let e = model.encode(&input, &t13, &zeros, Mode::Eval)?;
+                let m: Vec<Vec<f32>> = e.mean.to_vec2()?;
+                z.extend(m);
+            }
+            seqs.push(MotorSeq {
+                task,
+                z,
+                joints: steps.iter().map(|s| s.targets()).collect(),
+            });
+        }
+        progress(0, &format!("encoding demos {}/{episodes}", ei + 1));
+    }
+    // Sequences: (demo copy, phase offset) → rows offset, offset+step, …
+    let step = cfg.step_size;
+    let mut index: Vec<(usize, usize)> = Vec::new();
+    for (i, s) in seqs.iter().enumerate() {
+        for off in 0..step.min(s.z.len()) {
+            if (s.z.len() - off) / step >= 2 {
+                index.push((i, off));
+            }
+        }
+    }
+    if index.is_empty() {
+        bail!("no demonstration is long enough for the motor network");
+    }
+    let motor_vars: Vec<Var> = {
+        let data = varmap.data().lock().expect("varmap lock");
+        let mut names: Vec<&String> = data.keys().filter(|k| k.starts_with("mdn.")).collect();
+        names.sort();
+        names.into_iter().map(|k| data[k].clone()).collect()
+    };
+    let mut opt = optimizer(motor_vars, plan.motor_lr, plan.weight_decay)?;
+    let mut rng = Rng::derive(plan.seed ^ 0x6d6f_746f_72, 0);
+    let b = 16.min(index.len());
+    for it in 0..plan.motor_steps {
+        let picks: Vec<(usize, usize)> = (0..b).map(|_| index[rng.below(index.len())]).collect();
+        let lens: Vec<usize> = picks
+            .iter()
+            .map(|&(i, off)| (seqs[i].z.len() - off).div_ceil(step))
+            .collect();
+        let t_max = *lens.iter().max().expect("b > 0");
+        let tasks: Vec<asor_proto::TaskSpec> = picks.iter().map(|&(i, _)| seqs[i].task).collect();
+        let (_, t17) = task_tensors(&tasks, &dev)?;
+        let mut state = model.motor.zero_state(b, &dev)?;
+        let mut total = Tensor::zeros((), DType::F32, &dev)?;
+        let mut count = 0f64;
+        for t in 0..t_max - 1 {
+            let mut z: Vec<f32> = Vec::with_capacity(b * cfg.dz);
+            let mut y = Vec::with_capacity(b * 7);
+            let mut mask = Vec::with_capacity(b);
+            for (j, &(i, off)) in picks.iter().enumerate() {
+                let s = &seqs[i];
+                let live = t + 1 < lens[j];
+                let r = off + t * step;
+                let rn = if live { r + step } else { r };
+                let r = r.min(s.z.len() - 1);
+                let rn = rn.min(s.z.len() - 1);
+                z.extend(&s.z[r]);
+                y.extend(s.joints[rn]);
+                mask.push(if live { 1f32 } else { 0.0 });
+            }
+            let zt = Tensor::from_vec(z, (b, cfg.dz), &dev)?;
+            let yt = Tensor::from_vec(y, (b, 7), &dev)?;
+            let mix = model.motor.step(&t17, &zt, &mut state)?;
+            let live: f64 = mask.iter().map(|&m| f64::from(m)).sum();
+            let mt = Tensor::from_vec(mask, b, &dev)?;
+            total = (total + (mix.nll_rows(&yt)? * &mt)?.sum_all()?)?;
+            count += live;
+        }
+        let loss = (total / count.max(1.0))?;
+        let v = loss.to_scalar::<f32>()?;
+        if !v.is_finite() {
+            bail!("motor fine-tuning step {it}: loss is {v}");
+        }
+        opt.step(&loss.backward()?)?;
+        if it % plan.log_every == 0 {
+            rec.set_time_sequence("motor_step", it as i64);
+            rec.log("loss/motor_finetune", &rerun::Scalars::single(f64::from(v)))?;
+        }
+        progress(it + 1, &format!("motor nll {v:.3}"));
+    }
+    Ok(())
+}
+
+/// The default plan for a method and preset.
+pub fn default_plan(method: Method, preset: &str, data: &Path) -> Result<TrainPlan> {
+    let model = ModelConfig::preset(preset, method)?;
+    Ok(TrainPlan {
+        model,
+        data: data.to_owned(),
+        steps: 2000,
+        seqs: 2,
+        lr: 2e-4,
+        dis_lr: 2e-4,
+        weight_decay: 1e-5,
+        seed: 1,
+        checkpoint_every: 250,
+        log_every: 10,
+        image_every: 100,
+        motor_steps: 1500,
+        motor_lr: 1e-3,
+        motor_copies: 2,
+    })
+}

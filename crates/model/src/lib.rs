@@ -1,0 +1,91 @@
+//! The ASOR networks, shared by the trainer and the services.
+//!
+//! * [`ModelConfig`] / [`Method`]: which of the paper's four methods and
+//!   how big (`paper` at 128², `cpu` at 64²).
+//! * [`AsorModel::new`]`(&cfg, vb)` builds the networks from a `VarBuilder`:
+//!   a `VarMap` for training, a checkpoint's tensors for inference.
+//! * [`AsorModel::losses`]: the paper's losses with the authors' weights.
+//! * [`checkpoint`]: `config.json` + `model.safetensors`.
+//! * [`Runner`]: step-wise inference with the motor state carried along.
+//!
+//! Convolutions run on `asor-kernels` (fast on the CPU, candle's own ops on
+//! other devices); the weights are the same either way.
+
+pub mod checkpoint;
+mod config;
+pub mod layers;
+mod model;
+pub mod nets;
+mod runner;
+
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Tensor};
+
+use asor_proto::TaskSpec;
+
+pub use config::{Method, ModelConfig};
+pub use layers::Mode;
+pub use model::{AsorModel, DIS_PREFIX, Losses, Stream, TrainBatch, Vision, streams_for, weights};
+pub use runner::{Runner, StepOutput};
+
+/// Errors of the model library.
+#[derive(Debug, thiserror::Error)]
+pub enum ModelError {
+    /// A bad configuration.
+    #[error("model configuration: {0}")]
+    Config(String),
+    /// A bad input to a network.
+    #[error("model input: {0}")]
+    Input(String),
+    /// A file could not be read or written.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// A tensor operation failed (shapes, missing weights, …).
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+}
+
+impl ModelError {
+    pub(crate) fn io(path: &Path, source: std::io::Error) -> ModelError {
+        ModelError::Io {
+            path: path.to_owned(),
+            source,
+        }
+    }
+}
+
+/// The `[n, 13]` (shape + colour) and `[n, 17]` (action + shape + colour)
+/// one-hot codes of `tasks`.
+pub fn task_tensors(tasks: &[TaskSpec], dev: &Device) -> Result<(Tensor, Tensor), ModelError> {
+    let n = tasks.len();
+    let mut t17 = Vec::with_capacity(n * 17);
+    let mut t13 = Vec::with_capacity(n * 13);
+    for t in tasks {
+        let h = t.one_hot();
+        t17.extend_from_slice(&h);
+        t13.extend_from_slice(&h[4..]);
+    }
+    Ok((
+        Tensor::from_vec(t13, (n, 13), dev)?,
+        Tensor::from_vec(t17, (n, 17), dev)?,
+    ))
+}
+
+/// Shape and colour class labels (1-based; 0 is "fake/none") of `tasks`.
+pub fn class_labels(tasks: &[TaskSpec], dev: &Device) -> Result<(Tensor, Tensor), ModelError> {
+    let shape: Vec<u32> = tasks.iter().map(|t| t.shape.index() as u32 + 1).collect();
+    let colour: Vec<u32> = tasks.iter().map(|t| t.colour.index() as u32 + 1).collect();
+    Ok((
+        Tensor::from_vec(shape, tasks.len(), dev)?,
+        Tensor::from_vec(colour, tasks.len(), dev)?,
+    ))
+}
+
+#[cfg(test)]
+mod tests;

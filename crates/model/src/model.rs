@@ -1,0 +1,466 @@
+//! [`AsorModel`]: the networks of one method, their joint training losses
+//! (`seed-code.md` §3 weights, the paper's terms), and the vision pass used
+//! at run time.
+
+use candle_core::{DType, Device, IndexOp, Result, Tensor};
+use candle_nn::VarBuilder;
+
+use crate::config::ModelConfig;
+use crate::layers::{Mode, cross_entropy, mse, resize};
+use crate::nets::{
+    Attention, AttentionOut, Discriminator, Encoded, Encoder, Generator, Motor, MotorState,
+};
+
+/// The five image streams of ASOR (paper §3; `seed-code.md` §4).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Stream {
+    /// O_D: demonstration frames (uncluttered).
+    D,
+    /// O_DA: the same frames with synthetic distractors.
+    Da,
+    /// O_EA: an empty-table image with a synthetic target.
+    Ea,
+    /// O_EAC: O_EA with synthetic clutter.
+    Eac,
+    /// O_RC: a real cluttered scene that contains the target.
+    Rc,
+}
+
+impl Stream {
+    /// All five, in the order of a batch.
+    pub const ALL: [Stream; 5] = [Stream::D, Stream::Da, Stream::Ea, Stream::Eac, Stream::Rc];
+
+    /// The clean image this stream must reconstruct, if any
+    /// (`L_rec`, `L_fea`): O_D for O_D and O_DA, O_EA for O_EA and O_EAC.
+    pub fn clean_target(self) -> Option<Stream> {
+        match self {
+            Stream::D | Stream::Da => Some(Stream::D),
+            Stream::Ea | Stream::Eac => Some(Stream::Ea),
+            Stream::Rc => None,
+        }
+    }
+
+    /// Whether the discriminator takes this stream as real (`L_real`:
+    /// O_D and O_EA; the synthetic-on-empty image counts as real).
+    pub fn is_real_for_d(self) -> bool {
+        matches!(self, Stream::D | Stream::Ea)
+    }
+
+    /// Whether the motor loss uses this stream (O_D and O_DA: they carry
+    /// the demonstrated commands).
+    pub fn has_commands(self) -> bool {
+        matches!(self, Stream::D | Stream::Da)
+    }
+}
+
+/// The streams a method trains on.
+pub fn streams_for(cfg: &ModelConfig) -> Vec<Stream> {
+    if cfg.method.asor_streams() {
+        Stream::ALL.to_vec()
+    } else {
+        vec![Stream::D]
+    }
+}
+
+/// One training batch as tensors. Every stream holds `n = seqs · seq_len`
+/// images (element i is frame `i % seq_len` of sequence `i / seq_len`) and
+/// shares the per-element labels.
+pub struct TrainBatch {
+    /// `(stream, [n, 3, s, s])` in [`Stream::ALL`] order, the method's streams only.
+    pub images: Vec<(Stream, Tensor)>,
+    /// Shape + colour one-hot `[n, 13]`.
+    pub task13: Tensor,
+    /// Action + shape + colour one-hot `[n, 17]`.
+    pub task17: Tensor,
+    /// Target shape class `[n]` u32, 1..=8 (0 is "fake").
+    pub shape: Tensor,
+    /// Target colour class `[n]` u32, 1..=5.
+    pub colour: Tensor,
+    /// Demonstrated commands `[seqs, seq_len, 7]`.
+    pub joints: Tensor,
+    /// Reparameterisation noise `[streams · n, dz]`.
+    pub noise: Tensor,
+    /// Latents drawn from the prior for `L_noise` `[n, dz]`.
+    pub prior_z: Tensor,
+}
+
+/// The scalar losses of one step (detached values for logging are read
+/// with [`Losses::scalars`]).
+pub struct Losses {
+    /// Everything the attention, encoder, generator and motor networks minimise.
+    pub net: Tensor,
+    /// The discriminator's loss `L_D`.
+    pub dis: Tensor,
+    /// Named terms (unweighted), for logging.
+    pub terms: Vec<(&'static str, Tensor)>,
+}
+
+impl Losses {
+    /// `(name, value)` of the totals and every term.
+    pub fn scalars(&self) -> Result<Vec<(&'static str, f32)>> {
+        let mut v = vec![
+            ("total/net", self.net.to_scalar::<f32>()?),
+            ("total/dis", self.dis.to_scalar::<f32>()?),
+        ];
+        for (k, t) in &self.terms {
+            v.push((k, t.to_scalar::<f32>()?));
+        }
+        Ok(v)
+    }
+}
+
+/// Weights of the loss terms (`seed-code.md` §3: `loss_enc`, `loss_gen`,
+/// `loss_classifier`, `robot_loss / 5`; feature matching appears in both
+/// `loss_enc` (×10) and `loss_gen` (×2) over 8 terms for 4 pairs, so 6 × the
+/// mean over pairs).
+pub mod weights {
+    /// `L_prior` (KL), ×10.
+    pub const PRIOR: f64 = 10.0;
+    /// `L_fea`, 0.5 · (10 + 2).
+    pub const FEATURE: f64 = 6.0;
+    /// Attention similarity between clean and cluttered masked frames, ×10.
+    pub const ATT_SIMILARITY: f64 = 10.0;
+    /// L1 norm of the attention maps, ×2.
+    pub const ATT_L1: f64 = 2.0;
+    /// Attention shape/colour classification, ×1.
+    pub const ATT_CLASS: f64 = 1.0;
+    /// `L_rec`, ×200.
+    pub const REC: f64 = 200.0;
+    /// Masked-frame reconstruction, ×100.
+    pub const REC_ATT: f64 = 100.0;
+    /// `L_real` inside `L_D`, ×10.
+    pub const REAL: f64 = 10.0;
+    /// `L_motor`, ×1/5.
+    pub const MOTOR: f64 = 0.2;
+}
+
+/// The networks of one method.
+pub struct AsorModel {
+    cfg: ModelConfig,
+    /// The attention network (TFA, ASOR-EA).
+    pub attention: Option<Attention>,
+    /// The VAE encoder.
+    pub encoder: Encoder,
+    /// The generator.
+    pub generator: Generator,
+    /// The discriminator (absent in an inference-only model).
+    pub discriminator: Option<Discriminator>,
+    /// The motor network.
+    pub motor: Motor,
+    device: Device,
+}
+
+/// The vision pass over a batch of images.
+pub struct Vision {
+    /// The attention output, with explicit attention.
+    pub attention: Option<AttentionOut>,
+    /// The masked frames `x ⊙ resize(mask)` `[n, 3, s, s]`, with explicit attention.
+    pub masked: Option<Tensor>,
+    /// The encoder's output.
+    pub encoded: Encoded,
+    /// The generator's output `[n, 3 or 6, s, s]`.
+    pub generated: Tensor,
+}
+
+/// Prefix of the discriminator's variables (its own optimiser).
+pub const DIS_PREFIX: &str = "dis.";
+
+impl AsorModel {
+    /// Builds the networks for `cfg` from `vb`: a `VarMap` for training, a
+    /// checkpoint's tensors for a service. `with_discriminator` is false
+    /// for inference.
+    pub fn new(cfg: &ModelConfig, vb: VarBuilder, with_discriminator: bool) -> Result<AsorModel> {
+        cfg.validate()
+            .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+        let attention = if cfg.method.explicit_attention() {
+            Some(Attention::new(vb.pp("att"), cfg)?)
+        } else {
+            None
+        };
+        let discriminator = if with_discriminator {
+            Some(Discriminator::new(vb.pp("dis"), cfg)?)
+        } else {
+            None
+        };
+        Ok(AsorModel {
+            cfg: cfg.clone(),
+            attention,
+            encoder: Encoder::new(vb.pp("enc"), cfg)?,
+            generator: Generator::new(vb.pp("gen"), cfg)?,
+            discriminator,
+            motor: Motor::new(vb.pp("mdn"), cfg)?,
+            device: vb.device().clone(),
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &ModelConfig {
+        &self.cfg
+    }
+
+    /// The device the weights live on.
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// Attention map and masked frames for `[n, 3, s, s]` images (explicit
+    /// attention only; `None` otherwise).
+    pub fn attend(
+        &self,
+        x: &Tensor,
+        task13: &Tensor,
+        mode: Mode,
+    ) -> Result<Option<(AttentionOut, Tensor)>> {
+        let Some(att) = &self.attention else {
+            return Ok(None);
+        };
+        let out = att.fwd(x, task13, mode)?;
+        let (n, _, s, _) = x.dims4()?;
+        let a = self.cfg.att_side();
+        let up = resize(&out.mask.reshape((n, a, a))?, s, s)?.unsqueeze(1)?;
+        let masked = x.broadcast_mul(&up)?;
+        Ok(Some((out, masked)))
+    }
+
+    /// Encoder input → latent (`encoder_input` is the masked frame with
+    /// explicit attention, else the frame).
+    pub fn encode(
+        &self,
+        encoder_input: &Tensor,
+        task13: &Tensor,
+        noise: &Tensor,
+        mode: Mode,
+    ) -> Result<Encoded> {
+        let t = self.cfg.method.task_in_encoder().then_some(task13);
+        self.encoder.fwd(encoder_input, t, noise, mode)
+    }
+
+    /// The whole vision pass.
+    pub fn vision(
+        &self,
+        x: &Tensor,
+        task13: &Tensor,
+        noise: &Tensor,
+        mode: Mode,
+    ) -> Result<Vision> {
+        let (attention, masked) = match self.attend(x, task13, mode)? {
+            Some((a, m)) => (Some(a), Some(m)),
+            None => (None, None),
+        };
+        let input = masked.as_ref().unwrap_or(x);
+        let encoded = self.encode(input, task13, noise, mode)?;
+        let generated = self.generator.fwd(&encoded.z, mode)?;
+        Ok(Vision {
+            attention,
+            masked,
+            encoded,
+            generated,
+        })
+    }
+
+    /// The motor loss over sequences: `z` `[seqs · T, dz]` (element order as
+    /// [`TrainBatch`]), z(t) with the task predicts the command at t+1.
+    /// The state starts from zero for every call (the authors carried it
+    /// from the clean into the augmented stream, `seed-code.md` §7.4; fixed).
+    pub fn motor_loss(&self, z: &Tensor, task17: &Tensor, joints: &Tensor) -> Result<Tensor> {
+        let (seqs, t, _) = joints.dims3()?;
+        let dz = self.cfg.dz;
+        let z = z.reshape((seqs, t, dz))?;
+        let task = task17.reshape((seqs, t, task17.dim(1)?))?;
+        let mut state = self.motor.zero_state(seqs, &self.device)?;
+        let mut total = Tensor::zeros((), DType::F32, &self.device)?;
+        for step in 0..t - 1 {
+            let mix = self.motor.step(
+                &task.i((.., step))?.contiguous()?,
+                &z.i((.., step))?.contiguous()?,
+                &mut state,
+            )?;
+            total = (total + mix.nll(&joints.i((.., step + 1))?.contiguous()?)?)?;
+        }
+        total / (t - 1) as f64
+    }
+
+    /// The losses of one training step. The discriminator's loss uses
+    /// detached fakes, so `net.backward()` and `dis.backward()` train
+    /// disjoint parameter sets when each optimiser holds its own.
+    pub fn losses(&self, b: &TrainBatch) -> Result<Losses> {
+        let Some(dis) = &self.discriminator else {
+            candle_core::bail!("training needs the discriminator");
+        };
+        let cfg = &self.cfg;
+        let kinds: Vec<Stream> = b.images.iter().map(|(k, _)| *k).collect();
+        let ns = kinds.len();
+        let n = b.images[0].1.dim(0)?;
+        let s = cfg.size;
+        let idx = |k: Stream| kinds.iter().position(|&q| q == k);
+        let x_all = Tensor::cat(&b.images.iter().map(|(_, t)| t).collect::<Vec<_>>(), 0)?;
+        let rep = |t: &Tensor| Tensor::cat(&vec![t; ns], 0);
+        let task13 = rep(&b.task13)?;
+        let v = self.vision(&x_all, &task13, &b.noise, Mode::Train)?;
+        let part = |t: &Tensor, i: usize| t.narrow(0, i * n, n);
+        let rec = v.generated.narrow(1, 0, 3)?;
+        let mut terms: Vec<(&'static str, Tensor)> = Vec::new();
+
+        // L_prior: KL(N(mean, std²) ‖ N(0, 1)) summed, per stream, scaled as the code.
+        let normer = (s * s * 3 * 60) as f64;
+        let e = &v.encoded;
+        let kl = ((e.mean.sqr()? + (&e.log_std * 2.0)?.exp()?)? - (&e.log_std * 2.0)?)?;
+        let kl = ((kl - 1.0)? * 0.5)?.sum_all()?;
+        let prior = (kl / (ns as f64 * 5.0 * normer))?;
+
+        // L_rec and L_fea over (input, clean target) pairs.
+        let pairs: Vec<(usize, usize)> = kinds
+            .iter()
+            .enumerate()
+            .filter_map(|(i, k)| k.clean_target().and_then(idx).map(|j| (i, j)))
+            .collect();
+        let real_idx: Vec<usize> = kinds
+            .iter()
+            .enumerate()
+            .filter(|(_, k)| k.is_real_for_d())
+            .map(|(i, _)| i)
+            .collect();
+        let mut rec_terms = Vec::new();
+        for &(i, j) in &pairs {
+            rec_terms.push(mse(&part(&rec, i)?, &part(&x_all, j)?)?);
+        }
+        let rec_loss = mean_of(&rec_terms)?;
+
+        // The discriminator on fakes of every stream and the real streams.
+        let reals: Vec<Tensor> = real_idx
+            .iter()
+            .map(|&i| part(&x_all, i))
+            .collect::<Result<_>>()?;
+        let mut d_in = vec![rec.clone()];
+        d_in.extend(reals.iter().cloned());
+        let judged = dis.fwd(&Tensor::cat(&d_in, 0)?, Mode::Train)?;
+        let real_feat = |stream_i: usize| -> Result<Tensor> {
+            let r = real_idx
+                .iter()
+                .position(|&q| q == stream_i)
+                .expect("clean targets are real streams");
+            judged.features.narrow(0, (ns + r) * n, n)
+        };
+        let mut fea_terms = Vec::new();
+        for &(i, j) in &pairs {
+            fea_terms.push(mse(&judged.features.narrow(0, i * n, n)?, &real_feat(j)?)?);
+        }
+        let feature = mean_of(&fea_terms)?;
+
+        // L_GD (the paper's): fakes should be classified as the target.
+        let fake_shape = judged.shape_logits.narrow(0, 0, ns * n)?;
+        let fake_colour = judged.colour_logits.narrow(0, 0, ns * n)?;
+        let shape_all = rep(&b.shape)?;
+        let colour_all = rep(&b.colour)?;
+        let gd = ((cross_entropy(&fake_shape, &shape_all)?
+            + cross_entropy(&fake_colour, &colour_all)?)?
+            / 2.0)?;
+
+        // The motor loss on the streams with commands.
+        let mut motor_terms = Vec::new();
+        for (i, k) in kinds.iter().enumerate() {
+            if k.has_commands() {
+                motor_terms.push(self.motor_loss(&part(&e.z, i)?, &b.task17, &b.joints)?);
+            }
+        }
+        let motor = mean_of(&motor_terms)?;
+
+        let mut net = ((((prior.clone() * weights::PRIOR)? + (&feature * weights::FEATURE)?)?
+            + (&rec_loss * weights::REC)?)?
+            + (&gd / n as f64)?)?;
+        net = (net + (&motor * weights::MOTOR)?)?;
+        terms.push(("prior", prior));
+        terms.push(("rec", rec_loss));
+        terms.push(("feature", feature));
+        terms.push(("gd", gd));
+        terms.push(("motor", motor));
+
+        if let (Some(att), Some(masked)) = (&v.attention, &v.masked) {
+            let a2 = cfg.att_side() * cfg.att_side();
+            let l1 = (att.mask.sum_all()? / (ns * n * a2) as f64)?;
+            let cls = ((cross_entropy(&att.shape_logits, &shape_all)?
+                + cross_entropy(&att.colour_logits, &colour_all)?)?
+                / 2.0)?;
+            let rec_att_full = v.generated.narrow(1, 3, 3)?;
+            let mut ra = Vec::new();
+            for &(i, _) in &pairs {
+                ra.push(mse(&part(&rec_att_full, i)?, &part(masked, i)?.detach())?);
+            }
+            let rec_att = mean_of(&ra)?;
+            net = (((net + (&l1 * weights::ATT_L1)?)? + (&cls * weights::ATT_CLASS)?)?
+                + (&rec_att * weights::REC_ATT)?)?;
+            let mut sim = Vec::new();
+            for (clean, clutter) in [(Stream::D, Stream::Da), (Stream::Ea, Stream::Eac)] {
+                if let (Some(i), Some(j)) = (idx(clean), idx(clutter)) {
+                    sim.push(mse(&part(masked, i)?, &part(masked, j)?)?);
+                }
+            }
+            if !sim.is_empty() {
+                let att_sim = sum_of(&sim)?;
+                net = (net + (&att_sim * weights::ATT_SIMILARITY)?)?;
+                terms.push(("att_similarity", att_sim));
+            }
+            terms.push(("att_l1", l1));
+            terms.push(("att_class", cls));
+            terms.push(("rec_att", rec_att));
+        }
+
+        // L_D = L_fake + L_noise + 10·L_real, over n as the code scales it,
+        // on detached fakes (a second discriminator pass).
+        let noise_img = self
+            .generator
+            .fwd(&b.prior_z, Mode::Train)?
+            .narrow(1, 0, 3)?
+            .detach();
+        let mut d_in = vec![rec.detach()];
+        d_in.extend(reals.iter().cloned());
+        d_in.push(noise_img);
+        let j2 = dis.fwd(&Tensor::cat(&d_in, 0)?, Mode::Train)?;
+        let nr = reals.len();
+        let zeros = Tensor::zeros(ns * n, DType::U32, &self.device)?;
+        let fake = ((cross_entropy(&j2.shape_logits.narrow(0, 0, ns * n)?, &zeros)?
+            + cross_entropy(&j2.colour_logits.narrow(0, 0, ns * n)?, &zeros)?)?
+            / 2.0)?;
+        let zn = zeros.narrow(0, 0, n)?;
+        let off = (ns + nr) * n;
+        let noise_l = ((cross_entropy(&j2.shape_logits.narrow(0, off, n)?, &zn)?
+            + cross_entropy(&j2.colour_logits.narrow(0, off, n)?, &zn)?)?
+            / 2.0)?;
+        let real_shape = Tensor::cat(&vec![&b.shape; nr], 0)?;
+        let real_colour = Tensor::cat(&vec![&b.colour; nr], 0)?;
+        let real = ((cross_entropy(&j2.shape_logits.narrow(0, ns * n, nr * n)?, &real_shape)?
+            + cross_entropy(&j2.colour_logits.narrow(0, ns * n, nr * n)?, &real_colour)?)?
+            / 2.0)?;
+        let dis_loss = (((&fake + &noise_l)? + (&real * weights::REAL)?)? / n as f64)?;
+        terms.push(("d_fake", fake));
+        terms.push(("d_noise", noise_l));
+        terms.push(("d_real", real));
+        Ok(Losses {
+            net,
+            dis: dis_loss,
+            terms,
+        })
+    }
+
+    /// One motor step at run time: the mixture's most probable mean.
+    pub fn motor_step(
+        &self,
+        task17: &Tensor,
+        z: &Tensor,
+        state: &mut MotorState,
+    ) -> Result<Tensor> {
+        self.motor.step(task17, z, state)?.mode_mean()
+    }
+}
+
+fn sum_of(v: &[Tensor]) -> Result<Tensor> {
+    let mut acc = v[0].clone();
+    for t in &v[1..] {
+        acc = (acc + t)?;
+    }
+    Ok(acc)
+}
+
+fn mean_of(v: &[Tensor]) -> Result<Tensor> {
+    sum_of(v)? / v.len() as f64
+}

@@ -1,0 +1,330 @@
+//! Tests of the networks, losses, checkpoints and the runner on the tiny
+//! configuration.
+
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{Optimizer, ParamsAdamW, VarBuilder, VarMap};
+
+use asor_proto::TaskSpec;
+
+use crate::*;
+
+/// Deterministic pseudo-random values in [-1, 1].
+fn values(n: usize, seed: u64) -> Vec<f32> {
+    let mut s = seed
+        .wrapping_mul(6364136223846793005)
+        .wrapping_add(1442695040888963407);
+    (0..n)
+        .map(|_| {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        })
+        .collect()
+}
+
+/// `n` structured images: a background colour and a bright square, each
+/// drawn from `seed` (something a small auto-encoder can learn).
+fn blobs(n: usize, s: usize, seed: u64) -> Vec<f32> {
+    let r = values(n * 6, seed);
+    let mut out = vec![0f32; n * 3 * s * s];
+    for i in 0..n {
+        let (cx, cy) = (
+            (r[i * 6] + 1.0) * 0.35 * s as f32,
+            (r[i * 6 + 1] + 1.0) * 0.35 * s as f32,
+        );
+        for c in 0..3 {
+            let bg = r[i * 6 + 2 + c] * 0.5;
+            for y in 0..s {
+                for x in 0..s {
+                    let inside = (x as f32 - cx).abs() < s as f32 / 6.0
+                        && (y as f32 - cy).abs() < s as f32 / 6.0;
+                    out[((i * 3 + c) * s + y) * s + x] =
+                        if inside { 0.9 - 0.3 * c as f32 } else { bg };
+                }
+            }
+        }
+    }
+    out
+}
+
+fn batch(cfg: &ModelConfig, seqs: usize, seed: u64) -> TrainBatch {
+    let dev = Device::Cpu;
+    let n = seqs * cfg.seq_len;
+    let s = cfg.size;
+    let tasks: Vec<TaskSpec> = (0..n)
+        .map(|i| TaskSpec::PAPER[(i / cfg.seq_len) % 10])
+        .collect();
+    let (t13, t17) = task_tensors(&tasks, &dev).unwrap();
+    let (shape, colour) = class_labels(&tasks, &dev).unwrap();
+    let streams = streams_for(cfg);
+    let images = streams
+        .iter()
+        .enumerate()
+        .map(|(k, st)| {
+            let v = blobs(n, s, seed * 10 + k as u64);
+            (*st, Tensor::from_vec(v, (n, 3, s, s), &dev).unwrap())
+        })
+        .collect();
+    let joints: Vec<f32> = values(n * 7, seed + 99)
+        .iter()
+        .map(|v| 0.5 + 0.2 * v)
+        .collect();
+    TrainBatch {
+        images,
+        task13: t13,
+        task17: t17,
+        shape,
+        colour,
+        joints: Tensor::from_vec(joints, (seqs, cfg.seq_len, 7), &dev).unwrap(),
+        noise: Tensor::from_vec(
+            values(streams.len() * n * cfg.dz, seed + 7),
+            (streams.len() * n, cfg.dz),
+            &dev,
+        )
+        .unwrap(),
+        prior_z: Tensor::from_vec(values(n * cfg.dz, seed + 8), (n, cfg.dz), &dev).unwrap(),
+    }
+}
+
+fn trainable_vars(vm: &VarMap, dis: bool) -> Vec<(String, Var)> {
+    let data = vm.data().lock().unwrap();
+    let mut v: Vec<(String, Var)> = data
+        .iter()
+        .filter(|(k, _)| !k.contains("running_") && k.starts_with(DIS_PREFIX) == dis)
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
+}
+
+#[test]
+fn every_method_builds_with_the_right_shapes() {
+    let dev = Device::Cpu;
+    for m in Method::ALL {
+        let cfg = ModelConfig::tiny(m);
+        let (_vm, model) = checkpoint::trainable(&cfg, None, &dev).unwrap();
+        let b = batch(&cfg, 2, 1);
+        let x = &b.images[0].1;
+        let n = x.dim(0).unwrap();
+        let noise = Tensor::zeros((n, cfg.dz), DType::F32, &dev).unwrap();
+        let v = model.vision(x, &b.task13, &noise, Mode::Train).unwrap();
+        assert_eq!(v.encoded.z.dims(), &[n, cfg.dz]);
+        assert_eq!(
+            v.generated.dims(),
+            &[n, cfg.gen_channels(), cfg.size, cfg.size]
+        );
+        let a = cfg.att_side();
+        match (&v.attention, m.explicit_attention()) {
+            (Some(att), true) => {
+                assert_eq!(att.mask.dims(), &[n, a * a]);
+                assert_eq!(att.shape_logits.dims(), &[n, 9]);
+                assert_eq!(att.colour_logits.dims(), &[n, 6]);
+                let mx: f32 = att.mask.max_all().unwrap().to_scalar().unwrap();
+                let mn: f32 = att.mask.min_all().unwrap().to_scalar().unwrap();
+                assert!(
+                    (0.0..=1.0).contains(&mn) && mx <= 1.0,
+                    "{m}: mask in [{mn}, {mx}]"
+                );
+                assert_eq!(v.masked.as_ref().unwrap().dims(), x.dims());
+            }
+            (None, false) => assert!(v.masked.is_none()),
+            _ => panic!("{m}: attention present = {}", v.attention.is_some()),
+        }
+        let g: Vec<f32> = v.generated.flatten_all().unwrap().to_vec1().unwrap();
+        assert!(g.iter().all(|v| v.is_finite() && v.abs() <= 1.0));
+        let l = model.losses(&b).unwrap();
+        for (k, val) in l.scalars().unwrap() {
+            assert!(val.is_finite(), "{m}: {k} = {val}");
+        }
+    }
+}
+
+#[test]
+fn gradients_reach_every_trainable_variable() {
+    let dev = Device::Cpu;
+    for m in Method::ALL {
+        // 64 attention cells: at 16 the near-binary mask can sit entirely in
+        // its flat (clipped or zero) region, where no gradient passes by design.
+        let mut cfg = ModelConfig::tiny(m);
+        cfg.size = 64;
+        let (vm, model) = checkpoint::trainable(&cfg, None, &dev).unwrap();
+        let l = model.losses(&batch(&cfg, 2, 3)).unwrap();
+        let g_net = l.net.backward().unwrap();
+        let g_dis = l.dis.backward().unwrap();
+        for (name, var) in trainable_vars(&vm, false) {
+            let g = g_net
+                .get(var.as_tensor())
+                .unwrap_or_else(|| panic!("{m}: no gradient for {name}"));
+            let norm: f32 = g.sqr().unwrap().sum_all().unwrap().to_scalar().unwrap();
+            assert!(
+                norm.is_finite() && norm > 0.0,
+                "{m}: {name} gradient norm {norm}"
+            );
+        }
+        for (name, var) in trainable_vars(&vm, true) {
+            assert!(
+                g_dis.get(var.as_tensor()).is_some(),
+                "{m}: D loss misses {name}"
+            );
+        }
+        // The D loss on detached fakes never reaches the generator.
+        for (name, var) in trainable_vars(&vm, false) {
+            if name.starts_with("gen.") || name.starts_with("enc.") {
+                assert!(
+                    g_dis.get(var.as_tensor()).is_none(),
+                    "{m}: D loss reaches {name}"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn overfitting_a_handful_of_frames_lowers_the_loss() {
+    let dev = Device::Cpu;
+    let cfg = ModelConfig::tiny(Method::AsorEa);
+    let (vm, model) = checkpoint::trainable(&cfg, None, &dev).unwrap();
+    let b = batch(&cfg, 2, 5);
+    let vars: Vec<Var> = trainable_vars(&vm, false)
+        .into_iter()
+        .map(|v| v.1)
+        .collect();
+    let mut opt = asor_kernels::AdamW::new(
+        vars,
+        ParamsAdamW {
+            lr: 2e-3,
+            weight_decay: 0.0,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let score = |l: &Losses| -> (f32, f32) {
+        let s = l.scalars().unwrap();
+        let get = |k: &str| s.iter().find(|(n, _)| *n == k).unwrap().1;
+        for (k, v) in &s {
+            assert!(v.is_finite(), "{k} = {v}");
+        }
+        (get("rec"), get("motor"))
+    };
+    let first = score(&model.losses(&b).unwrap());
+    for _ in 0..50 {
+        let l = model.losses(&b).unwrap();
+        opt.step(&l.net.backward().unwrap()).unwrap();
+    }
+    let last = score(&model.losses(&b).unwrap());
+    assert!(
+        last.0 < 0.7 * first.0,
+        "reconstruction loss {} -> {}",
+        first.0,
+        last.0
+    );
+    assert!(
+        last.1 < first.1 - 1.0,
+        "motor loss {} -> {}",
+        first.1,
+        last.1
+    );
+}
+
+#[test]
+fn checkpoint_round_trip_gives_identical_outputs() {
+    let dev = Device::Cpu;
+    let dir = std::env::temp_dir().join(format!("asor-model-ckpt-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    for m in Method::ALL {
+        let cfg = ModelConfig::tiny(m);
+        let (vm, model) = checkpoint::trainable(&cfg, None, &dev).unwrap();
+        // Move the running statistics away from their initial values.
+        let b = batch(&cfg, 2, 11);
+        model.losses(&b).unwrap();
+        let ck = dir.join(m.name());
+        checkpoint::save(&ck, &cfg, &vm, &[]).unwrap();
+        assert_eq!(checkpoint::read_config(&ck).unwrap(), cfg);
+        let frame = values(3 * cfg.size * cfg.size, 42);
+        let run = |model: AsorModel| {
+            let mut r = Runner::new(model);
+            r.reset(TaskSpec::PAPER[3]).unwrap();
+            let a = r.step(&frame).unwrap();
+            let b = r.step(&frame).unwrap();
+            (a, b)
+        };
+        // The saved model, as inference sees it, against a reloaded one.
+        let tensors: std::collections::HashMap<String, Tensor> = vm
+            .data()
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|(k, v)| (k.clone(), v.as_tensor().copy().unwrap()))
+            .collect();
+        let same = AsorModel::new(
+            &cfg,
+            VarBuilder::from_tensors(tensors, DType::F32, &dev),
+            false,
+        )
+        .unwrap();
+        let (a1, b1) = run(same);
+        let (a2, b2) = run(checkpoint::load(&ck, &dev).unwrap());
+        assert_eq!(a1.row, a2.row, "{m}");
+        assert_eq!(b1.row, b2.row, "{m}");
+        assert_eq!(a1.reconstruction, a2.reconstruction, "{m}");
+        assert_eq!(a1.attention, a2.attention, "{m}");
+        // The state carries: the second step differs from the first.
+        assert_ne!(a1.row, b1.row, "{m}: motor state not carried");
+        for v in a1.row {
+            assert!(v.is_finite());
+        }
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn runner_rejects_bad_frames() {
+    let dev = Device::Cpu;
+    let cfg = ModelConfig::tiny(Method::NoAttention);
+    let (_vm, model) = checkpoint::trainable(&cfg, None, &dev).unwrap();
+    let mut r = Runner::new(model);
+    let frame = values(3 * cfg.size * cfg.size, 1);
+    assert!(
+        matches!(r.step(&frame), Err(ModelError::Input(_))),
+        "no task yet"
+    );
+    r.reset(TaskSpec::PAPER[0]).unwrap();
+    assert!(matches!(r.step(&frame[1..]), Err(ModelError::Input(_))));
+    let mut nan = frame.clone();
+    nan[17] = f32::NAN;
+    assert!(matches!(r.step(&nan), Err(ModelError::Input(_))));
+    r.step(&frame).unwrap();
+}
+
+#[test]
+fn loading_a_checkpoint_with_a_missing_tensor_names_it() {
+    let dev = Device::Cpu;
+    let dir = std::env::temp_dir().join(format!("asor-model-bad-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let cfg = ModelConfig::tiny(Method::Tfa);
+    let (vm, _) = checkpoint::trainable(&cfg, None, &dev).unwrap();
+    vm.data().lock().unwrap().remove("mdn.mu_.weight");
+    checkpoint::save(&dir, &cfg, &vm, &[]).unwrap();
+    let err = checkpoint::load(&dir, &dev)
+        .err()
+        .expect("must fail")
+        .to_string();
+    assert!(err.contains("mdn.mu_.weight"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn mdn_nll_matches_a_hand_computed_gaussian() {
+    let dev = Device::Cpu;
+    // One component, mean 0, sigma 1 in 7 dims: nll(y) = |y|²/2 + 3.5·log(2π).
+    let mix = crate::nets::Mixture {
+        mu: Tensor::zeros((1, 7, 1), DType::F32, &dev).unwrap(),
+        sigma: Tensor::ones((1, 1), DType::F32, &dev).unwrap(),
+        log_pi: Tensor::zeros((1, 1), DType::F32, &dev).unwrap(),
+    };
+    let y = Tensor::from_vec(vec![1f32, 0., 0., 0., 0., 0., 1.], (1, 7), &dev).unwrap();
+    let nll: f32 = mix.nll(&y).unwrap().to_scalar().unwrap();
+    let want = 1.0 + 3.5 * (2.0 * std::f32::consts::PI).ln();
+    assert!((nll - want).abs() < 1e-5, "{nll} vs {want}");
+}

@@ -180,7 +180,7 @@ fn threads() -> usize {
 /// callers parallelise over sample groups). Compiled for the best vector ISA
 /// the CPU has (the crate itself targets baseline x86-64).
 pub fn im2col(g: &Geom, img: &[f32], col: &mut [f32]) {
-    pulp::Arch::new().dispatch(
+    crate::ops::simd(
         #[inline(always)]
         || im2col_impl(g, img, col),
     )
@@ -309,10 +309,73 @@ fn scatter_add(d: &mut [f32], src: &[f32], s: usize) {
 /// Folds the column matrix back onto the image, summing overlaps (the adjoint
 /// of [`im2col`]). `img` is overwritten. Sequential and ISA-dispatched, like [`im2col`].
 pub fn col2im(g: &Geom, col: &[f32], img: &mut [f32]) {
-    pulp::Arch::new().dispatch(
+    if g.stride == 2 {
+        let mut tmp = Scratch::take(2 * g.h * g.w.div_ceil(2));
+        return crate::ops::simd(
+            #[inline(always)]
+            || col2im_s2_impl(g, col, img, &mut tmp.0),
+        );
+    }
+    crate::ops::simd(
         #[inline(always)]
         || col2im_impl(g, col, img),
     )
+}
+
+/// [`col2im`] for stride 2. A strided scatter-add (`row[2t + r] += v[t]`)
+/// does not vectorise, so each plane is accumulated *phase-split*: image row
+/// `iy` is kept as its even columns followed by its odd columns (`pw` each),
+/// where every kernel offset's contribution is one contiguous add; the plane
+/// is then interleaved back in one pass.
+#[inline(always)]
+fn col2im_s2_impl(g: &Geom, col: &[f32], img: &mut [f32], tmp: &mut [f32]) {
+    let np = g.np();
+    let p = g.p();
+    let hw = g.h * g.w;
+    let kk = g.kh * g.kw;
+    let pw = g.w.div_ceil(2);
+    let tmp = &mut tmp[..2 * g.h * pw];
+    for (plane_idx, plane) in img[..g.image_len()].chunks_exact_mut(hw).enumerate() {
+        tmp.fill(0.0);
+        let n = plane_idx / g.c;
+        let ci = plane_idx % g.c;
+        for ki in 0..g.kh {
+            for kj in 0..g.kw {
+                let row = ci * kk + ki * g.kw + kj;
+                let (lo, hi) = g.valid_range(kj, g.w, g.ow);
+                if lo >= hi {
+                    continue;
+                }
+                // Image column (ox + q)·2 + r for output column ox.
+                let off = (kj * g.dil) as isize - g.pad as isize;
+                let (q, r) = (off.div_euclid(2), off.rem_euclid(2) as usize);
+                let t0 = (lo as isize + q) as usize;
+                let src_row = &col[row * np + n * p..row * np + (n + 1) * p];
+                for oy in 0..g.oh {
+                    let iy = (oy * 2 + ki * g.dil) as isize - g.pad as isize;
+                    if iy < 0 || iy >= g.h as isize {
+                        continue;
+                    }
+                    let s = &src_row[oy * g.ow + lo..oy * g.ow + hi];
+                    let base = (iy as usize * 2 + r) * pw + t0;
+                    for (d, v) in tmp[base..base + s.len()].iter_mut().zip(s) {
+                        *d += *v;
+                    }
+                }
+            }
+        }
+        for (dst, src) in plane.chunks_exact_mut(g.w).zip(tmp.chunks_exact(2 * pw)) {
+            let (even, odd) = src.split_at(pw);
+            let pairs = dst.chunks_exact_mut(2);
+            for ((pair, &e), &o) in pairs.zip(even).zip(odd) {
+                pair[0] = e;
+                pair[1] = o;
+            }
+            if g.w % 2 == 1 {
+                dst[g.w - 1] = even[pw - 1];
+            }
+        }
+    }
 }
 
 #[inline(always)]
@@ -482,7 +545,7 @@ fn sub(g: &Geom, n: usize) -> Geom {
 
 /// Leaky ReLU in place (`slope` 0 is ReLU).
 pub fn leaky_relu_inplace(x: &mut [f32], slope: f32) {
-    pulp::Arch::new().dispatch(
+    crate::ops::simd(
         #[inline(always)]
         || leaky_relu_impl(x, slope),
     )

@@ -12,9 +12,27 @@ use crate::KernelError;
 
 /// Runs `f` compiled for the best vector ISA the CPU has (the crate itself
 /// targets baseline x86-64, i.e. SSE2).
+///
+/// `f` must be an `#[inline(always)]` closure: it is then inlined into
+/// pulp's `#[target_feature]` entry points. It is called through `FnMut`
+/// on purpose: handing a closure to pulp as `FnOnce` routes the call through
+/// rustc's `FnOnce::call_once` shim, which is *not* always-inline, has one
+/// call site per ISA and so stayed an out-of-line, SSE2-only function (im2col,
+/// col2im and the batch-norm loops all ran as scalar SSE code).
 #[inline(always)]
-pub(crate) fn simd<R>(f: impl FnOnce() -> R) -> R {
-    pulp::Arch::new().dispatch(f)
+pub(crate) fn simd<R>(f: impl FnMut() -> R) -> R {
+    pulp::Arch::new().dispatch(ViaFnMut(f))
+}
+
+/// See [`simd`].
+struct ViaFnMut<F>(F);
+
+impl<R, F: FnMut() -> R> pulp::WithSimd for ViaFnMut<F> {
+    type Output = R;
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(mut self, _simd: S) -> R {
+        (self.0)()
+    }
 }
 
 /// Elements per parallel chunk for element-wise maps: large enough to amortise
@@ -49,11 +67,14 @@ impl CustomOp1 for LeakyRelu {
             y.par_chunks_mut(CHUNK)
                 .zip(x.par_chunks(CHUNK))
                 .for_each(|(y, x)| {
-                    simd(|| {
-                        for (y, &x) in y.iter_mut().zip(x) {
-                            *y = if x > 0.0 { x } else { a * x };
-                        }
-                    })
+                    simd(
+                        #[inline(always)]
+                        || {
+                            for (y, &x) in y.iter_mut().zip(x) {
+                                *y = if x > 0.0 { x } else { a * x };
+                            }
+                        },
+                    )
                 })
         });
         Ok((CpuStorage::F32(y), l.shape().clone()))
@@ -90,11 +111,14 @@ impl candle_core::CustomOp2 for LeakyReluBwd {
         d.par_chunks_mut(CHUNK)
             .zip(x.par_chunks(CHUNK).zip(g.par_chunks(CHUNK)))
             .for_each(|(d, (x, g))| {
-                simd(|| {
-                    for ((d, &x), &g) in d.iter_mut().zip(x).zip(g) {
-                        *d = if x > 0.0 { g } else { a * g };
-                    }
-                })
+                simd(
+                    #[inline(always)]
+                    || {
+                        for ((d, &x), &g) in d.iter_mut().zip(x).zip(g) {
+                            *d = if x > 0.0 { g } else { a * g };
+                        }
+                    },
+                )
             });
         Ok((CpuStorage::F32(d), l1.shape().clone()))
     }
@@ -146,13 +170,19 @@ fn channel_stats(n: usize, c: usize, p: usize, x: &[f32], eps: f64) -> (Vec<f32>
         .into_par_iter()
         .map(|ci| {
             let plane = |b: usize| &x[(b * c + ci) * p..(b * c + ci + 1) * p];
-            let s: f64 = simd(|| (0..n).map(|b| lane_sum(plane(b), plane(b), |v, _| v)).sum());
+            let s: f64 = simd(
+                #[inline(always)]
+                || (0..n).map(|b| lane_sum(plane(b), plane(b), |v, _| v)).sum(),
+            );
             let mean = (s / m) as f32;
-            let s2: f64 = simd(|| {
-                (0..n)
-                    .map(|b| lane_sum(plane(b), plane(b), |v, _| (v - mean) * (v - mean)))
-                    .sum()
-            });
+            let s2: f64 = simd(
+                #[inline(always)]
+                || {
+                    (0..n)
+                        .map(|b| lane_sum(plane(b), plane(b), |v, _| (v - mean) * (v - mean)))
+                        .sum()
+                },
+            );
             let var = s2 / m;
             (mean, (1.0 / (var + eps).sqrt()) as f32)
         })
@@ -198,11 +228,14 @@ impl CustomOp3 for BatchNorm {
                 let ci = i % c;
                 let scale = rstd[ci] * gamma[ci];
                 let shift = beta[ci] - mean[ci] * scale;
-                simd(|| {
-                    for (y, &x) in y.iter_mut().zip(x) {
-                        *y = x * scale + shift;
-                    }
-                });
+                simd(
+                    #[inline(always)]
+                    || {
+                        for (y, &x) in y.iter_mut().zip(x) {
+                            *y = x * scale + shift;
+                        }
+                    },
+                );
                 if let Some(a) = act {
                     crate::cpu::leaky_relu_inplace(y, a);
                 }
@@ -268,15 +301,18 @@ impl CustomOp3 for BatchNormBwd {
             .into_par_iter()
             .map(|ci| {
                 let (mu, rs) = (mean[ci], rstd[ci]);
-                let (sd, sdx) = simd(|| {
-                    let (mut sd, mut sdx) = (0f64, 0f64);
-                    for b in 0..n {
-                        let r = (b * c + ci) * p..(b * c + ci + 1) * p;
-                        sd += lane_sum(&dy[r.clone()], &dy[r.clone()], |d, _| d);
-                        sdx += lane_sum(&dy[r.clone()], &x[r], |d, v| d * (v - mu));
-                    }
-                    (sd, sdx)
-                });
+                let (sd, sdx) = simd(
+                    #[inline(always)]
+                    || {
+                        let (mut sd, mut sdx) = (0f64, 0f64);
+                        for b in 0..n {
+                            let r = (b * c + ci) * p..(b * c + ci + 1) * p;
+                            sd += lane_sum(&dy[r.clone()], &dy[r.clone()], |d, _| d);
+                            sdx += lane_sum(&dy[r.clone()], &x[r], |d, v| d * (v - mu));
+                        }
+                        (sd, sdx)
+                    },
+                );
                 (sd, sdx * rs as f64)
             })
             .collect();
@@ -292,12 +328,15 @@ impl CustomOp3 for BatchNormBwd {
                 let k = gamma[ci] * rstd[ci];
                 let mdy = sums[ci].0 as f32 / m;
                 let mdyx = sums[ci].1 as f32 / m;
-                simd(|| {
-                    for ((dx, &x), &dy) in dx.iter_mut().zip(x).zip(dy) {
-                        let xh = (x - mean[ci]) * rstd[ci];
-                        *dx = k * (dy - mdy - xh * mdyx);
-                    }
-                })
+                simd(
+                    #[inline(always)]
+                    || {
+                        for ((dx, &x), &dy) in dx.iter_mut().zip(x).zip(dy) {
+                            let xh = (x - mean[ci]) * rstd[ci];
+                            *dx = k * (dy - mdy - xh * mdyx);
+                        }
+                    },
+                )
             });
         for ci in 0..c {
             tail[ci] = sums[ci].1 as f32;

@@ -72,17 +72,20 @@ impl InplaceOp2 for Step<'_> {
             .zip(g.par_chunks(CHUNK))
             .zip(m.par_chunks_mut(CHUNK).zip(v.par_chunks_mut(CHUNK)))
             .for_each(|((t, g), (m, v))| {
-                crate::ops::simd(|| {
-                    for i in 0..t.len() {
-                        let gi = g[i];
-                        let mi = s.b1 * m[i] + (1.0 - s.b1) * gi;
-                        let vi = s.b2 * v[i] + (1.0 - s.b2) * gi * gi;
-                        m[i] = mi;
-                        v[i] = vi;
-                        let upd = (mi / s.c1) / ((vi / s.c2).sqrt() + s.eps);
-                        t[i] = t[i] * s.decay - s.lr * upd;
-                    }
-                })
+                crate::ops::simd(
+                    #[inline(always)]
+                    || {
+                        for i in 0..t.len() {
+                            let gi = g[i];
+                            let mi = s.b1 * m[i] + (1.0 - s.b1) * gi;
+                            let vi = s.b2 * v[i] + (1.0 - s.b2) * gi * gi;
+                            m[i] = mi;
+                            v[i] = vi;
+                            let upd = (mi / s.c1) / ((vi / s.c2).sqrt() + s.eps);
+                            t[i] = t[i] * s.decay - s.lr * upd;
+                        }
+                    },
+                )
             });
         Ok(())
     }

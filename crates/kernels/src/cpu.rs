@@ -14,7 +14,7 @@
 use rayon::prelude::*;
 
 use crate::KernelError;
-use crate::gemm::{MatRef, sgemm};
+use crate::gemm::{MatRef, sgemm, sgemm_strided};
 
 /// Shapes of one convolution in the "image → output" direction.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -726,12 +726,20 @@ pub fn conv_bwd_data_act(
     Ok(img)
 }
 
-/// `dw (+)= dout_t · colᵀ` for one group; `col` is the group's column matrix.
+/// `dwᵀ (+)= (dout_t · colᵀ)ᵀ` for one group; `col` is the group's column
+/// matrix and `dwt` the weight gradient transposed, `[c·kh·kw, o]`.
+///
+/// Both operands of this GEMM are contiguous along the reduction axis (the
+/// group's output positions), so `gemm` must repack one of them. It packs the
+/// operand that is not contiguous along the destination's fast axis; writing
+/// `dwᵀ` (fast along `o`) makes that the small `o × np` output gradient
+/// instead of the `k × np` column matrix (`k` = 8·`o` in a k4 s2 encoder
+/// layer). The caller transposes the (small) result once at the end.
 fn bwd_weight_group(
     sg: &Geom,
     col: &[f32],
     dout: &[f32],
-    dw: &mut [f32],
+    dwt: &mut [f32],
     acc: bool,
     gemm_threads: usize,
 ) -> Result<(), KernelError> {
@@ -744,17 +752,28 @@ fn bwd_weight_group(
         profile::time(3, || ncp_to_cnp(sg.n, sg.o, p, dout, d));
         d
     };
-    sgemm(
+    sgemm_strided(
         sg.o,
         k,
         np,
-        dw,
-        k,
+        dwt,
+        (1, sg.o),
         acc,
         MatRef::rows(dt, np),
         MatRef::rows_t(col, np),
         gemm_threads,
     )
+}
+
+/// `[k, o]` → `[o, k]`.
+fn transpose_ko(k: usize, o: usize, src: &[f32]) -> Vec<f32> {
+    let mut dst = vec![0f32; k * o];
+    for (oi, row) in dst.chunks_exact_mut(k).enumerate() {
+        for (ki, v) in row.iter_mut().enumerate() {
+            *v = src[ki * o + oi];
+        }
+    }
+    dst
 }
 
 /// The group's column matrix: the image itself for a one-sample pointwise
@@ -827,7 +846,7 @@ pub fn conv_bwd(
             )
             .map(|r| r.map(|(a, _)| a))
             .collect::<Result<_, _>>()?;
-        Some(reduce_dw(parts, wlen))
+        Some(transpose_ko(g.k(), g.o, &reduce_dw(parts, wlen)))
     } else {
         None
     };
@@ -926,9 +945,10 @@ pub fn conv_t_bwd(
         .map(|r| r.map(|(a, _)| a))
         .collect::<Result<_, _>>()?;
     let dw = if need_dw {
-        Some(reduce_dw(
-            parts.into_iter().filter(|p| !p.is_empty()).collect(),
-            wlen,
+        Some(transpose_ko(
+            g.k(),
+            g.o,
+            &reduce_dw(parts.into_iter().filter(|p| !p.is_empty()).collect(), wlen),
         ))
     } else {
         None

@@ -60,22 +60,56 @@ pub(crate) fn sgemm(
     b: MatRef<'_>,
     threads: usize,
 ) -> Result<(), KernelError> {
+    if n > ldd {
+        return Err(KernelError::Internal("gemm operand out of bounds"));
+    }
+    sgemm_strided(m, n, k, dst, (ldd, 1), accumulate, a, b, threads)
+}
+
+/// [`sgemm`] with an arbitrarily strided destination: element `(i, j)` is
+/// `dst[i * rs + j * cs]` for `(rs, cs) = dst_strides`. The strides must not
+/// make two elements alias (checked).
+///
+/// `gemm` vectorises along the destination's contiguous axis and packs the
+/// operand that is not contiguous along it, so the caller picks the
+/// destination layout that makes the small operand the packed one.
+#[allow(clippy::too_many_arguments)] // A GEMM is naturally this many numbers.
+pub(crate) fn sgemm_strided(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [f32],
+    dst_strides: (usize, usize),
+    accumulate: bool,
+    a: MatRef<'_>,
+    b: MatRef<'_>,
+    threads: usize,
+) -> Result<(), KernelError> {
+    let (drs, dcs) = dst_strides;
     if m == 0 || n == 0 {
         return Ok(());
+    }
+    // No aliasing: one stride must step over a whole run of the other axis.
+    let disjoint = match (m, n) {
+        (1, 1) => true,
+        (1, _) => dcs > 0,
+        (_, 1) => drs > 0,
+        _ => drs > 0 && dcs > 0 && (drs >= n * dcs || dcs >= m * drs),
+    };
+    if !disjoint || extent(m, n, drs, dcs) > dst.len() {
+        return Err(KernelError::Internal("gemm destination out of bounds"));
     }
     if k == 0 {
         if !accumulate {
             for i in 0..m {
-                dst[i * ldd..i * ldd + n].fill(0.0);
+                for j in 0..n {
+                    dst[i * drs + j * dcs] = 0.0;
+                }
             }
         }
         return Ok(());
     }
-    if extent(m, n, ldd, 1) > dst.len()
-        || extent(m, k, a.rs, a.cs) > a.data.len()
-        || extent(k, n, b.rs, b.cs) > b.data.len()
-        || n > ldd
-    {
+    if extent(m, k, a.rs, a.cs) > a.data.len() || extent(k, n, b.rs, b.cs) > b.data.len() {
         return Err(KernelError::Internal("gemm operand out of bounds"));
     }
     let par = if threads > 1 {
@@ -84,7 +118,8 @@ pub(crate) fn sgemm(
         gemm::Parallelism::None
     };
     // SAFETY: the extent checks above guarantee that every element the GEMM
-    // reads or writes lies inside the corresponding slice; `dst` is borrowed
+    // reads or writes lies inside the corresponding slice, and the disjointness
+    // check that no two destination elements alias; `dst` is borrowed
     // mutably, so it cannot alias `a` or `b`; all strides fit in isize because
     // each extent is at most a slice length.
     crate::cpu::profile::time(2, || unsafe {
@@ -93,8 +128,8 @@ pub(crate) fn sgemm(
             n,
             k,
             dst.as_mut_ptr(),
-            1,
-            ldd as isize,
+            dcs as isize,
+            drs as isize,
             accumulate,
             a.data.as_ptr(),
             a.cs as isize,

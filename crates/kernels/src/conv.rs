@@ -168,6 +168,15 @@ impl ConvOp {
         w: (&CpuStorage, &Layout),
         b: Option<(&CpuStorage, &Layout)>,
     ) -> Result<(CpuStorage, Shape)> {
+        cpu::profile::time(6, || self.fwd_inner(x, w, b))
+    }
+
+    fn fwd_inner(
+        &self,
+        x: (&CpuStorage, &Layout),
+        w: (&CpuStorage, &Layout),
+        b: Option<(&CpuStorage, &Layout)>,
+    ) -> Result<(CpuStorage, Shape)> {
         let g = wrap(geom_of(self.kind, self.cfg, x.1.dims(), w.1.dims()))?;
         let xs = f32_slice(x.0, x.1)?;
         let ws = f32_slice(w.0, w.1)?;
@@ -335,10 +344,10 @@ impl CustomOp3 for BwdOp {
     ) -> Result<(CpuStorage, Shape)> {
         let (x, w, dy) = (f32_slice(s1, l1)?, f32_slice(s2, l2)?, f32_slice(s3, l3)?);
         let g = &self.g;
-        let (dx, dw) = match self.kind {
-            Kind::Conv => wrap(cpu::conv_bwd(g, x, dy, w, self.need_dx, self.need_dw))?,
-            Kind::ConvT => wrap(cpu::conv_t_bwd(g, dy, x, w, self.need_dx, self.need_dw))?,
-        };
+        let (dx, dw) = cpu::profile::time(6, || match self.kind {
+            Kind::Conv => wrap(cpu::conv_bwd(g, x, dy, w, self.need_dx, self.need_dw)),
+            Kind::ConvT => wrap(cpu::conv_t_bwd(g, dy, x, w, self.need_dx, self.need_dw)),
+        })?;
         let mut out = dx.unwrap_or_default();
         out.extend(dw.unwrap_or_default());
         let n = out.len();

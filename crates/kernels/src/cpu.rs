@@ -101,15 +101,22 @@ pub mod profile {
     use std::time::Instant;
 
     /// Phase names, in [`report`] order.
-    pub const NAMES: [&str; 6] = [
+    /// The first six are summed over threads (they run inside parallel
+    /// regions); the last three are wall time of whole ops (called from the
+    /// thread that drives the graph), so step time minus them is the time
+    /// spent in candle's own ops and autograd.
+    pub const NAMES: [&str; 9] = [
         "im2col",
         "col2im",
         "gemm",
         "transpose",
         "bias+sum",
         "elementwise",
+        "conv ops (wall)",
+        "batch-norm ops (wall)",
+        "adamw (wall)",
     ];
-    static NS: [AtomicU64; 6] = [const { AtomicU64::new(0) }; 6];
+    static NS: [AtomicU64; 9] = [const { AtomicU64::new(0) }; 9];
 
     fn on() -> bool {
         static ON: OnceLock<bool> = OnceLock::new();

@@ -172,14 +172,32 @@ fn channel_stats(n: usize, c: usize, p: usize, x: &[f32], eps: f64) -> (Vec<f32>
             let plane = |b: usize| &x[(b * c + ci) * p..(b * c + ci + 1) * p];
             let s: f64 = simd(
                 #[inline(always)]
-                || (0..n).map(|b| lane_sum(plane(b), plane(b), |v, _| v)).sum(),
+                || {
+                    (0..n)
+                        .map(|b| {
+                            lane_sum(
+                                plane(b),
+                                plane(b),
+                                #[inline(always)]
+                                |v, _| v,
+                            )
+                        })
+                        .sum()
+                },
             );
             let mean = (s / m) as f32;
             let s2: f64 = simd(
                 #[inline(always)]
                 || {
                     (0..n)
-                        .map(|b| lane_sum(plane(b), plane(b), |v, _| (v - mean) * (v - mean)))
+                        .map(|b| {
+                            lane_sum(
+                                plane(b),
+                                plane(b),
+                                #[inline(always)]
+                                |v, _| (v - mean) * (v - mean),
+                            )
+                        })
                         .sum()
                 },
             );
@@ -190,10 +208,39 @@ fn channel_stats(n: usize, c: usize, p: usize, x: &[f32], eps: f64) -> (Vec<f32>
     stats.into_iter().unzip()
 }
 
+/// Per-channel affine map of a batch norm: `y = x · scale + shift`, with the
+/// statistics it came from.
+#[derive(Clone)]
+struct BnStats {
+    mean: Vec<f32>,
+    rstd: Vec<f32>,
+    scale: Vec<f32>,
+    shift: Vec<f32>,
+}
+
 struct BatchNorm {
     eps: f64,
     /// Slope of a fused leaky ReLU after the normalisation (0 = ReLU).
     act: Option<f32>,
+    /// The forward pass's statistics, kept for the backward pass (which then
+    /// needs no statistics passes of its own).
+    stats: std::sync::Mutex<Option<BnStats>>,
+}
+
+/// Applies `f(sample, channel, plane_in, plane_out)` to every `p`-long plane
+/// of two `[n, c, p]` tensors, one parallel task per sample (a task per
+/// plane is one per *element* for the `p` = 1 of a batch-normed linear).
+fn per_plane<F>(c: usize, p: usize, out: &mut [f32], f: F)
+where
+    F: Fn(usize, usize, &mut [f32]) + Sync,
+{
+    out.par_chunks_mut((c * p).max(1))
+        .enumerate()
+        .for_each(|(b, o)| {
+            for (ci, plane) in o.chunks_mut(p.max(1)).enumerate() {
+                f(b, ci, plane);
+            }
+        });
 }
 
 impl CustomOp3 for BatchNorm {
@@ -201,6 +248,55 @@ impl CustomOp3 for BatchNorm {
         "asor-batch-norm"
     }
     fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        crate::cpu::profile::time(7, || self.fwd(s1, l1, s2, l2, s3, l3))
+    }
+    fn bwd(
+        &self,
+        x: &Tensor,
+        gamma: &Tensor,
+        _beta: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (_, c, _) = ncp(x.dims()).map_err(candle_core::Error::wrap)?;
+        let g = grad.contiguous()?;
+        let stats = self
+            .stats
+            .lock()
+            .map_err(|_| candle_core::Error::wrap(KernelError::Internal("batch norm stats")))?
+            .clone()
+            .ok_or_else(|| {
+                candle_core::Error::wrap(KernelError::Internal(
+                    "batch norm backward before forward",
+                ))
+            })?;
+        // One op returns [dx (flattened), dgamma, dbeta] so the reductions are
+        // shared; the pieces are views of it. The fused activation's
+        // derivative is applied inside it, from the sign of the
+        // pre-activation `x · scale + shift` (recomputed exactly as forward).
+        let op = BatchNormBwd {
+            stats,
+            act: self.act,
+        };
+        let all = x.apply_op3_no_bwd(gamma, &g, &op)?;
+        let len = x.elem_count();
+        let dx = all.narrow(0, 0, len)?.reshape(x.shape())?;
+        let dgamma = all.narrow(0, len, c)?;
+        let dbeta = all.narrow(0, len + c, c)?;
+        Ok((Some(dx), Some(dgamma), Some(dbeta)))
+    }
+}
+
+impl BatchNorm {
+    fn fwd(
         &self,
         s1: &CpuStorage,
         l1: &Layout,
@@ -219,58 +315,73 @@ impl CustomOp3 for BatchNorm {
             )));
         }
         let (mean, rstd) = channel_stats(n, c, p, x, self.eps);
+        let scale: Vec<f32> = (0..c).map(|ci| rstd[ci] * gamma[ci]).collect();
+        let shift: Vec<f32> = (0..c).map(|ci| beta[ci] - mean[ci] * scale[ci]).collect();
         let act = self.act;
         let mut y = vec![0f32; x.len()];
-        y.par_chunks_mut(p)
-            .zip(x.par_chunks(p))
-            .enumerate()
-            .for_each(|(i, (y, x))| {
-                let ci = i % c;
-                let scale = rstd[ci] * gamma[ci];
-                let shift = beta[ci] - mean[ci] * scale;
-                simd(
-                    #[inline(always)]
-                    || {
+        per_plane(c, p, &mut y, |b, ci, y| {
+            let x = &x[(b * c + ci) * p..(b * c + ci + 1) * p];
+            let (sc, sh) = (scale[ci], shift[ci]);
+            simd(
+                #[inline(always)]
+                || match act {
+                    Some(a) => {
                         for (y, &x) in y.iter_mut().zip(x) {
-                            *y = x * scale + shift;
+                            let z = x * sc + sh;
+                            *y = if z > 0.0 { z } else { a * z };
                         }
-                    },
-                );
-                if let Some(a) = act {
-                    crate::cpu::leaky_relu_inplace(y, a);
-                }
+                    }
+                    None => {
+                        for (y, &x) in y.iter_mut().zip(x) {
+                            *y = x * sc + sh;
+                        }
+                    }
+                },
+            );
+        });
+        if let Ok(mut st) = self.stats.lock() {
+            *st = Some(BnStats {
+                mean,
+                rstd,
+                scale,
+                shift,
             });
+        }
         Ok((CpuStorage::F32(y), l1.shape().clone()))
-    }
-    fn bwd(
-        &self,
-        x: &Tensor,
-        gamma: &Tensor,
-        _beta: &Tensor,
-        res: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (_, c, _) = ncp(x.dims()).map_err(candle_core::Error::wrap)?;
-        let g = grad.contiguous()?;
-        // Through the fused activation first: the output's sign is the
-        // pre-activation's for slope ≥ 0.
-        let g = match self.act {
-            Some(a) => res.apply_op2_no_bwd(&g, &LeakyReluBwd(a))?,
-            None => g,
-        };
-        // One op returns [dx (flattened), dgamma, dbeta] so the reductions are
-        // shared; the pieces are views of it.
-        let all = x.apply_op3_no_bwd(gamma, &g, &BatchNormBwd { eps: self.eps })?;
-        let len = x.elem_count();
-        let dx = all.narrow(0, 0, len)?.reshape(x.shape())?;
-        let dgamma = all.narrow(0, len, c)?;
-        let dbeta = all.narrow(0, len + c, c)?;
-        Ok((Some(dx), Some(dgamma), Some(dbeta)))
     }
 }
 
+/// Σ f(a[i], b[i]) and Σ g(a[i], b[i]) in one pass, like [`lane_sum`].
+#[inline(always)]
+fn lane_sum2(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> (f32, f32)) -> (f64, f64) {
+    let (mut t0, mut t1) = (0f64, 0f64);
+    for (ab, bb) in a.chunks(1024).zip(b.chunks(1024)) {
+        let mut acc0 = [0f32; 16];
+        let mut acc1 = [0f32; 16];
+        let (ca, cb) = (ab.chunks_exact(16), bb.chunks_exact(16));
+        let (ra, rb) = (ca.remainder(), cb.remainder());
+        for (x, y) in ca.zip(cb) {
+            for j in 0..16 {
+                let (u, v) = f(x[j], y[j]);
+                acc0[j] += u;
+                acc1[j] += v;
+            }
+        }
+        let (mut r0, mut r1) = (0f32, 0f32);
+        for (&x, &y) in ra.iter().zip(rb) {
+            let (u, v) = f(x, y);
+            r0 += u;
+            r1 += v;
+        }
+        t0 += acc0.iter().map(|&v| v as f64).sum::<f64>() + r0 as f64;
+        t1 += acc1.iter().map(|&v| v as f64).sum::<f64>() + r1 as f64;
+    }
+    (t0, t1)
+}
+
 struct BatchNormBwd {
-    eps: f64,
+    stats: BnStats,
+    act: Option<f32>,
 }
 
 impl CustomOp3 for BatchNormBwd {
@@ -286,29 +397,63 @@ impl CustomOp3 for BatchNormBwd {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
+        crate::cpu::profile::time(7, || self.run(s1, l1, s2, l2, s3, l3))
+    }
+}
+
+impl BatchNormBwd {
+    /// Gradient before the fused activation, for pre-activation `z`.
+    #[inline(always)]
+    fn pre(act: Option<f32>, z: f32, d: f32) -> f32 {
+        match act {
+            Some(a) if z <= 0.0 => a * d,
+            _ => d,
+        }
+    }
+
+    fn run(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         let (n, c, p) = ncp(l1.dims()).map_err(candle_core::Error::wrap)?;
         let x = f32_slice(s1, l1)?;
         let gamma = f32_slice(s2, l2)?;
         let dy = f32_slice(s3, l3)?;
-        if dy.len() != x.len() || gamma.len() != c {
+        let st = &self.stats;
+        if dy.len() != x.len() || gamma.len() != c || st.mean.len() != c {
             return Err(candle_core::Error::wrap(KernelError::Shape(
                 "batch norm grad",
             )));
         }
-        let (mean, rstd) = channel_stats(n, c, p, x, self.eps);
-        // Σ dy and Σ dy·x̂ per channel.
+        let act = self.act;
+        // Σ g and Σ g·(x − μ) per channel (g: the gradient before the
+        // activation), in one pass.
         let sums: Vec<(f64, f64)> = (0..c)
             .into_par_iter()
             .map(|ci| {
-                let (mu, rs) = (mean[ci], rstd[ci]);
+                let (mu, rs, sc, sh) = (st.mean[ci], st.rstd[ci], st.scale[ci], st.shift[ci]);
                 let (sd, sdx) = simd(
                     #[inline(always)]
                     || {
                         let (mut sd, mut sdx) = (0f64, 0f64);
                         for b in 0..n {
                             let r = (b * c + ci) * p..(b * c + ci + 1) * p;
-                            sd += lane_sum(&dy[r.clone()], &dy[r.clone()], |d, _| d);
-                            sdx += lane_sum(&dy[r.clone()], &x[r], |d, v| d * (v - mu));
+                            let (u, v) = lane_sum2(
+                                &dy[r.clone()],
+                                &x[r],
+                                #[inline(always)]
+                                |d, v| {
+                                    let g = Self::pre(act, v * sc + sh, d);
+                                    (g, g * (v - mu))
+                                },
+                            );
+                            sd += u;
+                            sdx += v;
                         }
                         (sd, sdx)
                     },
@@ -320,24 +465,24 @@ impl CustomOp3 for BatchNormBwd {
         let len = x.len();
         let mut out = vec![0f32; len + 2 * c];
         let (dx, tail) = out.split_at_mut(len);
-        dx.par_chunks_mut(p)
-            .zip(x.par_chunks(p).zip(dy.par_chunks(p)))
-            .enumerate()
-            .for_each(|(i, (dx, (x, dy)))| {
-                let ci = i % c;
-                let k = gamma[ci] * rstd[ci];
-                let mdy = sums[ci].0 as f32 / m;
-                let mdyx = sums[ci].1 as f32 / m;
-                simd(
-                    #[inline(always)]
-                    || {
-                        for ((dx, &x), &dy) in dx.iter_mut().zip(x).zip(dy) {
-                            let xh = (x - mean[ci]) * rstd[ci];
-                            *dx = k * (dy - mdy - xh * mdyx);
-                        }
-                    },
-                )
-            });
+        per_plane(c, p, dx, |b, ci, dx| {
+            let r = (b * c + ci) * p..(b * c + ci + 1) * p;
+            let (x, dy) = (&x[r.clone()], &dy[r]);
+            let (mu, rs, sc, sh) = (st.mean[ci], st.rstd[ci], st.scale[ci], st.shift[ci]);
+            let k = gamma[ci] * rs;
+            let mdy = sums[ci].0 as f32 / m;
+            let mdyx = sums[ci].1 as f32 / m;
+            simd(
+                #[inline(always)]
+                || {
+                    for ((dx, &x), &dy) in dx.iter_mut().zip(x).zip(dy) {
+                        let g = Self::pre(act, x * sc + sh, dy);
+                        let xh = (x - mu) * rs;
+                        *dx = k * (g - mdy - xh * mdyx);
+                    }
+                },
+            )
+        });
         for ci in 0..c {
             tail[ci] = sums[ci].1 as f32;
             tail[c + ci] = sums[ci].0 as f32;
@@ -367,6 +512,7 @@ pub fn batch_norm_act(
         let op = BatchNorm {
             eps,
             act: act.map(|a| a as f32),
+            stats: std::sync::Mutex::new(None),
         };
         return x
             .contiguous()?

@@ -114,6 +114,21 @@ impl Optimizer for AdamW {
     }
 
     fn step(&mut self, grads: &GradStore) -> Result<()> {
+        crate::cpu::profile::time(8, || self.step_inner(grads))
+    }
+
+    fn learning_rate(&self) -> f64 {
+        self.params.lr
+    }
+
+    fn set_learning_rate(&mut self, lr: f64) {
+        self.params.lr = lr;
+        self.slow.set_learning_rate(lr);
+    }
+}
+
+impl AdamW {
+    fn step_inner(&mut self, grads: &GradStore) -> Result<()> {
         self.step_t += 1;
         let p = &self.params;
         let t = self.step_t as i32;
@@ -136,14 +151,5 @@ impl Optimizer for AdamW {
             var.as_tensor().inplace_op2(&g, &op)?;
         }
         self.slow.step(grads)
-    }
-
-    fn learning_rate(&self) -> f64 {
-        self.params.lr
-    }
-
-    fn set_learning_rate(&mut self, lr: f64) {
-        self.params.lr = lr;
-        self.slow.set_learning_rate(lr);
     }
 }

@@ -173,6 +173,8 @@ fn fused_batch_norm_act_matches_separate_ops() -> Result<()> {
         (vec![4, 3, 5, 7], 0.2),
         (vec![3, 6], 0.0),
         (vec![1, 2, 4, 4], 0.2),
+        (vec![40, 37], 0.0),
+        (vec![5, 7, 9, 11], 0.2),
     ] {
         let c = shape[1];
         let args = [
@@ -191,6 +193,20 @@ fn fused_batch_norm_act_matches_separate_ops() -> Result<()> {
         for (i, (a, b)) in gf.iter().zip(&gs).enumerate() {
             let e = rel_err(a, b)?;
             assert!(e < 1e-5, "{shape:?}: fused bn grad #{i} rel err {e}");
+        }
+        // And against candle's own ops (values and gradients; finite
+        // differences are unreliable across the activation's kink).
+        let reference = move |a: &[Tensor]| {
+            candle_nn::ops::leaky_relu(&bn_ref(&a[0], &a[1], &a[2], 2e-5)?, slope)
+        };
+        assert!(rel_err(&fused(&args)?, &reference(&args)?)? < 1e-4);
+        let (_, gc) = value_grads(&reference, &args, &r)?;
+        for (i, (a, b)) in gf.iter().zip(&gc).enumerate() {
+            let e = rel_err(a, b)?;
+            assert!(
+                e < 1e-4,
+                "{shape:?}: fused bn grad #{i} vs candle rel err {e}"
+            );
         }
     }
     Ok(())

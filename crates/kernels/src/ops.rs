@@ -166,6 +166,29 @@ fn lane_sum(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32) -> f64 {
 /// then squared deviations) so the variance does not cancel.
 fn channel_stats(n: usize, c: usize, p: usize, x: &[f32], eps: f64) -> (Vec<f32>, Vec<f32>) {
     let m = (n * p) as f64;
+    if p == 1 {
+        // A batch-normed linear, `[n, c]`: reduce down the columns (a task
+        // per channel would sum n single elements each).
+        let mut s = vec![0f64; c];
+        for row in x.chunks_exact(c.max(1)) {
+            for (a, &v) in s.iter_mut().zip(row) {
+                *a += v as f64;
+            }
+        }
+        let mean: Vec<f32> = s.iter().map(|&v| (v / m) as f32).collect();
+        let mut s2 = vec![0f64; c];
+        for row in x.chunks_exact(c.max(1)) {
+            for ((a, &v), &mu) in s2.iter_mut().zip(row).zip(&mean) {
+                let d = (v - mu) as f64;
+                *a += d * d;
+            }
+        }
+        let rstd = s2
+            .iter()
+            .map(|&v| (1.0 / (v / m + eps).sqrt()) as f32)
+            .collect();
+        return (mean, rstd);
+    }
     let stats: Vec<(f32, f32)> = (0..c)
         .into_par_iter()
         .map(|ci| {
@@ -433,34 +456,50 @@ impl BatchNormBwd {
         let act = self.act;
         // Σ g and Σ g·(x − μ) per channel (g: the gradient before the
         // activation), in one pass.
-        let sums: Vec<(f64, f64)> = (0..c)
-            .into_par_iter()
-            .map(|ci| {
-                let (mu, rs, sc, sh) = (st.mean[ci], st.rstd[ci], st.scale[ci], st.shift[ci]);
-                let (sd, sdx) = simd(
-                    #[inline(always)]
-                    || {
-                        let (mut sd, mut sdx) = (0f64, 0f64);
-                        for b in 0..n {
-                            let r = (b * c + ci) * p..(b * c + ci + 1) * p;
-                            let (u, v) = lane_sum2(
-                                &dy[r.clone()],
-                                &x[r],
-                                #[inline(always)]
-                                |d, v| {
-                                    let g = Self::pre(act, v * sc + sh, d);
-                                    (g, g * (v - mu))
-                                },
-                            );
-                            sd += u;
-                            sdx += v;
-                        }
-                        (sd, sdx)
-                    },
-                );
-                (sd, sdx * rs as f64)
-            })
-            .collect();
+        let sums: Vec<(f64, f64)> = if p == 1 {
+            // `[n, c]`: down the columns, as in `channel_stats`.
+            let mut acc = vec![(0f64, 0f64); c];
+            for (row, drow) in x.chunks_exact(c.max(1)).zip(dy.chunks_exact(c.max(1))) {
+                for (ci, (a, (&v, &d))) in acc.iter_mut().zip(row.iter().zip(drow)).enumerate() {
+                    let g = Self::pre(act, v * st.scale[ci] + st.shift[ci], d);
+                    a.0 += g as f64;
+                    a.1 += (g * (v - st.mean[ci])) as f64;
+                }
+            }
+            acc.into_iter()
+                .zip(&st.rstd)
+                .map(|((sd, sdx), &rs)| (sd, sdx * rs as f64))
+                .collect()
+        } else {
+            (0..c)
+                .into_par_iter()
+                .map(|ci| {
+                    let (mu, rs, sc, sh) = (st.mean[ci], st.rstd[ci], st.scale[ci], st.shift[ci]);
+                    let (sd, sdx) = simd(
+                        #[inline(always)]
+                        || {
+                            let (mut sd, mut sdx) = (0f64, 0f64);
+                            for b in 0..n {
+                                let r = (b * c + ci) * p..(b * c + ci + 1) * p;
+                                let (u, v) = lane_sum2(
+                                    &dy[r.clone()],
+                                    &x[r],
+                                    #[inline(always)]
+                                    |d, v| {
+                                        let g = Self::pre(act, v * sc + sh, d);
+                                        (g, g * (v - mu))
+                                    },
+                                );
+                                sd += u;
+                                sdx += v;
+                            }
+                            (sd, sdx)
+                        },
+                    );
+                    (sd, sdx * rs as f64)
+                })
+                .collect()
+        };
         let m = (n * p) as f32;
         let len = x.len();
         let mut out = vec![0f32; len + 2 * c];

@@ -73,17 +73,20 @@ impl InplaceOp2 for Step<'_> {
             .zip(g.par_chunks(CHUNK))
             .zip(m.par_chunks_mut(CHUNK).zip(v.par_chunks_mut(CHUNK)))
             .for_each(|((t, g), (m, v))| {
-                crate::ops::simd(|| {
-                    for i in 0..t.len() {
-                        let gi = g[i];
-                        let mi = s.b1 * m[i] + (1.0 - s.b1) * gi;
-                        let vi = s.b2 * v[i] + (1.0 - s.b2) * gi * gi;
-                        m[i] = mi;
-                        v[i] = vi;
-                        let upd = (mi / s.c1) / ((vi / s.c2).sqrt() + s.eps);
-                        t[i] = t[i] * s.decay - s.lr * upd;
-                    }
-                })
+                crate::ops::simd(
+                    #[inline(always)]
+                    || {
+                        for i in 0..t.len() {
+                            let gi = g[i];
+                            let mi = s.b1 * m[i] + (1.0 - s.b1) * gi;
+                            let vi = s.b2 * v[i] + (1.0 - s.b2) * gi * gi;
+                            m[i] = mi;
+                            v[i] = vi;
+                            let upd = (mi / s.c1) / ((vi / s.c2).sqrt() + s.eps);
+                            t[i] = t[i] * s.decay - s.lr * upd;
+                        }
+                    },
+                )
             });
         Ok(())
     }
@@ -114,6 +117,21 @@ impl Optimizer for AdamW {
     }
 
     fn step(&mut self, grads: &GradStore) -> Result<()> {
+        crate::cpu::profile::time(8, || self.step_inner(grads))
+    }
+
+    fn learning_rate(&self) -> f64 {
+        self.params.lr
+    }
+
+    fn set_learning_rate(&mut self, lr: f64) {
+        self.params.lr = lr;
+        self.slow.set_learning_rate(lr);
+    }
+}
+
+impl AdamW {
+    fn step_inner(&mut self, grads: &GradStore) -> Result<()> {
         self.step_t += 1;
         let p = &self.params;
         let t = self.step_t as i32;
@@ -136,15 +154,6 @@ impl Optimizer for AdamW {
             var.as_tensor().inplace_op2(&g, &op)?;
         }
         self.slow.step(grads)
-    }
-
-    fn learning_rate(&self) -> f64 {
-        self.params.lr
-    }
-
-    fn set_learning_rate(&mut self, lr: f64) {
-        self.params.lr = lr;
-        self.slow.set_learning_rate(lr);
     }
 }
 

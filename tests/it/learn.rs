@@ -142,6 +142,37 @@ fn a_resumed_run_equals_an_uninterrupted_one() {
 }
 
 #[test]
+fn the_shipped_checkpoints_load_and_run_closed_loop() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models");
+    let runs: Vec<String> = ["no-attention-cpu", "asor-ea-cpu"]
+        .iter()
+        .map(|m| root.join(m).to_str().unwrap().to_string())
+        .collect();
+    let ev = scratch("learn-shipped");
+    let o = run(
+        asor(&[
+            "eval",
+            "--checkpoint",
+            &runs.join(","),
+            "--tasks",
+            "push the red bowl from left to right",
+            "--trials",
+            "2",
+            "--max-seconds",
+            "20",
+            "--out",
+            ev.to_str().unwrap(),
+        ]),
+        T,
+    );
+    ok(&o, "eval of the shipped checkpoints");
+    for m in ["no-attention", "asor-ea"] {
+        let trials = std::fs::read_to_string(ev.join(m).join("trials.csv")).unwrap();
+        assert_eq!(trials.lines().count(), 5, "{m}: {trials}");
+    }
+}
+
+#[test]
 fn bad_data_stops_before_training() {
     let root = scratch("learn-bad");
     // No cut-out library: a clear error naming it, and no run directory.

@@ -87,9 +87,108 @@ pub fn run(
         fs::write(sub.join("checkpoint.txt"), format!("{}\n", ck.display()))?;
         reports.push(report);
     }
-    fs::write(out.join("comparison.md"), comparison_markdown(&reports))?;
-    comparison_chart_png(&reports, 900, 420)
+    write_comparison(&reports, out)?;
+    Ok(reports)
+}
+
+fn write_comparison(reports: &[EvalReport], out: &Path) -> Result<()> {
+    fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let mut md = comparison_markdown(reports);
+    md.push_str(&paired_markdown(reports));
+    fs::write(out.join("comparison.md"), md)?;
+    comparison_chart_png(reports, 900, 420)
         .save(out.join("comparison.png"))
         .context("writing comparison.png")?;
-    Ok(reports)
+    Ok(())
+}
+
+/// Reads finished evaluations (`report.json` in each directory) and writes
+/// their comparison.
+pub fn compare(dirs: &[PathBuf], out: &Path) -> Result<()> {
+    let mut reports = Vec::new();
+    for d in dirs {
+        let path = d.join("report.json");
+        let text =
+            fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+        let r: EvalReport =
+            serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+        reports.push(r);
+    }
+    write_comparison(&reports, out)
+}
+
+/// Trials are seeded by (seed, task, clutter, trial), so two reports with
+/// the same configuration saw the same scenes: the paired table counts the
+/// scenes only one method solved, with McNemar's exact two-sided p-value.
+fn paired_markdown(reports: &[EvalReport]) -> String {
+    let mut md = String::new();
+    for (i, a) in reports.iter().enumerate() {
+        for b in &reports[i + 1..] {
+            if a.config.tasks != b.config.tasks
+                || a.config.clutter != b.config.clutter
+                || a.config.trials != b.config.trials
+                || a.config.seed != b.config.seed
+            {
+                continue;
+            }
+            if md.is_empty() {
+                md.push_str("\n## Paired comparison (same scenes)\n\n| clutter | pair | both | only first | only second | neither | McNemar p |\n|---|---|---|---|---|---|---|\n");
+            }
+            for clutter in a.overall.iter().map(|(c, _)| c.clone()) {
+                let (mut both, mut only_a, mut only_b, mut neither) = (0, 0, 0, 0);
+                for (ta, tb) in a.trials.iter().zip(&b.trials) {
+                    if ta.clutter != clutter || ta.seed != tb.seed {
+                        continue;
+                    }
+                    match (ta.success, tb.success) {
+                        (true, true) => both += 1,
+                        (true, false) => only_a += 1,
+                        (false, true) => only_b += 1,
+                        (false, false) => neither += 1,
+                    }
+                }
+                md.push_str(&format!(
+                    "| {clutter} | {} vs {} | {both} | {only_a} | {only_b} | {neither} | {:.3} |\n",
+                    a.policy,
+                    b.policy,
+                    mcnemar_exact(only_a, only_b)
+                ));
+            }
+        }
+    }
+    md
+}
+
+/// Exact two-sided McNemar p-value: a binomial test of `b` against `b + c` at 1/2.
+pub fn mcnemar_exact(b: usize, c: usize) -> f64 {
+    let n = b + c;
+    if n == 0 {
+        return 1.0;
+    }
+    let k = b.min(c);
+    // P(X <= k) for X ~ Bin(n, 1/2), in logs for large n.
+    let ln_half_n = -(n as f64) * std::f64::consts::LN_2;
+    let mut ln_c = 0.0f64; // ln C(n, 0)
+    let mut tail = 0.0;
+    for i in 0..=k {
+        if i > 0 {
+            ln_c += ((n - i + 1) as f64).ln() - (i as f64).ln();
+        }
+        tail += (ln_c + ln_half_n).exp();
+    }
+    (2.0 * tail).min(1.0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::mcnemar_exact;
+
+    #[test]
+    fn mcnemar_matches_binomial_tails() {
+        assert_eq!(mcnemar_exact(0, 0), 1.0);
+        // n = 10, k = 1: 2 · (1 + 10) / 1024.
+        assert!((mcnemar_exact(1, 9) - 22.0 / 1024.0).abs() < 1e-12);
+        assert!((mcnemar_exact(9, 1) - 22.0 / 1024.0).abs() < 1e-12);
+        assert_eq!(mcnemar_exact(5, 5), 1.0);
+    }
 }

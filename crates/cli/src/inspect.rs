@@ -35,18 +35,39 @@ pub fn inspect(ck: &Path, data: &Path, out: &Path, rows: usize, zoom: u32) -> Re
         items.push((ep.frame(ep.len() / 3)?, ep.meta().task));
     }
     let cell = s * zoom;
-    let mut fig = RgbImage::from_pixel(4 * cell + 3 * 4, items.len() as u32 * (cell + 4), image::Rgb([255, 255, 255]));
+    let mut fig = RgbImage::from_pixel(
+        4 * cell + 3 * 4,
+        items.len() as u32 * (cell + 4),
+        image::Rgb([255, 255, 255]),
+    );
     for (r, (frame, task)) in items.iter().enumerate() {
         runner.reset(*task)?;
         let out = runner.step(&pre.chw(frame, (0, 0)))?;
         let su = s as usize;
-        let mut tiles = vec![imageops::resize(frame, s, s, imageops::FilterType::Triangle)];
+        let mut tiles = vec![imageops::resize(
+            frame,
+            s,
+            s,
+            imageops::FilterType::Triangle,
+        )];
         tiles.push(match &out.attention {
             Some(a) => {
                 let side = cfg.att_side() as u32;
-                let g = image::GrayImage::from_raw(side, side, a.iter().map(|v| (v.clamp(0.0, 1.0) * 255.0) as u8).collect())
-                    .context("attention size")?;
-                image::DynamicImage::ImageLuma8(imageops::resize(&g, s, s, imageops::FilterType::Nearest)).to_rgb8()
+                let g = image::GrayImage::from_raw(
+                    side,
+                    side,
+                    a.iter()
+                        .map(|v| (v.clamp(0.0, 1.0) * 255.0) as u8)
+                        .collect(),
+                )
+                .context("attention size")?;
+                image::DynamicImage::ImageLuma8(imageops::resize(
+                    &g,
+                    s,
+                    s,
+                    imageops::FilterType::Nearest,
+                ))
+                .to_rgb8()
             }
             None => RgbImage::from_pixel(s, s, image::Rgb([128, 128, 128])),
         });
@@ -54,12 +75,21 @@ pub fn inspect(ck: &Path, data: &Path, out: &Path, rows: usize, zoom: u32) -> Re
             Some(m) => RgbImage::from_raw(s, s, chw_to_rgb(m, su)).context("masked size")?,
             None => RgbImage::from_pixel(s, s, image::Rgb([128, 128, 128])),
         });
-        tiles.push(RgbImage::from_raw(s, s, chw_to_rgb(&out.reconstruction, su)).context("reconstruction size")?);
+        tiles.push(
+            RgbImage::from_raw(s, s, chw_to_rgb(&out.reconstruction, su))
+                .context("reconstruction size")?,
+        );
         for (c, t) in tiles.iter().enumerate() {
             let big = imageops::resize(t, cell, cell, imageops::FilterType::Nearest);
-            imageops::replace(&mut fig, &big, i64::from(c as u32 * (cell + 4)), i64::from(r as u32 * (cell + 4)));
+            imageops::replace(
+                &mut fig,
+                &big,
+                i64::from(c as u32 * (cell + 4)),
+                i64::from(r as u32 * (cell + 4)),
+            );
         }
     }
-    fig.save(out).with_context(|| format!("writing {}", out.display()))?;
+    fig.save(out)
+        .with_context(|| format!("writing {}", out.display()))?;
     Ok(())
 }

@@ -68,6 +68,15 @@ enum Command {
     Train(TrainArgs),
     /// Run trained checkpoints closed-loop in the simulator and tabulate success.
     Eval(EvalArgs),
+    /// Compare finished evaluations (their report.json) in one table and chart.
+    Compare {
+        /// Evaluation directories holding report.json, comma separated.
+        #[arg(long)]
+        reports: String,
+        /// Output directory (comparison.md, comparison.png).
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Picture what a checkpoint's vision sees: frame, attention, masked frame, reconstruction.
     Inspect {
         /// Run or checkpoint directory.
@@ -355,6 +364,19 @@ pub fn run(args: impl IntoIterator<Item = OsString>) -> Result<()> {
         Command::Sim { command } => sim(command),
         Command::Train(a) => train_cmd(a),
         Command::Eval(a) => eval_cmd(a),
+        Command::Compare { reports, out } => {
+            let dirs: Vec<PathBuf> = reports
+                .split(',')
+                .map(|p| PathBuf::from(p.trim()))
+                .collect();
+            evaluate::compare(&dirs, &out)?;
+            println!(
+                "wrote {} and {}",
+                out.join("comparison.md").display(),
+                out.join("comparison.png").display()
+            );
+            Ok(())
+        }
         Command::Inspect {
             checkpoint,
             data,

@@ -96,7 +96,14 @@ pub fn grouped_bar_chart(
         fill(&mut img, left, y, right, y + 1, GRID);
         let label = format!("{pct}%");
         let tw = i64::from(text_width(&label, s));
-        draw_text(&mut img, left - 4 * si - tw, y - swatch / 2, &label, s, AXIS);
+        draw_text(
+            &mut img,
+            left - 4 * si - tw,
+            y - swatch / 2,
+            &label,
+            s,
+            AXIS,
+        );
     }
     fill(&mut img, left - 1, top, left, bottom + 1, AXIS);
     fill(&mut img, left, bottom, right, bottom + 1, AXIS);
@@ -129,7 +136,14 @@ pub fn grouped_bar_chart(
             // Whisker: the Wilson interval, with caps.
             let cx = bx + inner / 2;
             let (ylo, yhi) = (y_of(t.wilson95.0), y_of(t.wilson95.1));
-            fill(&mut img, cx - (si / 2), yhi, cx - (si / 2) + si, ylo + 1, BLACK);
+            fill(
+                &mut img,
+                cx - (si / 2),
+                yhi,
+                cx - (si / 2) + si,
+                ylo + 1,
+                BLACK,
+            );
             let cap = (inner / 4).max(si);
             for y in [ylo, yhi] {
                 fill(&mut img, cx - cap, y, cx + cap + 1, y + si, BLACK);
@@ -226,7 +240,11 @@ impl EvalReport {
             name: if self.config.tasks.len() > 1 {
                 "all tasks".to_owned()
             } else {
-                self.config.tasks.first().map(|t| t.slug()).unwrap_or_default()
+                self.config
+                    .tasks
+                    .first()
+                    .map(|t| t.slug())
+                    .unwrap_or_default()
             },
             values: self.overall.iter().map(|(_, t)| Some(t.clone())).collect(),
             colour: Some(OVERALL),
@@ -256,7 +274,12 @@ pub fn comparison_chart_png(reports: &[EvalReport], width: u32, height: u32) -> 
             name: r.policy.clone(),
             values: groups
                 .iter()
-                .map(|g| r.overall.iter().find(|(c, _)| c == g).map(|(_, t)| t.clone()))
+                .map(|g| {
+                    r.overall
+                        .iter()
+                        .find(|(c, _)| c == g)
+                        .map(|(_, t)| t.clone())
+                })
                 .collect(),
             colour: None,
         })

@@ -9,6 +9,7 @@ pub const GLYPH_W: u32 = 5;
 pub const GLYPH_H: u32 = 7;
 
 /// Rows of each glyph, most significant of the five bits leftmost.
+#[rustfmt::skip]
 const GLYPHS: &[(char, [u8; 7])] = &[
     ('A', [0b01110, 0b10001, 0b10001, 0b11111, 0b10001, 0b10001, 0b10001]),
     ('B', [0b11110, 0b10001, 0b10001, 0b11110, 0b10001, 0b10001, 0b11110]),
@@ -94,7 +95,11 @@ pub fn draw_text(img: &mut RgbImage, x: i64, y: i64, text: &str, scale: u32, col
                     for dx in 0..s {
                         let px = gx + i64::from(col) * s + dx;
                         let py = y + row as i64 * s + dy;
-                        if px >= 0 && py >= 0 && (px as u32) < img.width() && (py as u32) < img.height() {
+                        if px >= 0
+                            && py >= 0
+                            && (px as u32) < img.width()
+                            && (py as u32) < img.height()
+                        {
                             img.put_pixel(px as u32, py as u32, colour);
                         }
                     }

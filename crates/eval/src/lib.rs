@@ -16,8 +16,9 @@
 //!   trial seed from [`trial_seed`]; a layout the generator cannot place is
 //!   redrawn with the recorder's attempt rule (see [`scene_for_trial`]).
 //! * After every control step the harness reads `Sim::outcome()`: success
-//!   ends the trial at once; a target that left the table top ends it as a
-//!   failure (`target off table`: neither task can succeed any more);
+//!   ends the trial at once; a target that fell off the table ends it as a
+//!   failure (`target off table`: `!on_table` and its lowest point more than
+//!   [`FELL_BELOW`] below the table top; neither task can succeed any more);
 //!   otherwise it ends after `max_seconds` of simulated time (`timeout`).
 //! * A row with a non-finite value is a rejected command: nothing is sent and
 //!   the arm keeps its previous targets. A row whose pulses leave a servo's
@@ -36,7 +37,7 @@ pub use chart::{ChartSeries, comparison_chart_png, grouped_bar_chart};
 pub use expert::ExpertPolicy;
 pub use report::{CELLS_HEADER, TRIALS_HEADER, comparison_markdown};
 pub use rrd::TrialRecorder;
-pub use run::{evaluate, run_trial, scene_for_trial, trial_seed};
+pub use run::{FELL_BELOW, evaluate, run_trial, scene_for_trial, target_fell, trial_seed};
 pub use stats::wilson;
 
 use asor_proto::TaskSpec;

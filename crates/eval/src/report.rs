@@ -297,11 +297,7 @@ pub fn comparison_markdown(reports: &[EvalReport]) -> String {
             }
             let _ = write!(s, "| {task} / {} |", r.policy);
             for c in &conditions {
-                match r
-                    .cells
-                    .iter()
-                    .find(|x| x.task == *task && x.clutter == *c)
-                {
+                match r.cells.iter().find(|x| x.task == *task && x.clutter == *c) {
                     Some(x) => {
                         let _ = write!(
                             s,

@@ -6,7 +6,7 @@ use crate::{
 };
 use asor_proto::TaskSpec;
 use asor_world::scene::SceneError;
-use asor_world::{Clutter, Pulses, Rng, SIM_VERSION, SceneSpec, Sim, SimConfig};
+use asor_world::{Clutter, Outcome, Pulses, Rng, SIM_VERSION, SceneSpec, Sim, SimConfig};
 use image::RgbImage;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::mpsc;
@@ -19,6 +19,19 @@ const EVAL_SALT: u64 = 0x6576_616c_5f61_736f; // "eval_aso"
 
 /// The recorder's redraw rule: attempt `a` uses `seed ^ a · this`.
 const REDRAW: u64 = 0xA076_1D64_78BD_642F;
+
+/// A target whose lowest point is this far below the table top (m) and that
+/// `Outcome::on_table` says is off the table has fallen: the floor is 0.75 m
+/// down. `on_table` alone is not used: its −1 cm threshold flickers while a
+/// tilted compound object (dumbbell, bowl) is grasped or pushed, because its
+/// bounding box dips just below it (measured: −0.0101 m under the expert).
+pub const FELL_BELOW: f32 = -0.05;
+
+/// Whether the target has fallen off the table (the early-termination rule):
+/// `!on_table` and its lowest point below [`FELL_BELOW`].
+pub fn target_fell(o: &Outcome) -> bool {
+    !o.on_table && o.lift < FELL_BELOW
+}
 
 /// Redraws allowed for a layout the scene generator cannot place.
 const MAX_REDRAWS: u64 = 20;
@@ -120,7 +133,7 @@ pub fn run_trial<P: Policy + ?Sized>(
         if k >= max_steps {
             break (false, "timeout");
         }
-        if k % period == 0 {
+        if k.is_multiple_of(period) {
             let size = policy.input_size();
             if size == 0 {
                 return Err(EvalError::Policy(format!(
@@ -154,7 +167,7 @@ pub fn run_trial<P: Policy + ?Sized>(
         if o.success {
             break (true, "success");
         }
-        if !o.on_table {
+        if target_fell(&o) {
             break (false, "target off table");
         }
     };
@@ -417,5 +430,42 @@ impl EvalReport {
         }
         self.cells = cells;
         self.overall = overall;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_a_real_fall_ends_a_trial() {
+        let o = |on_table, lift| Outcome {
+            success: false,
+            lift,
+            dx: 0.0,
+            on_table,
+            held: false,
+            time: 1.0,
+        };
+        // The bounding box of a tilted dumbbell dips past on_table's -1 cm.
+        assert!(!target_fell(&o(false, -0.0101)));
+        assert!(!target_fell(&o(true, -0.2)));
+        assert!(target_fell(&o(false, -0.06)));
+        assert!(target_fell(&o(false, -0.70)));
+    }
+
+    #[test]
+    fn unplaceable_tasks_are_errors_and_scenes_are_seeded() {
+        let t = TaskSpec::PAPER[2];
+        let (a, sa) = scene_for_trial(t, Clutter::PAPER, 42).unwrap();
+        let (b, sb) = scene_for_trial(t, Clutter::PAPER, 42).unwrap();
+        assert_eq!((&a, sa), (&b, sb));
+        assert_eq!(sa, 42, "a placeable layout is not redrawn");
+        // No object in the set is a red ring.
+        let bad = TaskSpec::new(t.action, t.shape, asor_proto::Colour::Red);
+        assert!(matches!(
+            scene_for_trial(bad, Clutter::NONE, 1),
+            Err(EvalError::Scene { .. })
+        ));
     }
 }

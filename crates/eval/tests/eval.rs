@@ -5,7 +5,7 @@
 use asor_eval::{
     CELLS_HEADER, EvalConfig, EvalError, EvalReport, ExpertPolicy, Observation, Policy,
     PolicyAction, PolicyViz, TRIALS_HEADER, comparison_chart_png, comparison_markdown, evaluate,
-    trial_seed,
+    run_trial, trial_seed,
 };
 use asor_proto::TaskSpec;
 use asor_world::{Clutter, Joints, Rng};
@@ -79,7 +79,10 @@ impl Policy for NanPolicy {
     }
     fn act(&mut self, obs: &Observation) -> Result<PolicyAction, EvalError> {
         if obs.sim.joints() != obs.sim.spec().arm || obs.sim.target() != obs.sim.spec().arm {
-            return Err(EvalError::Policy(format!("the arm moved at step {}", obs.step)));
+            return Err(EvalError::Policy(format!(
+                "the arm moved at step {}",
+                obs.step
+            )));
         }
         self.0.fetch_add(1, Ordering::SeqCst);
         let mut row = [f32::NAN; 7];
@@ -155,7 +158,11 @@ fn the_expert_succeeds_and_results_do_not_depend_on_threads() {
     assert_eq!(a.trials.len(), 12);
     let k = a.trials.iter().filter(|t| t.success).count();
     eprintln!("{}", a.markdown());
-    assert!(k * 10 >= 9 * a.trials.len(), "expert: {k}/12\n{}", a.markdown());
+    assert!(
+        k * 10 >= 9 * a.trials.len(),
+        "expert: {k}/12\n{}",
+        a.markdown()
+    );
     assert!(
         a.trials.iter().all(|t| t.rejected_commands == 0),
         "{:?}",
@@ -193,6 +200,18 @@ fn the_expert_succeeds_and_results_do_not_depend_on_threads() {
 }
 
 #[test]
+fn a_tilting_dumbbell_is_not_a_fall() {
+    // Under the first rule (`!Outcome::on_table`) this trial ended at 2.3 s as
+    // `target off table`: the grasped dumbbell's bounding box dipped to -1.01 cm.
+    let task = TaskSpec::PAPER[3];
+    let seed = trial_seed(1, &task, Clutter::NONE, 2);
+    let mut expert = ExpertPolicy::new(16);
+    let r = run_trial(&mut expert, task, Clutter::NONE, 2, seed, 120.0, None).unwrap();
+    assert!(r.success, "{r:?}");
+    assert_eq!(r.seed, 7_101_001_668_048_254_232);
+}
+
+#[test]
 fn a_stochastic_policy_is_deterministic_and_trials_are_recorded() {
     let dir = scratch("rrd");
     let cfg = EvalConfig {
@@ -214,7 +233,11 @@ fn a_stochastic_policy_is_deterministic_and_trials_are_recorded() {
     )
     .unwrap();
     assert_eq!(a.trials, b.trials);
-    assert!(a.trials.iter().all(|t| t.tool_travel_m > 0.0), "{:?}", a.trials);
+    assert!(
+        a.trials.iter().all(|t| t.tool_travel_m > 0.0),
+        "{:?}",
+        a.trials
+    );
     // Trials differ from each other (their seeds do).
     assert_ne!(a.trials[0].seed, a.trials[1].seed);
     assert_ne!(a.trials[0].tool_travel_m, a.trials[1].tool_travel_m);
@@ -273,7 +296,10 @@ fn holding_home_never_succeeds_and_reports_round_trip() {
     assert_eq!(v["cells"].as_array().unwrap().len(), 4);
     // results.md: a row per task plus the overall row, the seed and trial count stated.
     let md = std::fs::read_to_string(dir.join("results.md")).unwrap();
-    assert!(md.contains("seed 7") && md.contains("3 trials per cell"), "{md}");
+    assert!(
+        md.contains("seed 7") && md.contains("3 trials per cell"),
+        "{md}"
+    );
     let table_rows = md.lines().filter(|l| l.starts_with("| ")).count();
     assert_eq!(table_rows, 1 + 2 + 1, "{md}");
     assert!(md.contains("0/6 · 0 % [0–39]"), "{md}");
@@ -286,7 +312,11 @@ fn holding_home_never_succeeds_and_reports_round_trip() {
     // Comparison of two reports.
     let mut other = r.clone();
     other.policy = "other".into();
-    other.trials.iter_mut().take(2).for_each(|t| t.success = true);
+    other
+        .trials
+        .iter_mut()
+        .take(2)
+        .for_each(|t| t.success = true);
     other.summarise();
     let md = comparison_markdown(&[r.clone(), other.clone()]);
     assert!(md.contains("| hold-home") && md.contains("| other"), "{md}");

@@ -189,7 +189,7 @@ impl ModelConfig {
     /// Checks the sizes make a network.
     pub fn validate(&self) -> Result<(), ModelError> {
         let bad = |m: String| Err(ModelError::Config(m));
-        if self.size < 32 || self.size % 16 != 0 {
+        if self.size < 32 || !self.size.is_multiple_of(16) {
             return bad(format!(
                 "size {} must be a multiple of 16, at least 32",
                 self.size

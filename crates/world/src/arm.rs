@@ -423,7 +423,14 @@ mod tests {
                 }
                 .to_pulses()
                 .0[5];
-                assert_eq!(g, if open > 0.5 { Pulses::GRIPPER_OPEN } else { Pulses::GRIPPER_CLOSED });
+                assert_eq!(
+                    g,
+                    if open > 0.5 {
+                        Pulses::GRIPPER_OPEN
+                    } else {
+                        Pulses::GRIPPER_CLOSED
+                    }
+                );
                 let pulses = Pulses([p, 1500, 3000 - p, p / 2 + 600, 2400 - p / 3, g]);
                 let row = pulses.to_dataset_row(open);
                 assert_eq!(Pulses::from_dataset_row(&row), Some(pulses), "{row:?}");

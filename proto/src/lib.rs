@@ -1,14 +1,47 @@
 //! The wire contract of ASOR.
 //!
 //! This crate owns every type that crosses a process or file boundary: task
-//! specifications and their vocabulary today, message types and key
-//! expressions as the distributed pipeline lands. It depends on neither candle
-//! nor tokio, so the camera, motor and arm bridge build without either.
+//! specifications and their vocabulary, the message types of the pipeline,
+//! their one binary codec ([`codec`]) and every key expression ([`keys`]).
+//! It depends on neither candle nor tokio nor zenoh, so the camera, motor and
+//! arm bridge build without them.
+//!
+//! Which service publishes what:
+//! - `camera` / `sim` / `augmentor`: [`Frame`];
+//! - `task` driver: [`TaskMsg`];
+//! - `attention`: [`Attention`];
+//! - `vision`: [`Latent`], [`Reconstruction`];
+//! - `motor`: [`MotorCommand`];
+//! - `arm` bridge / `sim`: [`ArmState`];
+//! - every service: [`Health`].
 #![deny(missing_docs)]
 
+pub mod arm;
+pub mod attention;
+pub mod camera;
+pub mod codec;
+pub mod header;
+pub mod health;
+pub mod keys;
+pub mod motor;
 pub mod task;
+pub mod tensor;
+pub mod vision;
 
-pub use task::{Action, Colour, ParseTaskError, Shape, TaskSpec};
+#[cfg(test)]
+mod tests;
 
-/// Version of the wire and on-disk protocol. Bumped with any incompatible change.
+pub use arm::{ArmState, WatchdogState};
+pub use attention::Attention;
+pub use camera::Frame;
+pub use codec::{DecodeError, Kind, Message, decode, encode, peek};
+pub use header::Header;
+pub use health::{Counters, Health};
+pub use motor::MotorCommand;
+pub use task::{Action, Colour, ParseTaskError, Shape, TaskMsg, TaskSpec};
+pub use tensor::{DType, Tensor, TensorView};
+pub use vision::{Latent, Reconstruction};
+
+/// Version of the wire and on-disk protocol. Bumped with any incompatible
+/// change, together with the `@v1` chunk of [`keys::PREFIX`].
 pub const PROTOCOL_VERSION: u16 = 1;

@@ -436,3 +436,59 @@ mod tests {
         );
     }
 }
+
+/// The task of an episode. Published by `task` (an operator or the
+/// evaluation driver) when an episode starts.
+///
+/// `header.episode_id` names the episode; a new id tells the motor service
+/// to reset its recurrent state.
+///
+/// QoS: reliable, blocking; subscribers should also query the latest one at
+/// start-up.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TaskMsg {
+    /// Identity; `episode_id` is the episode this task starts.
+    pub header: crate::Header,
+    /// The task.
+    pub task: TaskSpec,
+}
+
+impl crate::codec::Message for TaskMsg {
+    const KIND: crate::codec::Kind = crate::codec::Kind::Task;
+
+    fn header(&self) -> &crate::Header {
+        &self.header
+    }
+
+    fn encode_body(&self, w: &mut crate::codec::Writer) {
+        w.u16(self.task.action.code() as u16);
+        w.u8(self.task.shape.index() as u8);
+        w.u8(self.task.colour.index() as u8);
+    }
+
+    fn decode_body(
+        r: &mut crate::codec::Reader<'_>,
+        header: crate::Header,
+    ) -> Result<Self, crate::DecodeError> {
+        use crate::DecodeError::BadValue;
+        let code = r.u16()?;
+        let action = Action::from_code(code.into()).ok_or(BadValue {
+            what: "task action",
+            value: code.into(),
+        })?;
+        let s = r.u8()?;
+        let shape = *Shape::ALL.get(s as usize).ok_or(BadValue {
+            what: "task shape",
+            value: s.into(),
+        })?;
+        let c = r.u8()?;
+        let colour = *Colour::ALL.get(c as usize).ok_or(BadValue {
+            what: "task colour",
+            value: c.into(),
+        })?;
+        Ok(TaskMsg {
+            header,
+            task: TaskSpec::new(action, shape, colour),
+        })
+    }
+}

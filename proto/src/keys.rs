@@ -1,0 +1,201 @@
+//! Every key expression of the pipeline, built here and nowhere else.
+//!
+//! A key is `asor/@v1/{robot}/{publisher}/{topic}`: named by the service that
+//! publishes it, never by its consumer. `@v1` is a verbatim chunk, so nodes of
+//! another protocol version never hear each other; bump it together with
+//! [`crate::PROTOCOL_VERSION`]. The robot comes early, so `asor/@v1/{robot}/**`
+//! records everything one robot does.
+//!
+//! | key (after `asor/@v1/{robot}/`) | payload | publisher | QoS |
+//! |---|---|---|---|
+//! | `camera/frame` | [`Frame`] | camera, sim | latest-only |
+//! | `augmentor/frame` | [`Frame`] | augmentor | latest-only |
+//! | `attention/map` | [`Attention`] | attention | reliable, block |
+//! | `vision/latent` | [`Latent`] | vision | reliable, block |
+//! | `vision/reconstruction` | [`Reconstruction`] | vision | latest-only |
+//! | `motor/command` | [`MotorCommand`] | motor | reliable, block |
+//! | `arm/state` | [`ArmState`] | arm bridge, sim | reliable, block |
+//! | `task/spec` | [`TaskMsg`] | task driver | reliable, block |
+//! | `{service}/health` | [`Health`] | every service | best effort |
+//! | `{service}/alive` | liveliness token | every service | |
+
+use crate::{ArmState, Attention, Frame, Health, Latent, MotorCommand, Reconstruction, TaskMsg};
+use std::fmt;
+use std::marker::PhantomData;
+
+/// The prefix of every key: project and protocol version.
+pub const PREFIX: &str = "asor/@v1";
+/// Longest robot or service name in bytes.
+pub const MAX_NAME_LEN: usize = 64;
+
+/// Why a robot or service name was refused.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum NameError {
+    /// The name is empty.
+    #[error("empty name")]
+    Empty,
+    /// The name is longer than [`MAX_NAME_LEN`].
+    #[error("name longer than {MAX_NAME_LEN} bytes")]
+    TooLong,
+    /// The name holds a character outside `[A-Za-z0-9_-]` (so no `/`, `*`,
+    /// `$`, `#`, `?`, `@` or space can change the key's structure).
+    #[error("invalid character {0:?} in name (allowed: A-Z a-z 0-9 _ -)")]
+    BadChar(char),
+}
+
+/// A validated key chunk: a robot or a service name.
+#[derive(Debug, Clone, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct Name(String);
+
+impl Name {
+    /// Validates a name: 1 ..= [`MAX_NAME_LEN`] bytes of `[A-Za-z0-9_-]`.
+    pub fn new(s: &str) -> Result<Name, NameError> {
+        if s.is_empty() {
+            return Err(NameError::Empty);
+        }
+        if s.len() > MAX_NAME_LEN {
+            return Err(NameError::TooLong);
+        }
+        if let Some(c) = s
+            .chars()
+            .find(|c| !(c.is_ascii_alphanumeric() || *c == '-' || *c == '_'))
+        {
+            return Err(NameError::BadChar(c));
+        }
+        Ok(Name(s.to_owned()))
+    }
+
+    /// The name.
+    pub fn as_str(&self) -> &str {
+        &self.0
+    }
+}
+
+impl fmt::Display for Name {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::str::FromStr for Name {
+    type Err = NameError;
+    fn from_str(s: &str) -> Result<Name, NameError> {
+        Name::new(s)
+    }
+}
+
+/// A topic: a publisher chunk and a topic chunk, bound to its payload type.
+#[derive(Debug)]
+pub struct Topic<M> {
+    /// The publishing service's key chunk.
+    pub publisher: &'static str,
+    /// The topic chunk.
+    pub topic: &'static str,
+    _payload: PhantomData<fn() -> M>,
+}
+
+impl<M> Clone for Topic<M> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+impl<M> Copy for Topic<M> {}
+
+impl<M> Topic<M> {
+    const fn new(publisher: &'static str, topic: &'static str) -> Topic<M> {
+        Topic {
+            publisher,
+            topic,
+            _payload: PhantomData,
+        }
+    }
+
+    /// The key of this topic for one robot.
+    pub fn at(&self, robot: &Name) -> Key<M> {
+        Key::new(format!(
+            "{PREFIX}/{robot}/{}/{}",
+            self.publisher, self.topic
+        ))
+    }
+}
+
+/// A complete key expression bound to its payload type.
+#[derive(Debug)]
+pub struct Key<M> {
+    key: String,
+    _payload: PhantomData<fn() -> M>,
+}
+
+impl<M> Clone for Key<M> {
+    fn clone(&self) -> Self {
+        Key::new(self.key.clone())
+    }
+}
+
+impl<M> PartialEq for Key<M> {
+    fn eq(&self, other: &Self) -> bool {
+        self.key == other.key
+    }
+}
+
+impl<M> Key<M> {
+    fn new(key: String) -> Key<M> {
+        Key {
+            key,
+            _payload: PhantomData,
+        }
+    }
+
+    /// The key expression.
+    pub fn as_str(&self) -> &str {
+        &self.key
+    }
+}
+
+impl<M> fmt::Display for Key<M> {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.key)
+    }
+}
+
+/// Raw camera frames.
+pub const CAMERA_FRAME: Topic<Frame> = Topic::new("camera", "frame");
+/// Augmented frames (pasted clutter).
+pub const AUGMENTOR_FRAME: Topic<Frame> = Topic::new("augmentor", "frame");
+/// Attention maps and masked frames.
+pub const ATTENTION_MAP: Topic<Attention> = Topic::new("attention", "map");
+/// Latents of masked frames.
+pub const VISION_LATENT: Topic<Latent> = Topic::new("vision", "latent");
+/// Reconstructions from latents.
+pub const VISION_RECONSTRUCTION: Topic<Reconstruction> = Topic::new("vision", "reconstruction");
+/// Arm commands.
+pub const MOTOR_COMMAND: Topic<MotorCommand> = Topic::new("motor", "command");
+/// Arm state.
+pub const ARM_STATE: Topic<ArmState> = Topic::new("arm", "state");
+/// The task of the current episode.
+pub const TASK_SPEC: Topic<TaskMsg> = Topic::new("task", "spec");
+
+/// The health key of one service.
+pub fn health(robot: &Name, service: &Name) -> Key<Health> {
+    Key::new(format!("{PREFIX}/{robot}/{service}/health"))
+}
+
+/// The health keys of every service of one robot (a wildcard, for subscribers).
+pub fn health_all(robot: &Name) -> Key<Health> {
+    Key::new(format!("{PREFIX}/{robot}/*/health"))
+}
+
+/// The liveliness-token key of one service.
+pub fn alive(robot: &Name, service: &Name) -> String {
+    format!("{PREFIX}/{robot}/{service}/alive")
+}
+
+/// The liveliness-token keys of every service of one robot (a wildcard).
+pub fn alive_all(robot: &Name) -> String {
+    format!("{PREFIX}/{robot}/*/alive")
+}
+
+/// Everything one robot publishes (a wildcard, for recorders).
+pub fn robot_all(robot: &Name) -> String {
+    format!("{PREFIX}/{robot}/**")
+}

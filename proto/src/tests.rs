@@ -1,0 +1,608 @@
+//! Round trips of every message, every decode error, every truncation, and
+//! random bytes.
+
+use crate::codec::{self, ENVELOPE_LEN, MAX_IMAGE_SIDE, MAX_NAME, Reader, Writer};
+use crate::keys::{self, Name, NameError};
+use crate::*;
+
+fn header(source: &str, seq: u64) -> Header {
+    Header {
+        version: PROTOCOL_VERSION,
+        seq,
+        capture_ns: 1_700_000_000_123_456_789,
+        frame_id: 42 + seq,
+        episode_id: 7,
+        source: source.to_owned(),
+    }
+}
+
+fn frame() -> Frame {
+    let (w, h) = (4, 3);
+    Frame {
+        header: header("camera", 1),
+        width: w,
+        height: h,
+        rgb: (0..w * h * 3).map(|i| i as u8).collect(),
+    }
+}
+
+fn attention() -> Attention {
+    let map: Vec<f32> = (0..16).map(|i| i as f32 / 16.0).collect();
+    let masked: Vec<f32> = (0..3 * 2 * 2).map(|i| -1.0 + i as f32 / 6.0).collect();
+    Attention {
+        header: header("attention", 2),
+        map: Tensor::from_f32(&[4, 4], &map),
+        masked: Tensor::from_f32(&[3, 2, 2], &masked),
+    }
+}
+
+fn latent() -> Latent {
+    Latent {
+        header: header("vision", 3),
+        z: vec![0.5, -1.25, 3.0],
+        mean: vec![0.25, -1.0, 2.5],
+        logstd: vec![-2.0, -1.5, -3.0],
+    }
+}
+
+fn reconstruction() -> Reconstruction {
+    Reconstruction {
+        header: header("vision", 4),
+        image: Tensor::from_u8(&[2, 2, 3], (0..12).collect()),
+    }
+}
+
+fn motor() -> MotorCommand {
+    MotorCommand {
+        header: header("motor", 5),
+        row: [1.0, 0.75, 0.8, 0.625, 0.75, 0.675, 0.0],
+    }
+}
+
+fn arm_state(latency: Option<u64>) -> ArmState {
+    ArmState {
+        header: header("arm", 6),
+        pulses: [1500, 1600, 1400, 1500, 1450, 1400],
+        joints: [0.0, 1.8, 1.4, -0.1, 0.05, 0.7],
+        held: latency.is_none(),
+        watchdog: if latency.is_some() {
+            WatchdogState::Running
+        } else {
+            WatchdogState::Holding
+        },
+        latency_ns: latency,
+    }
+}
+
+fn health() -> Health {
+    Health {
+        header: header("motor", 8),
+        service: "motor".into(),
+        uptime_ns: 5_000_000_000,
+        in_hz: 9.5,
+        out_hz: 9.25,
+        counters: Counters {
+            received: 100,
+            published: 99,
+            dropped_malformed: 1,
+            dropped_stale: 2,
+            dropped_unsafe: 3,
+            clamped: 4,
+        },
+        extra: vec![("lstm_resets".into(), 2)],
+    }
+}
+
+fn task() -> TaskMsg {
+    TaskMsg {
+        header: header("task", 9),
+        task: "pick up the red bowl".parse().unwrap(),
+    }
+}
+
+/// Decodes bytes and checks them against the encoded message.
+type Check = Box<dyn Fn(&[u8]) -> Result<(), DecodeError>>;
+
+/// Every message, encoded, with a decoder that checks the round trip.
+fn samples() -> Vec<(Kind, Vec<u8>, Check)> {
+    fn rt<M: Message + PartialEq + std::fmt::Debug + 'static>(m: M) -> (Kind, Vec<u8>, Check) {
+        let bytes = encode(&m);
+        let check = Box::new(move |b: &[u8]| {
+            let back: M = decode(b)?;
+            assert_eq!(back, m);
+            Ok(())
+        });
+        (M::KIND, bytes, check)
+    }
+    vec![
+        rt(frame()),
+        rt(task()),
+        rt(attention()),
+        rt(latent()),
+        rt(reconstruction()),
+        rt(motor()),
+        rt(arm_state(Some(12_345_678))),
+        rt(arm_state(None)),
+        rt(health()),
+    ]
+}
+
+#[test]
+fn every_message_round_trips() {
+    let s = samples();
+    let mut kinds: Vec<Kind> = s.iter().map(|(k, _, _)| *k).collect();
+    kinds.dedup();
+    assert_eq!(kinds, Kind::ALL, "a message kind has no round-trip sample");
+    for (kind, bytes, check) in &s {
+        check(bytes).unwrap_or_else(|e| panic!("{kind:?}: {e}"));
+        let (k, h) = peek(bytes).unwrap();
+        assert_eq!(k, *kind);
+        assert_eq!(h.version, PROTOCOL_VERSION);
+        assert_eq!(h.episode_id, 7);
+    }
+}
+
+#[test]
+fn layout_of_the_envelope_is_stable() {
+    let b = encode(&motor());
+    assert_eq!(&b[..4], b"ASOR");
+    assert_eq!(u16::from_le_bytes([b[4], b[5]]), PROTOCOL_VERSION);
+    assert_eq!(b[6], Kind::MotorCommand as u8);
+    // Header: 4 x u64 + u16 length + "motor"; body: 7 x f32.
+    assert_eq!(b.len(), ENVELOPE_LEN + 32 + 2 + 5 + 28);
+}
+
+#[test]
+fn every_truncation_is_an_error_and_never_a_panic() {
+    for (kind, bytes, check) in samples() {
+        for n in 0..bytes.len() {
+            let e = check(&bytes[..n]).expect_err("a prefix decoded");
+            match e {
+                DecodeError::Truncated { .. } => {}
+                // A cut inside the magic reads as "not ours".
+                DecodeError::BadMagic if n < 4 && n > 0 => {}
+                e => panic!("{kind:?} cut at {n}: unexpected {e:?}"),
+            }
+        }
+    }
+    assert!(matches!(
+        decode::<Frame>(&[]),
+        Err(DecodeError::Truncated { at: 0, need: 4 })
+    ));
+}
+
+#[test]
+fn trailing_bytes_are_an_error() {
+    for (_, mut bytes, check) in samples() {
+        bytes.push(0);
+        assert_eq!(check(&bytes), Err(DecodeError::Trailing(1)));
+    }
+}
+
+#[test]
+fn bad_magic_wrong_version_unknown_and_wrong_kind() {
+    let mut b = encode(&motor());
+    b[0] = b'X';
+    assert_eq!(decode::<MotorCommand>(&b), Err(DecodeError::BadMagic));
+
+    let mut m = motor();
+    m.header.version = PROTOCOL_VERSION + 1;
+    assert_eq!(
+        decode::<MotorCommand>(&encode(&m)),
+        Err(DecodeError::WrongVersion {
+            got: PROTOCOL_VERSION + 1,
+            want: PROTOCOL_VERSION
+        })
+    );
+
+    let mut b = encode(&motor());
+    b[6] = 200;
+    assert_eq!(
+        decode::<MotorCommand>(&b),
+        Err(DecodeError::UnknownKind(200))
+    );
+
+    assert_eq!(
+        decode::<Frame>(&encode(&motor())),
+        Err(DecodeError::WrongKind {
+            got: Kind::MotorCommand,
+            want: Kind::Frame
+        })
+    );
+}
+
+#[test]
+fn non_finite_values_are_rejected() {
+    for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+        let mut m = motor();
+        m.row[3] = bad;
+        assert_eq!(
+            decode::<MotorCommand>(&encode(&m)),
+            Err(DecodeError::NonFinite("motor command row"))
+        );
+        let mut l = latent();
+        l.logstd[1] = bad;
+        assert_eq!(
+            decode::<Latent>(&encode(&l)),
+            Err(DecodeError::NonFinite("latent logstd"))
+        );
+        let mut a = attention();
+        a.map.data[4..8].copy_from_slice(&bad.to_le_bytes());
+        assert_eq!(
+            decode::<Attention>(&encode(&a)),
+            Err(DecodeError::NonFinite("tensor"))
+        );
+        let mut s = arm_state(None);
+        s.joints[0] = bad;
+        assert!(matches!(
+            decode::<ArmState>(&encode(&s)),
+            Err(DecodeError::NonFinite(_))
+        ));
+        let mut h = health();
+        h.in_hz = bad;
+        assert!(matches!(
+            decode::<Health>(&encode(&h)),
+            Err(DecodeError::NonFinite(_))
+        ));
+    }
+}
+
+#[test]
+fn impossible_shapes_are_rejected() {
+    // Frame: length disagrees with the sides.
+    let mut f = frame();
+    f.rgb.pop();
+    assert!(matches!(
+        decode::<Frame>(&encode(&f)),
+        Err(DecodeError::BadShape(_))
+    ));
+    // Frame: a zero side.
+    let mut f = frame();
+    f.width = 0;
+    f.rgb.clear();
+    assert!(matches!(
+        decode::<Frame>(&encode(&f)),
+        Err(DecodeError::BadShape(_))
+    ));
+    // Attention map not square.
+    let mut a = attention();
+    a.map = Tensor::from_f32(&[2, 8], &[0.0; 16]);
+    assert!(matches!(
+        decode::<Attention>(&encode(&a)),
+        Err(DecodeError::BadShape(_))
+    ));
+    // Masked frame not rank 3.
+    let mut a = attention();
+    a.masked = Tensor::from_f32(&[12], &[0.0; 12]);
+    assert!(matches!(
+        decode::<Attention>(&encode(&a)),
+        Err(DecodeError::BadShape(_))
+    ));
+    // Tensor byte length disagrees with its shape.
+    let mut r = reconstruction();
+    r.image.shape = vec![2, 2, 2];
+    assert!(matches!(
+        decode::<Reconstruction>(&encode(&r)),
+        Err(DecodeError::BadShape(_))
+    ));
+    // A zero dimension.
+    let mut r = reconstruction();
+    r.image.shape = vec![0, 2, 3];
+    assert!(matches!(
+        decode::<Reconstruction>(&encode(&r)),
+        Err(DecodeError::BadShape(_))
+    ));
+    // Latent vectors of different lengths, and empty ones.
+    let mut l = latent();
+    l.mean.pop();
+    assert!(matches!(
+        decode::<Latent>(&encode(&l)),
+        Err(DecodeError::BadShape(_))
+    ));
+    let l = Latent {
+        header: header("vision", 0),
+        z: vec![],
+        mean: vec![],
+        logstd: vec![],
+    };
+    assert!(matches!(
+        decode::<Latent>(&encode(&l)),
+        Err(DecodeError::BadShape(_))
+    ));
+}
+
+#[test]
+fn oversized_payloads_are_rejected_before_allocating() {
+    // A frame claiming 4097 x 1: rejected from the header, no data needed.
+    let mut w = Writer::default();
+    w.bytes(&codec::MAGIC);
+    w.u16(PROTOCOL_VERSION);
+    w.u8(Kind::Frame as u8);
+    let mut h = Writer::default();
+    h.u64(0);
+    h.u64(0);
+    h.u64(0);
+    h.u64(0);
+    h.str("camera");
+    let head = [w.into_inner(), h.into_inner()].concat();
+
+    let mut b = head.clone();
+    b.extend_from_slice(&(MAX_IMAGE_SIDE + 1).to_le_bytes());
+    b.extend_from_slice(&1u32.to_le_bytes());
+    assert!(matches!(
+        decode::<Frame>(&b),
+        Err(DecodeError::TooLarge {
+            what: "image side",
+            ..
+        })
+    ));
+
+    // A tensor claiming 2^32-1 x 2^32-1 elements: no overflow, no allocation.
+    let mut b = head.clone();
+    b[6] = Kind::Reconstruction as u8;
+    b.push(DType::F32 as u8);
+    b.push(3);
+    for _ in 0..3 {
+        b.extend_from_slice(&u32::MAX.to_le_bytes());
+    }
+    assert!(matches!(
+        decode::<Reconstruction>(&b),
+        Err(DecodeError::TooLarge {
+            what: "tensor elements",
+            ..
+        })
+    ));
+
+    // Rank over the limit.
+    let mut b = head.clone();
+    b[6] = Kind::Reconstruction as u8;
+    b.push(DType::U8 as u8);
+    b.push(200);
+    assert!(matches!(
+        decode::<Reconstruction>(&b),
+        Err(DecodeError::TooLarge {
+            what: "tensor rank",
+            ..
+        })
+    ));
+
+    // A latent claiming 2^32-1 floats.
+    let mut b = head.clone();
+    b[6] = Kind::Latent as u8;
+    b.extend_from_slice(&u32::MAX.to_le_bytes());
+    assert!(matches!(
+        decode::<Latent>(&b),
+        Err(DecodeError::TooLarge { .. })
+    ));
+
+    // A whole message over the limit.
+    let big = vec![0u8; codec::MAX_MESSAGE + 1];
+    assert!(matches!(
+        decode::<Frame>(&big),
+        Err(DecodeError::TooLarge {
+            what: "message",
+            ..
+        })
+    ));
+
+    // A string length over the limit.
+    let mut b = head[..ENVELOPE_LEN + 32].to_vec();
+    b.extend_from_slice(&((MAX_NAME + 1) as u16).to_le_bytes());
+    assert!(matches!(
+        decode::<Frame>(&b),
+        Err(DecodeError::TooLarge { what: "string", .. })
+    ));
+}
+
+#[test]
+fn bad_utf8_and_bad_enum_values_are_rejected() {
+    let mut b = encode(&motor());
+    let at = ENVELOPE_LEN + 32 + 2; // first byte of "motor"
+    b[at] = 0xFF;
+    assert_eq!(decode::<MotorCommand>(&b), Err(DecodeError::BadUtf8));
+
+    let mut b = encode(&task());
+    let n = b.len();
+    b[n - 1] = 99; // colour index
+    assert!(matches!(
+        decode::<TaskMsg>(&b),
+        Err(DecodeError::BadValue {
+            what: "task colour",
+            ..
+        })
+    ));
+    let mut b = encode(&task());
+    b[n - 4] = 0; // action code low byte -> 4864, not a task
+    assert!(matches!(
+        decode::<TaskMsg>(&b),
+        Err(DecodeError::BadValue {
+            what: "task action",
+            ..
+        })
+    ));
+
+    let mut b = encode(&arm_state(None));
+    let n = b.len();
+    b[n - 10] = 7; // watchdog state
+    assert!(matches!(
+        decode::<ArmState>(&b),
+        Err(DecodeError::BadValue {
+            what: "watchdog state",
+            ..
+        })
+    ));
+    let mut b = encode(&arm_state(None));
+    b[n - 11] = 2; // held flag
+    assert!(matches!(
+        decode::<ArmState>(&b),
+        Err(DecodeError::BadValue {
+            what: "held flag",
+            ..
+        })
+    ));
+}
+
+#[test]
+fn names_longer_than_the_limit_are_cut_on_a_char_boundary() {
+    let mut h = health();
+    h.service = "é".repeat(MAX_NAME); // 2 bytes per char
+    let back: Health = decode(&encode(&h)).unwrap();
+    assert_eq!(back.service, "é".repeat(MAX_NAME / 2));
+}
+
+#[test]
+fn tensor_views_borrow_and_round_trip() {
+    let t = Tensor::from_f32(&[2, 3], &[1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
+    let bytes = t.to_bytes();
+    let v = TensorView::parse(&bytes).unwrap();
+    // The view's data lies inside the encoded buffer: no copy was made.
+    let range = bytes.as_ptr_range();
+    assert!(range.contains(&v.data.as_ptr()));
+    assert_eq!(v.shape, vec![2, 3]);
+    assert_eq!(v.numel(), 6);
+    assert_eq!(
+        v.f32_iter().unwrap().collect::<Vec<_>>(),
+        vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0]
+    );
+    assert!(v.as_u8().is_none());
+    assert_eq!(v.to_owned(), t);
+    assert_eq!(t.to_f32_vec().unwrap()[5], 6.0);
+    let mut long = bytes.clone();
+    long.push(1);
+    assert_eq!(TensorView::parse(&long), Err(DecodeError::Trailing(1)));
+    let mut r = Reader::new(&bytes[..bytes.len() - 1]);
+    assert!(matches!(
+        r.tensor_view(),
+        Err(DecodeError::Truncated { .. })
+    ));
+    assert!(tensor::check_shape(&[2048, 2048, 3]).is_ok());
+    assert!(tensor::check_shape(&[4096, 4096, 4096]).is_err());
+    assert!(tensor::check_shape(&[2, 0]).is_err());
+}
+
+/// A small seeded generator (xorshift64*), so the property test is the same
+/// in every run.
+struct Rng(u64);
+
+impl Rng {
+    fn next(&mut self) -> u64 {
+        self.0 ^= self.0 >> 12;
+        self.0 ^= self.0 << 25;
+        self.0 ^= self.0 >> 27;
+        self.0.wrapping_mul(0x2545_F491_4F6C_DD1D)
+    }
+    fn below(&mut self, n: usize) -> usize {
+        (self.next() % n as u64) as usize
+    }
+}
+
+fn decode_any(b: &[u8]) -> Result<(), DecodeError> {
+    let (kind, _) = peek(b)?;
+    match kind {
+        Kind::Frame => decode::<Frame>(b).map(drop),
+        Kind::Task => decode::<TaskMsg>(b).map(drop),
+        Kind::Attention => decode::<Attention>(b).map(drop),
+        Kind::Latent => decode::<Latent>(b).map(drop),
+        Kind::Reconstruction => decode::<Reconstruction>(b).map(drop),
+        Kind::MotorCommand => decode::<MotorCommand>(b).map(drop),
+        Kind::ArmState => decode::<ArmState>(b).map(drop),
+        Kind::Health => decode::<Health>(b).map(drop),
+    }
+}
+
+#[test]
+fn random_bytes_and_mutations_never_panic() {
+    let mut rng = Rng(0x5EED_A50C);
+    let seeds: Vec<Vec<u8>> = samples().into_iter().map(|(_, b, _)| b).collect();
+    let mut decoded = 0;
+    for i in 0..20_000 {
+        let bytes = if i % 4 == 0 {
+            // Pure noise, sometimes behind a valid envelope.
+            let n = rng.below(96);
+            let mut b: Vec<u8> = (0..n).map(|_| rng.next() as u8).collect();
+            if i % 8 == 0 && b.len() >= ENVELOPE_LEN {
+                b[..4].copy_from_slice(b"ASOR");
+                b[4..6].copy_from_slice(&PROTOCOL_VERSION.to_le_bytes());
+                b[6] = 1 + rng.below(Kind::ALL.len()) as u8;
+            }
+            b
+        } else {
+            // A valid message with a few bytes flipped, cut or appended.
+            let mut b = seeds[rng.below(seeds.len())].clone();
+            for _ in 0..1 + rng.below(4) {
+                let at = rng.below(b.len());
+                b[at] = rng.next() as u8;
+            }
+            match rng.below(4) {
+                0 => b.truncate(rng.below(b.len() + 1)),
+                1 => b.push(rng.next() as u8),
+                _ => {}
+            }
+            b
+        };
+        if decode_any(&bytes).is_ok() {
+            decoded += 1;
+        }
+    }
+    // Flipping a byte of a float or counter often still decodes: that is
+    // fine; what matters is that nothing panicked.
+    assert!(decoded > 0);
+}
+
+#[test]
+fn keys_are_built_in_one_place() {
+    let robot = Name::new("al5d-1").unwrap();
+    assert_eq!(
+        keys::CAMERA_FRAME.at(&robot).as_str(),
+        "asor/@v1/al5d-1/camera/frame"
+    );
+    assert_eq!(
+        keys::MOTOR_COMMAND.at(&robot).to_string(),
+        "asor/@v1/al5d-1/motor/command"
+    );
+    let motor = Name::new("motor").unwrap();
+    assert_eq!(
+        keys::health(&robot, &motor).as_str(),
+        "asor/@v1/al5d-1/motor/health"
+    );
+    assert_eq!(keys::alive(&robot, &motor), "asor/@v1/al5d-1/motor/alive");
+    assert_eq!(keys::alive_all(&robot), "asor/@v1/al5d-1/*/alive");
+    assert_eq!(keys::robot_all(&robot), "asor/@v1/al5d-1/**");
+
+    let all = [
+        keys::CAMERA_FRAME.at(&robot).to_string(),
+        keys::AUGMENTOR_FRAME.at(&robot).to_string(),
+        keys::ATTENTION_MAP.at(&robot).to_string(),
+        keys::VISION_LATENT.at(&robot).to_string(),
+        keys::VISION_RECONSTRUCTION.at(&robot).to_string(),
+        keys::MOTOR_COMMAND.at(&robot).to_string(),
+        keys::ARM_STATE.at(&robot).to_string(),
+        keys::TASK_SPEC.at(&robot).to_string(),
+    ];
+    let mut unique = all.to_vec();
+    unique.sort();
+    unique.dedup();
+    assert_eq!(unique.len(), all.len(), "two topics share a key");
+    for k in &all {
+        assert!(k.starts_with("asor/@v1/al5d-1/"));
+        assert_eq!(k.split('/').count(), 5, "{k}");
+    }
+}
+
+#[test]
+fn names_that_would_break_a_key_are_refused() {
+    assert_eq!(Name::new(""), Err(NameError::Empty));
+    for (s, c) in [
+        ("a/b", '/'),
+        ("a*", '*'),
+        ("$x", '$'),
+        ("a#", '#'),
+        ("a?b", '?'),
+        ("@v2", '@'),
+        ("a b", ' '),
+    ] {
+        assert_eq!(Name::new(s), Err(NameError::BadChar(c)), "{s}");
+    }
+    assert_eq!(Name::new(&"x".repeat(65)), Err(NameError::TooLong));
+    assert!("arm_bridge-2".parse::<Name>().is_ok());
+}

@@ -1,0 +1,168 @@
+//! The AL5D's channels, safe ranges, speed limits and calibration, and the
+//! conversion from the authors' command row to pulses.
+//!
+//! Channels: 0 base, 1 shoulder, 2 elbow, 3 wrist, 4 wrist rotate, 5 gripper.
+//! The safe ranges are `asor_world::SAFE_RANGE` (`seed-code.md` §5); they are
+//! repeated here so that the arm bridge does not link the simulator, and a
+//! test checks that both agree.
+
+use serde::{Deserialize, Serialize};
+
+/// Number of servo channels of the AL5D.
+pub const CHANNELS: usize = 6;
+
+/// Safe pulse ranges (min, centre, max) in µs by channel; a target outside
+/// its range leaves that servo where it is.
+pub const SAFE_RANGE: [(u16, u16, u16); CHANNELS] = [
+    (600, 1500, 2400),
+    (600, 1500, 2200),
+    (600, 1250, 2200),
+    (600, 1500, 2400),
+    (600, 1350, 2400),
+    (600, 1600, 2400),
+];
+
+/// Maximum servo speeds in µs per second by channel.
+///
+/// These are `asor_world::MAX_SPEED` (rad/s, and opening fraction per second
+/// for the gripper) through the authors' pulse formulas: 11.11 µs/° for base,
+/// wrist and wrist rotate, 6.6 µs/° for shoulder and elbow, 1400 µs per full
+/// opening for the gripper, rounded down.
+pub const MAX_SPEED: [u32; CHANNELS] = [1145, 529, 605, 1400, 1655, 1680];
+
+/// Gripper pulse when fully open (`2400 − open · 1400` with open = 1).
+pub const GRIPPER_OPEN: u16 = 1000;
+/// Gripper pulse when closed (open = 0).
+pub const GRIPPER_CLOSED: u16 = 2400;
+
+/// Per-channel offsets in µs added to every pulse on the wire.
+///
+/// The authors' driver adds +50 / −90 / +68 µs to channels 0 / 1 / 2 of their
+/// arm ([`Calibration::AUTHORS`]); the simulator needs none
+/// ([`Calibration::NONE`]). Safe ranges and speed limits apply to the pulses
+/// before the offsets, so a pulse means the same pose on both backends.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Calibration {
+    /// Offset by channel in µs.
+    pub offsets: [i16; CHANNELS],
+}
+
+impl Calibration {
+    /// No offsets: the simulator.
+    pub const NONE: Calibration = Calibration {
+        offsets: [0; CHANNELS],
+    };
+    /// The authors' arm.
+    pub const AUTHORS: Calibration = Calibration {
+        offsets: [50, -90, 68, 0, 0, 0],
+    };
+
+    /// The wire pulse of a logical pulse on `channel`, kept inside the
+    /// board's pulse range.
+    pub fn apply(&self, channel: usize, pulse: u16) -> u16 {
+        let off = self.offsets.get(channel).copied().unwrap_or(0);
+        let (lo, hi) = crate::protocol::PULSE_RANGE;
+        (i32::from(pulse) + i32::from(off)).clamp(i32::from(lo), i32::from(hi)) as u16
+    }
+
+    /// The logical pulse of a wire pulse on `channel` (inverse of [`Calibration::apply`]
+    /// inside the range).
+    pub fn remove(&self, channel: usize, pulse: u16) -> u16 {
+        let off = self.offsets.get(channel).copied().unwrap_or(0);
+        (i32::from(pulse) - i32::from(off)).clamp(0, i32::from(u16::MAX)) as u16
+    }
+}
+
+impl Default for Calibration {
+    fn default() -> Self {
+        Calibration::NONE
+    }
+}
+
+/// Why a command row cannot become pulses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum RowError {
+    /// Not 7 values.
+    #[error("command row has {0} values, expected 7")]
+    Length(usize),
+    /// A NaN or infinity.
+    #[error("non-finite value in column {0}")]
+    NonFinite(usize),
+}
+
+/// The pulses of the authors' command row `[open, j1..j5 (pulse / 2000), 0]`.
+///
+/// Channels 0..4 are `round(j · 2000)` (saturating to `u16`, so an absurd
+/// value becomes an out-of-range pulse that the safe-range check refuses);
+/// the gripper is `2400 − open · 1400` with `open` clamped to \[0, 1\], the
+/// authors' formula, so the flag 1 gives [`GRIPPER_OPEN`] and 0 gives
+/// [`GRIPPER_CLOSED`]. The last column is ignored.
+///
+/// `asor_world::Pulses::to_dataset_row` is the inverse; a test checks both.
+pub fn pulses_from_row(row: &[f32]) -> Result<[u16; CHANNELS], RowError> {
+    if row.len() != 7 {
+        return Err(RowError::Length(row.len()));
+    }
+    if let Some(i) = row.iter().position(|v| !v.is_finite()) {
+        return Err(RowError::NonFinite(i));
+    }
+    let mut p = [0u16; CHANNELS];
+    for ch in 0..5 {
+        p[ch] = (row[1 + ch] * 2000.0)
+            .round()
+            .clamp(0.0, f32::from(u16::MAX)) as u16;
+    }
+    p[5] = (2400.0 - row[0].clamp(0.0, 1.0) * 1400.0).round() as u16;
+    Ok(p)
+}
+
+/// Whether `pulse` lies inside the safe range of `channel`.
+pub fn is_safe(channel: usize, pulse: u16) -> bool {
+    let (lo, _, hi) = SAFE_RANGE[channel];
+    (lo..=hi).contains(&pulse)
+}
+
+/// The result of limiting one command.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Limited {
+    /// The targets to send.
+    pub pulses: [u16; CHANNELS],
+    /// Channels whose request was out of its safe range and kept the previous target.
+    pub refused: u8,
+    /// Channels whose step was cut to the speed limit.
+    pub clamped: u8,
+}
+
+/// Applies the safe ranges and speed limits to a request, from the previous
+/// targets `prev`, for a move lasting `time_ms`.
+///
+/// A channel out of range keeps its previous target, as the simulator and
+/// the authors' driver do. A channel in range moves toward the request by at
+/// most `max_speed · time_ms / 1000` µs.
+pub fn limit(
+    prev: [u16; CHANNELS],
+    request: [u16; CHANNELS],
+    time_ms: u16,
+    max_speed: &[u32; CHANNELS],
+) -> Limited {
+    let mut out = prev;
+    let (mut refused, mut clamped) = (0, 0);
+    for ch in 0..CHANNELS {
+        if !is_safe(ch, request[ch]) {
+            refused += 1;
+            continue;
+        }
+        let max_step = (u64::from(max_speed[ch]) * u64::from(time_ms) / 1000) as i64;
+        let step = i64::from(request[ch]) - i64::from(prev[ch]);
+        let cut = step.clamp(-max_step, max_step);
+        if cut != step {
+            clamped += 1;
+        }
+        out[ch] = (i64::from(prev[ch]) + cut) as u16;
+    }
+    Limited {
+        pulses: out,
+        refused,
+        clamped,
+    }
+}

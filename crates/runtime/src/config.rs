@@ -1,0 +1,139 @@
+//! Session settings: from flags, from a Zenoh JSON5 file, or both.
+
+use crate::RuntimeError;
+use asor_proto::keys::Name;
+use std::path::PathBuf;
+
+/// The default endpoint of the local router (`zenohd` or the launcher).
+pub const DEFAULT_ROUTER: &str = "tcp/127.0.0.1:7447";
+
+/// The Zenoh role of a process.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, clap::ValueEnum)]
+pub enum Mode {
+    /// Talks to other peers directly; the default.
+    #[default]
+    Peer,
+    /// Talks through one router only; for hosts that should not listen.
+    Client,
+    /// Routes between peers and clients, possibly across hosts.
+    Router,
+}
+
+impl Mode {
+    fn as_str(self) -> &'static str {
+        match self {
+            Mode::Peer => "peer",
+            Mode::Client => "client",
+            Mode::Router => "router",
+        }
+    }
+}
+
+/// How a service joins the bus.
+///
+/// The defaults keep everything on loopback: a peer listening on a random
+/// port of 127.0.0.1, connecting to the local router at [`DEFAULT_ROUTER`],
+/// with multicast scouting off (gossip over the router finds the other peers).
+/// A Zenoh JSON5 file ([`RuntimeConfig::zenoh_config`]) is read first; the
+/// fields here then override what they set.
+#[derive(Debug, Clone, PartialEq, Eq, clap::Args)]
+pub struct RuntimeConfig {
+    /// Robot name: the key chunk after `asor/@v1/`.
+    #[arg(long, default_value = "al5d")]
+    pub robot: String,
+    /// A Zenoh JSON5 session config, read before the flags below.
+    #[arg(long)]
+    pub zenoh_config: Option<PathBuf>,
+    /// Zenoh mode; with a config file and no flag, the file's mode stands.
+    #[arg(long, value_enum)]
+    pub mode: Option<Mode>,
+    /// Endpoints to listen on (e.g. `tcp/127.0.0.1:0`); `none` for none.
+    #[arg(long, value_delimiter = ',')]
+    pub listen: Vec<String>,
+    /// Endpoints to connect to (e.g. `tcp/127.0.0.1:7447`); `none` for none.
+    #[arg(long, value_delimiter = ',')]
+    pub connect: Vec<String>,
+    /// Turn multicast scouting on (it is off unless a config file turns it on).
+    #[arg(long)]
+    pub multicast_scouting: bool,
+}
+
+impl RuntimeConfig {
+    /// A loopback peer of `robot` with the defaults described above.
+    pub fn loopback(robot: &str) -> RuntimeConfig {
+        RuntimeConfig {
+            robot: robot.to_owned(),
+            zenoh_config: None,
+            mode: None,
+            listen: Vec::new(),
+            connect: Vec::new(),
+            multicast_scouting: false,
+        }
+    }
+
+    /// The validated robot name.
+    pub fn robot(&self) -> Result<Name, RuntimeError> {
+        Ok(Name::new(&self.robot)?)
+    }
+
+    /// The Zenoh config these settings describe.
+    pub fn to_zenoh(&self) -> Result<zenoh::Config, RuntimeError> {
+        let from_file = self.zenoh_config.is_some();
+        let mut c = match &self.zenoh_config {
+            Some(p) => zenoh::Config::from_file(p).map_err(|e| RuntimeError::Config {
+                what: format!("reading {}", p.display()),
+                why: e.to_string(),
+            })?,
+            None => zenoh::Config::default(),
+        };
+        let mut set = |key: &str, value: String| {
+            c.insert_json5(key, &value)
+                .map_err(|e| RuntimeError::Config {
+                    what: format!("setting {key} = {value}"),
+                    why: e.to_string(),
+                })
+        };
+        let mode = self.mode.or((!from_file).then_some(Mode::Peer));
+        if let Some(m) = mode {
+            set("mode", format!("\"{}\"", m.as_str()))?;
+        }
+        // Without a file, a peer or router listens on loopback only (Zenoh's
+        // own default is every interface) and a peer or client dials the
+        // local router.
+        let listen = match (&self.listen[..], from_file, mode) {
+            ([], false, Some(Mode::Router)) => Some(vec![DEFAULT_ROUTER.to_owned()]),
+            ([], false, Some(Mode::Peer)) => Some(vec!["tcp/127.0.0.1:0".to_owned()]),
+            ([], false, _) => Some(Vec::new()),
+            ([], true, _) => None,
+            (l, _, _) => Some(l.to_vec()),
+        };
+        let connect = match (&self.connect[..], from_file, mode) {
+            ([], false, Some(Mode::Router)) => Some(Vec::new()),
+            ([], false, _) => Some(vec![DEFAULT_ROUTER.to_owned()]),
+            ([], true, _) => None,
+            (l, _, _) => Some(l.to_vec()),
+        };
+        if let Some(l) = listen {
+            set("listen/endpoints", json_list(&l))?;
+        }
+        if let Some(l) = connect {
+            set("connect/endpoints", json_list(&l))?;
+        }
+        if self.multicast_scouting || !from_file {
+            set(
+                "scouting/multicast/enabled",
+                self.multicast_scouting.to_string(),
+            )?;
+        }
+        Ok(c)
+    }
+}
+
+fn json_list(items: &[String]) -> String {
+    let items: Vec<String> = items
+        .iter()
+        .filter(|s| s.as_str() != "none")
+        .map(|s| format!("{s:?}"))
+        .collect();
+    format!("[{}]", items.join(","))
+}

@@ -1,0 +1,275 @@
+//! What every ASOR service shares: its Zenoh session, typed publishers and
+//! subscribers over the `asor-proto` codec, a liveliness token, a health
+//! report, tracing and shutdown.
+//!
+//! A service opens one [`Node`] and asks it for [`Publisher`]s,
+//! [`Subscriber`]s (reliable, every message) and [`Latest`] subscribers
+//! (latest-only, for camera frames). No service formats a key or calls the
+//! codec itself. Payloads that do not decode are dropped, logged and counted
+//! in [`Stats`]; they never end a service.
+//!
+//! Zenoh needs a multi-thread tokio runtime (it panics on a current-thread
+//! one): `#[tokio::main]` and `#[tokio::test(flavor = "multi_thread")]`.
+
+pub mod config;
+mod pubsub;
+mod shutdown;
+
+#[cfg(test)]
+mod tests;
+
+pub use config::{Mode, RuntimeConfig};
+pub use pubsub::{Delivery, Latest, Publisher, Subscriber};
+pub use shutdown::{Shutdown, ShutdownTrigger, shutdown, shutdown_on_signal};
+
+use asor_proto::keys::{self, Key, Name, NameError, Topic};
+use asor_proto::{Counters, Header, Health, Message};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+/// Why the runtime could not do what was asked.
+#[derive(Debug, thiserror::Error)]
+pub enum RuntimeError {
+    /// A robot or service name that would break a key.
+    #[error("invalid name: {0}")]
+    Name(#[from] NameError),
+    /// The session settings are invalid.
+    #[error("zenoh config, {what}: {why}")]
+    Config {
+        /// What was being done.
+        what: String,
+        /// Zenoh's reason.
+        why: String,
+    },
+    /// A Zenoh operation failed.
+    #[error("zenoh: {0}")]
+    Zenoh(String),
+    /// The subscriber's session is closed.
+    #[error("subscriber closed")]
+    Closed,
+}
+
+pub(crate) fn zerr(e: zenoh::Error) -> RuntimeError {
+    RuntimeError::Zenoh(e.to_string())
+}
+
+/// Counters of one service, shared by all its publishers and subscribers.
+#[derive(Debug, Default)]
+pub struct Stats {
+    /// Messages received and decoded.
+    pub received: AtomicU64,
+    /// Messages published.
+    pub published: AtomicU64,
+    /// Payloads that did not decode.
+    pub dropped_malformed: AtomicU64,
+    /// Messages replaced by a newer one before they were read.
+    pub dropped_stale: AtomicU64,
+    /// Commands dropped as unsafe (set by the service).
+    pub dropped_unsafe: AtomicU64,
+    /// Commands clamped (set by the service).
+    pub clamped: AtomicU64,
+}
+
+impl Stats {
+    /// A snapshot in the wire's form.
+    pub fn counters(&self) -> Counters {
+        let g = |a: &AtomicU64| a.load(Ordering::Relaxed);
+        Counters {
+            received: g(&self.received),
+            published: g(&self.published),
+            dropped_malformed: g(&self.dropped_malformed),
+            dropped_stale: g(&self.dropped_stale),
+            dropped_unsafe: g(&self.dropped_unsafe),
+            clamped: g(&self.clamped),
+        }
+    }
+
+    pub(crate) fn add(a: &AtomicU64, n: u64) {
+        a.fetch_add(n, Ordering::Relaxed);
+    }
+}
+
+/// One service on the bus: its session, names, counters and liveliness token.
+///
+/// Dropping the node undeclares its token; [`Node::close`] also closes the
+/// session, so peers see the service leave at once.
+pub struct Node {
+    session: zenoh::Session,
+    robot: Name,
+    service: Name,
+    stats: Arc<Stats>,
+    started: Instant,
+    _token: zenoh::liveliness::LivelinessToken,
+}
+
+impl std::fmt::Debug for Node {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Node")
+            .field("robot", &self.robot)
+            .field("service", &self.service)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Node {
+    /// Opens a session for `service` and declares its liveliness token at
+    /// `asor/@v1/{robot}/{service}/alive`.
+    pub async fn open(cfg: &RuntimeConfig, service: &str) -> Result<Node, RuntimeError> {
+        let robot = cfg.robot()?;
+        let service = Name::new(service)?;
+        let session = zenoh::open(cfg.to_zenoh()?).await.map_err(zerr)?;
+        let token = session
+            .liveliness()
+            .declare_token(keys::alive(&robot, &service))
+            .await
+            .map_err(zerr)?;
+        tracing::info!(robot = %robot, service = %service, zid = %session.zid(), "joined the bus");
+        Ok(Node {
+            session,
+            robot,
+            service,
+            stats: Arc::new(Stats::default()),
+            started: Instant::now(),
+            _token: token,
+        })
+    }
+
+    /// The robot name.
+    pub fn robot(&self) -> &Name {
+        &self.robot
+    }
+
+    /// The service name.
+    pub fn service(&self) -> &Name {
+        &self.service
+    }
+
+    /// The service's counters.
+    pub fn stats(&self) -> &Arc<Stats> {
+        &self.stats
+    }
+
+    /// The Zenoh session, for what this crate does not wrap (queries, liveliness watches).
+    pub fn session(&self) -> &zenoh::Session {
+        &self.session
+    }
+
+    /// A header from this service with sequence number `seq`.
+    pub fn header(&self, seq: u64) -> Header {
+        Header {
+            seq,
+            ..Header::new(self.service.as_str())
+        }
+    }
+
+    /// A publisher on a topic of this robot.
+    pub async fn publisher<M: Message>(
+        &self,
+        topic: Topic<M>,
+        delivery: Delivery,
+    ) -> Result<Publisher<M>, RuntimeError> {
+        self.publisher_at(topic.at(&self.robot), delivery).await
+    }
+
+    /// A publisher on a key built by [`asor_proto::keys`].
+    pub async fn publisher_at<M: Message>(
+        &self,
+        key: Key<M>,
+        delivery: Delivery,
+    ) -> Result<Publisher<M>, RuntimeError> {
+        Publisher::declare(&self.session, key, delivery, self.stats.clone()).await
+    }
+
+    /// A reliable subscriber that yields every message in order.
+    pub async fn subscriber<M: Message>(
+        &self,
+        topic: Topic<M>,
+    ) -> Result<Subscriber<M>, RuntimeError> {
+        self.subscriber_at(topic.at(&self.robot)).await
+    }
+
+    /// A reliable subscriber on a key (possibly a wildcard) built by [`asor_proto::keys`].
+    pub async fn subscriber_at<M: Message>(
+        &self,
+        key: Key<M>,
+    ) -> Result<Subscriber<M>, RuntimeError> {
+        Subscriber::declare(&self.session, key, self.stats.clone()).await
+    }
+
+    /// A latest-only subscriber: a message not read before the next one
+    /// arrives is dropped and counted as stale.
+    pub async fn latest<M: Message>(&self, topic: Topic<M>) -> Result<Latest<M>, RuntimeError> {
+        Latest::declare(&self.session, topic.at(&self.robot), self.stats.clone()).await
+    }
+
+    /// This service's health report now; `in_hz` and `out_hz` are the rates
+    /// since `last` (counters and time of the previous report).
+    pub fn health(&self, seq: u64, last: &mut (Counters, Instant)) -> Health {
+        let now = Instant::now();
+        let c = self.stats.counters();
+        let dt = now.duration_since(last.1).as_secs_f32().max(1e-3);
+        let h = Health {
+            header: self.header(seq),
+            service: self.service.to_string(),
+            uptime_ns: now.duration_since(self.started).as_nanos() as u64,
+            in_hz: (c.received - last.0.received) as f32 / dt,
+            out_hz: (c.published - last.0.published) as f32 / dt,
+            counters: c,
+            extra: Vec::new(),
+        };
+        *last = (c, now);
+        h
+    }
+
+    /// Publishes this service's [`Health`] every `period` until `shutdown`.
+    pub async fn spawn_health(
+        self: &Arc<Self>,
+        period: Duration,
+        mut shutdown: Shutdown,
+    ) -> Result<tokio::task::JoinHandle<()>, RuntimeError> {
+        let key = keys::health(&self.robot, &self.service);
+        // Health reports are not counted as the service's output.
+        let publisher =
+            Publisher::declare(&self.session, key, Delivery::Latest, Arc::default()).await?;
+        let node = Arc::clone(self);
+        Ok(tokio::spawn(async move {
+            let mut tick = tokio::time::interval(period);
+            let mut last = (node.stats.counters(), Instant::now());
+            let mut seq = 0;
+            loop {
+                tokio::select! {
+                    _ = tick.tick() => {}
+                    () = shutdown.wait() => break,
+                }
+                let h = node.health(seq, &mut last);
+                seq += 1;
+                if let Err(e) = publisher.put(&h).await {
+                    tracing::warn!(error = %e, "health report not sent");
+                }
+            }
+        }))
+    }
+
+    /// Closes the session: the token and every declaration go at once.
+    pub async fn close(self) -> Result<(), RuntimeError> {
+        self.session.close().await.map_err(zerr)
+    }
+}
+
+/// Sets up tracing once per process: `RUST_LOG` chooses the levels (default
+/// `info`, with Zenoh at `warn`). Later calls do nothing.
+pub fn init_tracing() {
+    use tracing_subscriber::EnvFilter;
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        let filter = EnvFilter::try_from_default_env()
+            .unwrap_or_else(|_| EnvFilter::new("info,zenoh=warn,zenoh_transport=warn"));
+        // Another subscriber (a test harness) may be set already: keep it.
+        tracing_subscriber::fmt()
+            .with_env_filter(filter)
+            .with_writer(std::io::stderr)
+            .try_init()
+            .ok();
+    });
+}

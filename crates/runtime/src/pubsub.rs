@@ -1,0 +1,238 @@
+//! Typed publishers and subscribers over the proto codec.
+
+use crate::{RuntimeError, Stats, zerr};
+use asor_proto::keys::Key;
+use asor_proto::{Message, decode, encode};
+use std::marker::PhantomData;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use tokio::sync::Notify;
+use zenoh::qos::{CongestionControl, Priority};
+
+/// How a publisher hands messages to the network.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Delivery {
+    /// Reliable, and `put` waits when the network is congested: tensors,
+    /// commands, state. Nothing is dropped on the way.
+    Reliable,
+    /// Dropped under congestion and sent at once: camera frames, displays,
+    /// health. Pair with a [`Latest`] subscriber.
+    Latest,
+}
+
+/// Publishes messages of type `M` on one key.
+pub struct Publisher<M> {
+    inner: zenoh::pubsub::Publisher<'static>,
+    stats: Arc<Stats>,
+    seq: AtomicU64,
+    _m: PhantomData<fn(M)>,
+}
+
+impl<M> std::fmt::Debug for Publisher<M> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Publisher")
+            .field("key", &self.inner.key_expr().as_str())
+            .finish()
+    }
+}
+
+impl<M: Message> Publisher<M> {
+    pub(crate) async fn declare(
+        session: &zenoh::Session,
+        key: Key<M>,
+        delivery: Delivery,
+        stats: Arc<Stats>,
+    ) -> Result<Publisher<M>, RuntimeError> {
+        let b = session.declare_publisher(key.as_str().to_owned());
+        let b = match delivery {
+            Delivery::Reliable => b
+                .congestion_control(CongestionControl::Block)
+                .priority(Priority::Data),
+            Delivery::Latest => b
+                .congestion_control(CongestionControl::Drop)
+                .priority(Priority::Data)
+                .express(true),
+        };
+        Ok(Publisher {
+            inner: b.await.map_err(zerr)?,
+            stats,
+            seq: AtomicU64::new(0),
+            _m: PhantomData,
+        })
+    }
+
+    /// The key.
+    pub fn key(&self) -> &str {
+        self.inner.key_expr().as_str()
+    }
+
+    /// The next sequence number for this publisher's headers (0, 1, 2, …).
+    pub fn next_seq(&self) -> u64 {
+        self.seq.fetch_add(1, Ordering::Relaxed)
+    }
+
+    /// Encodes and publishes one message.
+    pub async fn put(&self, m: &M) -> Result<(), RuntimeError> {
+        self.inner.put(encode(m)).await.map_err(zerr)?;
+        Stats::add(&self.stats.published, 1);
+        Ok(())
+    }
+
+    /// Publishes bytes that are not a valid message (tests of the receivers).
+    #[doc(hidden)]
+    pub async fn put_raw(&self, bytes: Vec<u8>) -> Result<(), RuntimeError> {
+        self.inner.put(bytes).await.map_err(zerr)
+    }
+
+    /// Whether any subscriber matches this publisher now (to wait for one
+    /// before publishing, instead of sleeping).
+    pub async fn has_subscribers(&self) -> Result<bool, RuntimeError> {
+        Ok(self.inner.matching_status().await.map_err(zerr)?.matching())
+    }
+}
+
+fn decode_counted<M: Message>(stats: &Stats, key: &str, bytes: &[u8]) -> Option<M> {
+    match decode::<M>(bytes) {
+        Ok(m) => {
+            Stats::add(&stats.received, 1);
+            Some(m)
+        }
+        Err(e) => {
+            Stats::add(&stats.dropped_malformed, 1);
+            tracing::warn!(key, error = %e, len = bytes.len(), "dropped a malformed message");
+            None
+        }
+    }
+}
+
+/// Receives every message of type `M` on a key, in order; reliable, and it
+/// applies back-pressure when the service falls behind (Zenoh's FIFO of 256).
+pub struct Subscriber<M> {
+    inner: zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    stats: Arc<Stats>,
+    _m: PhantomData<fn() -> M>,
+}
+
+impl<M> std::fmt::Debug for Subscriber<M> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Subscriber")
+            .field("key", &self.inner.key_expr().as_str())
+            .finish()
+    }
+}
+
+impl<M: Message> Subscriber<M> {
+    pub(crate) async fn declare(
+        session: &zenoh::Session,
+        key: Key<M>,
+        stats: Arc<Stats>,
+    ) -> Result<Subscriber<M>, RuntimeError> {
+        let inner = session
+            .declare_subscriber(key.as_str().to_owned())
+            .await
+            .map_err(zerr)?;
+        Ok(Subscriber {
+            inner,
+            stats,
+            _m: PhantomData,
+        })
+    }
+
+    /// The next message that decodes; malformed payloads are dropped and
+    /// counted on the way. Errors only when the session closes.
+    pub async fn recv(&self) -> Result<M, RuntimeError> {
+        loop {
+            let s = self
+                .inner
+                .recv_async()
+                .await
+                .map_err(|_| RuntimeError::Closed)?;
+            let bytes = s.payload().to_bytes();
+            if let Some(m) = decode_counted(&self.stats, s.key_expr().as_str(), &bytes) {
+                return Ok(m);
+            }
+        }
+    }
+}
+
+#[derive(Debug, Default)]
+struct Slot {
+    latest: Mutex<Option<(String, Vec<u8>)>>,
+    notify: Notify,
+}
+
+/// Receives only the newest message on a key: one that is not read before
+/// the next arrives is dropped (not decoded) and counted as stale. For camera
+/// frames, where an old frame is worse than none.
+pub struct Latest<M> {
+    _inner: zenoh::pubsub::Subscriber<()>,
+    slot: Arc<Slot>,
+    stats: Arc<Stats>,
+    _m: PhantomData<fn() -> M>,
+}
+
+impl<M> std::fmt::Debug for Latest<M> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Latest")
+            .field("key", &self._inner.key_expr().as_str())
+            .finish()
+    }
+}
+
+impl<M: Message> Latest<M> {
+    pub(crate) async fn declare(
+        session: &zenoh::Session,
+        key: Key<M>,
+        stats: Arc<Stats>,
+    ) -> Result<Latest<M>, RuntimeError> {
+        let slot = Arc::new(Slot::default());
+        let (s, st) = (slot.clone(), stats.clone());
+        // The callback runs on Zenoh's thread: it only swaps bytes into the
+        // slot and wakes the reader, never blocks and never calls Zenoh.
+        let inner = session
+            .declare_subscriber(key.as_str().to_owned())
+            .callback(move |sample| {
+                let bytes = sample.payload().to_bytes().into_owned();
+                let key = sample.key_expr().as_str().to_owned();
+                let old = s
+                    .latest
+                    .lock()
+                    .unwrap_or_else(|p| p.into_inner())
+                    .replace((key, bytes));
+                if old.is_some() {
+                    Stats::add(&st.dropped_stale, 1);
+                }
+                s.notify.notify_one();
+            })
+            .await
+            .map_err(zerr)?;
+        Ok(Latest {
+            _inner: inner,
+            slot,
+            stats,
+            _m: PhantomData,
+        })
+    }
+
+    /// The newest message that decodes, waiting for one if none is new.
+    pub async fn recv(&self) -> M {
+        loop {
+            if let Some(m) = self.try_recv() {
+                return m;
+            }
+            self.slot.notify.notified().await;
+        }
+    }
+
+    /// The newest message if one arrived since the last read and decodes.
+    pub fn try_recv(&self) -> Option<M> {
+        let taken = self
+            .slot
+            .latest
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .take();
+        let (key, bytes) = taken?;
+        decode_counted(&self.stats, &key, &bytes)
+    }
+}

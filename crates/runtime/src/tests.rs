@@ -1,0 +1,371 @@
+//! Loopback tests: two sessions on 127.0.0.1, multicast scouting off, every
+//! wait bounded by a timeout.
+
+use crate::*;
+use asor_proto::*;
+use std::fmt::Debug;
+use std::future::Future;
+use std::sync::atomic::Ordering;
+use std::time::Duration;
+
+const T: Duration = Duration::from_secs(10);
+
+async fn within<F: Future>(what: &str, f: F) -> F::Output {
+    tokio::time::timeout(T, f)
+        .await
+        .unwrap_or_else(|_| panic!("timed out: {what}"))
+}
+
+/// Polls `cond` until it holds, within the test timeout.
+async fn until(what: &str, mut cond: impl FnMut() -> bool) {
+    within(what, async {
+        while !cond() {
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+    })
+    .await
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// Two nodes of one robot: `a` listens, `b` dials it.
+async fn pair(robot: &str) -> (Node, Node) {
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let a = RuntimeConfig {
+        listen: vec![ep.clone()],
+        connect: vec!["none".into()],
+        ..RuntimeConfig::loopback(robot)
+    };
+    let b = RuntimeConfig {
+        listen: vec!["none".into()],
+        connect: vec![ep],
+        ..RuntimeConfig::loopback(robot)
+    };
+    let a = within("open a", Node::open(&a, "alpha")).await.unwrap();
+    let b = within("open b", Node::open(&b, "beta")).await.unwrap();
+    (a, b)
+}
+
+async fn wait_matched<M: Message>(p: &Publisher<M>) {
+    within("a subscriber to match", async {
+        while !p.has_subscribers().await.unwrap() {
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+    })
+    .await
+}
+
+async fn round_trip<M: Message + PartialEq + Debug>(
+    a: &Node,
+    b: &Node,
+    topic: keys::Topic<M>,
+    m: M,
+) {
+    let sub = b.subscriber(topic).await.unwrap();
+    let publisher = a.publisher(topic, Delivery::Reliable).await.unwrap();
+    wait_matched(&publisher).await;
+    publisher.put(&m).await.unwrap();
+    let got = within(topic.topic, sub.recv()).await.unwrap();
+    assert_eq!(got, m);
+}
+
+fn header(source: &str) -> Header {
+    Header {
+        seq: 3,
+        capture_ns: 123,
+        frame_id: 9,
+        episode_id: 2,
+        ..Header::new(source)
+    }
+}
+
+fn frame(seq: u64) -> Frame {
+    Frame {
+        header: Header {
+            seq,
+            ..header("camera")
+        },
+        width: 64,
+        height: 64,
+        rgb: vec![seq as u8; 64 * 64 * 3],
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_message_type_crosses_the_bus() {
+    let (a, b) = pair("rt1").await;
+    round_trip(&a, &b, keys::CAMERA_FRAME, frame(1)).await;
+    round_trip(&a, &b, keys::AUGMENTOR_FRAME, frame(2)).await;
+    round_trip(
+        &a,
+        &b,
+        keys::TASK_SPEC,
+        TaskMsg {
+            header: header("task"),
+            task: TaskSpec::PAPER[3],
+        },
+    )
+    .await;
+    round_trip(
+        &a,
+        &b,
+        keys::ATTENTION_MAP,
+        Attention {
+            header: header("attention"),
+            map: Tensor::from_f32(&[16, 16], &[0.25; 256]),
+            masked: Tensor::from_f32(&[3, 8, 8], &[-0.5; 192]),
+        },
+    )
+    .await;
+    round_trip(
+        &a,
+        &b,
+        keys::VISION_LATENT,
+        Latent {
+            header: header("vision"),
+            z: vec![0.1; 64],
+            mean: vec![0.2; 64],
+            logstd: vec![-1.0; 64],
+        },
+    )
+    .await;
+    round_trip(
+        &a,
+        &b,
+        keys::VISION_RECONSTRUCTION,
+        Reconstruction {
+            header: header("vision"),
+            image: Tensor::from_u8(&[128, 128, 3], vec![7; 128 * 128 * 3]),
+        },
+    )
+    .await;
+    round_trip(
+        &a,
+        &b,
+        keys::MOTOR_COMMAND,
+        MotorCommand {
+            header: header("motor"),
+            row: [1.0, 0.75, 0.8, 0.7, 0.75, 0.725, 0.0],
+        },
+    )
+    .await;
+    round_trip(
+        &a,
+        &b,
+        keys::ARM_STATE,
+        ArmState {
+            header: header("arm"),
+            pulses: [1500, 1600, 1400, 1500, 1450, 1400],
+            joints: [0.0, 1.6, 1.9, -1.5, 0.1, 0.7],
+            held: false,
+            watchdog: WatchdogState::Running,
+            latency_ns: Some(4_000_000),
+        },
+    )
+    .await;
+    assert_eq!(b.stats().counters().received, 8);
+    assert_eq!(a.stats().counters().published, 8);
+    a.close().await.unwrap();
+    b.close().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn garbage_is_counted_as_malformed_and_the_subscriber_goes_on() {
+    let (a, b) = pair("rt2").await;
+    let sub = b.subscriber(keys::MOTOR_COMMAND).await.unwrap();
+    let p = a
+        .publisher(keys::MOTOR_COMMAND, Delivery::Reliable)
+        .await
+        .unwrap();
+    wait_matched(&p).await;
+    let good = MotorCommand {
+        header: header("motor"),
+        row: [0.0, 0.75, 0.75, 0.625, 0.75, 0.675, 0.0],
+    };
+    let mut nan = good.clone();
+    nan.row[2] = f32::NAN;
+    p.put_raw(b"not a message".to_vec()).await.unwrap();
+    p.put(&nan).await.unwrap();
+    p.put_raw(encode(&frame(0))).await.unwrap(); // right bytes, wrong kind
+    p.put(&good).await.unwrap();
+    let got = within("the good command", sub.recv()).await.unwrap();
+    assert_eq!(got, good);
+    let c = b.stats().counters();
+    assert_eq!((c.dropped_malformed, c.received), (3, 1));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn latest_only_drops_stale_frames() {
+    let (a, b) = pair("rt3").await;
+    let latest = b.latest(keys::CAMERA_FRAME).await.unwrap();
+    // Reliable here so that every frame arrives and the count is exact.
+    let p = a
+        .publisher(keys::CAMERA_FRAME, Delivery::Reliable)
+        .await
+        .unwrap();
+    wait_matched(&p).await;
+    for seq in 0..5 {
+        p.put(&frame(seq)).await.unwrap();
+    }
+    let stats = b.stats().clone();
+    until("four stale frames", || {
+        stats.dropped_stale.load(Ordering::Relaxed) == 4
+    })
+    .await;
+    let f = within("the newest frame", latest.recv()).await;
+    assert_eq!(f.header.seq, 4);
+    assert!(latest.try_recv().is_none());
+    // A malformed newest payload is counted and skipped; the next good one arrives.
+    p.put_raw(vec![0xAB; 10]).await.unwrap();
+    until("the garbage", || {
+        stats.dropped_stale.load(Ordering::Relaxed) == 4
+            && latest.try_recv().is_none()
+            && stats.dropped_malformed.load(Ordering::Relaxed) == 1
+    })
+    .await;
+    p.put(&frame(5)).await.unwrap();
+    assert_eq!(within("frame 5", latest.recv()).await.header.seq, 5);
+    assert_eq!(stats.counters().received, 2);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn health_liveliness_and_shutdown() {
+    let (a, b) = pair("rt4").await;
+    let a = Arc::new(a);
+    let robot = b.robot().clone();
+    let health = b.subscriber_at(keys::health_all(&robot)).await.unwrap();
+    let (trigger, shut) = shutdown();
+    let task = a
+        .spawn_health(Duration::from_millis(20), shut.clone())
+        .await
+        .unwrap();
+    let h = within("a health report", health.recv()).await.unwrap();
+    assert_eq!(h.service, "alpha");
+    assert_eq!(h.header.source, "alpha");
+
+    // a's token is visible from b.
+    let replies = b
+        .session()
+        .liveliness()
+        .get(keys::alive_all(&robot))
+        .await
+        .unwrap();
+    let mut alive = Vec::new();
+    while let Ok(r) = within("liveliness replies", replies.recv_async()).await {
+        if let Ok(s) = r.result() {
+            alive.push(s.key_expr().as_str().to_owned());
+        }
+    }
+    alive.sort();
+    assert_eq!(
+        alive,
+        vec![
+            keys::alive(&robot, &asor_proto::keys::Name::new("alpha").unwrap()),
+            keys::alive(&robot, &asor_proto::keys::Name::new("beta").unwrap()),
+        ]
+    );
+
+    // A service loop stops when its shutdown fires.
+    let mut s = shut.clone();
+    let service = tokio::spawn(async move {
+        let mut n = 0u32;
+        loop {
+            tokio::select! {
+                () = s.wait() => break n,
+                _ = tokio::time::sleep(Duration::from_millis(1)) => n += 1,
+            }
+        }
+    });
+    assert!(!shut.is_fired());
+    trigger.fire();
+    assert!(shut.is_fired());
+    within("the service loop to stop", service).await.unwrap();
+    within("the health task to stop", task).await.unwrap();
+}
+
+#[test]
+fn configs_stay_on_loopback_and_read_json5_files() {
+    let c = RuntimeConfig::loopback("al5d").to_zenoh().unwrap();
+    let j = format!("{c}");
+    assert!(j.contains("tcp/127.0.0.1:0"), "{j}");
+    assert!(!j.contains("[::]"), "{j}");
+
+    let dir = std::env::temp_dir().join(format!("asor-rt-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("router.json5");
+    std::fs::write(
+        &path,
+        r#"{ mode: "router", listen: { endpoints: ["tcp/127.0.0.1:17999"] },
+             scouting: { multicast: { enabled: false } } }"#,
+    )
+    .unwrap();
+    let cfg = RuntimeConfig {
+        zenoh_config: Some(path.clone()),
+        ..RuntimeConfig::loopback("al5d")
+    };
+    let j = format!("{}", cfg.to_zenoh().unwrap());
+    assert!(j.contains("17999"), "{j}");
+    let bad = RuntimeConfig {
+        zenoh_config: Some(dir.join("missing.json5")),
+        ..RuntimeConfig::loopback("al5d")
+    };
+    assert!(matches!(bad.to_zenoh(), Err(RuntimeError::Config { .. })));
+    assert!(matches!(
+        RuntimeConfig::loopback("a/b").robot(),
+        Err(RuntimeError::Name(_))
+    ));
+    std::fs::remove_dir_all(&dir).ok();
+    init_tracing();
+    init_tracing();
+}
+
+#[test]
+fn the_deploy_configs_parse() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy/zenoh");
+    let mut n = 0;
+    for entry in std::fs::read_dir(&dir).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().is_some_and(|e| e == "json5") {
+            let cfg = RuntimeConfig {
+                zenoh_config: Some(path.clone()),
+                ..RuntimeConfig::loopback("al5d")
+            };
+            let j = format!("{}", cfg.to_zenoh().unwrap());
+            assert!(j.contains("127.0.0.1"), "{}: {j}", path.display());
+            n += 1;
+        }
+    }
+    assert!(n >= 2);
+}
+
+#[test]
+fn flags_parse_into_a_runtime_config() {
+    use clap::Parser;
+    #[derive(Parser)]
+    struct Args {
+        #[command(flatten)]
+        rt: RuntimeConfig,
+    }
+    let a = Args::parse_from([
+        "svc",
+        "--robot",
+        "arm-2",
+        "--mode",
+        "client",
+        "--connect",
+        "tcp/127.0.0.1:7448,tcp/127.0.0.1:7449",
+    ]);
+    assert_eq!(a.rt.robot, "arm-2");
+    assert_eq!(a.rt.mode, Some(Mode::Client));
+    assert_eq!(a.rt.connect.len(), 2);
+    let j = format!("{}", a.rt.to_zenoh().unwrap());
+    assert!(j.contains("7449") && j.contains("client"), "{j}");
+    let d = Args::parse_from(["svc"]);
+    assert_eq!(d.rt, RuntimeConfig::loopback("al5d"));
+}

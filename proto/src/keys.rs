@@ -16,6 +16,7 @@
 //! | `motor/command` | [`MotorCommand`] | motor | reliable, block |
 //! | `arm/state` | [`ArmState`] | arm bridge, sim | reliable, block |
 //! | `task/spec` | [`TaskMsg`] | task driver | reliable, block |
+//! | `arm/ssc32` | raw SSC-32 ASCII lines (no envelope) | arm bridge (`sim` backend) | reliable, block |
 //! | `{service}/health` | [`Health`] | every service | best effort |
 //! | `{service}/alive` | liveliness token | every service | |
 
@@ -174,6 +175,13 @@ pub const MOTOR_COMMAND: Topic<MotorCommand> = Topic::new("motor", "command");
 pub const ARM_STATE: Topic<ArmState> = Topic::new("arm", "state");
 /// The task of the current episode.
 pub const TASK_SPEC: Topic<TaskMsg> = Topic::new("task", "spec");
+
+/// The simulated serial line: the arm bridge's `sim` backend publishes the
+/// exact SSC-32 bytes it would write to the port (no codec envelope), and the
+/// simulator process executes them. Reliable, blocking.
+pub fn arm_serial(robot: &Name) -> String {
+    format!("{PREFIX}/{robot}/arm/ssc32")
+}
 
 /// The health key of one service.
 pub fn health(robot: &Name, service: &Name) -> Key<Health> {

@@ -568,6 +568,7 @@ fn keys_are_built_in_one_place() {
     assert_eq!(keys::alive(&robot, &motor), "asor/@v1/al5d-1/motor/alive");
     assert_eq!(keys::alive_all(&robot), "asor/@v1/al5d-1/*/alive");
     assert_eq!(keys::robot_all(&robot), "asor/@v1/al5d-1/**");
+    assert_eq!(keys::arm_serial(&robot), "asor/@v1/al5d-1/arm/ssc32");
 
     let all = [
         keys::CAMERA_FRAME.at(&robot).to_string(),
@@ -578,6 +579,9 @@ fn keys_are_built_in_one_place() {
         keys::MOTOR_COMMAND.at(&robot).to_string(),
         keys::ARM_STATE.at(&robot).to_string(),
         keys::TASK_SPEC.at(&robot).to_string(),
+        keys::arm_serial(&robot),
+        keys::health(&robot, &motor).to_string(),
+        keys::alive(&robot, &motor),
     ];
     let mut unique = all.to_vec();
     unique.sort();

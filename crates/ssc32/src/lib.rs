@@ -10,7 +10,7 @@
 //! - [`sink`]: [`ByteSink`], the serial port ([`SerialSink`]) and helpers.
 //!
 //! The real arm and the simulator share everything but the sink: the
-//! simulator process parses the same strings with [`GroupMove::parse`].
+//! simulator process reads the same bytes with [`Receiver`].
 
 pub mod bridge;
 pub mod limits;
@@ -23,6 +23,6 @@ mod tests;
 
 pub use bridge::{Arm, ArmError, Bridge, BridgeConfig, BridgeCounters, Dropped, Executed};
 pub use limits::{CHANNELS, Calibration, MAX_SPEED, SAFE_RANGE, pulses_from_row};
-pub use protocol::{GroupMove, INIT, LineDecoder, ParseError, ServoTarget};
+pub use protocol::{GroupMove, INIT, LineDecoder, ParseError, Received, Receiver, ServoTarget};
 pub use sink::{BAUD, ByteSink, FnSink, SerialSink};
 pub use watchdog::{Watchdog, WatchdogAction, WatchdogEvent, WatchdogState};

@@ -291,3 +291,69 @@ impl LineDecoder {
         out
     }
 }
+
+/// One move the receiving end executed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct Received {
+    /// The six servo targets after the move, calibration removed.
+    pub pulses: [u16; 6],
+    /// The move time, if the line gave one.
+    pub time_ms: Option<u16>,
+}
+
+/// The board's end of the line, for the simulator process: bytes in, servo
+/// targets out. It reads exactly what [`crate::Arm`] writes to a serial port.
+#[derive(Debug)]
+pub struct Receiver {
+    decoder: LineDecoder,
+    calibration: crate::Calibration,
+    pulses: [u16; 6],
+    malformed: u64,
+}
+
+impl Receiver {
+    /// A receiver whose servos start at `start` (logical pulses), undoing
+    /// `calibration` (the sender's) on every pulse it reads.
+    pub fn new(calibration: crate::Calibration, start: [u16; 6]) -> Receiver {
+        Receiver {
+            decoder: LineDecoder::new(),
+            calibration,
+            pulses: start,
+            malformed: 0,
+        }
+    }
+
+    /// The current targets.
+    pub fn pulses(&self) -> [u16; 6] {
+        self.pulses
+    }
+
+    /// Lines that did not parse, since the start.
+    pub fn malformed(&self) -> u64 {
+        self.malformed
+    }
+
+    /// Feeds bytes; returns every move they complete, in order. Malformed
+    /// lines are counted and skipped, as the board ignores them.
+    pub fn push(&mut self, bytes: &[u8]) -> Vec<Received> {
+        let mut out = Vec::new();
+        for line in self.decoder.push(bytes) {
+            match line {
+                Ok(g) => {
+                    for t in &g.targets {
+                        let ch = t.channel as usize;
+                        if let Some(p) = self.pulses.get_mut(ch) {
+                            *p = self.calibration.remove(ch, t.pulse);
+                        }
+                    }
+                    out.push(Received {
+                        pulses: self.pulses,
+                        time_ms: g.time_ms,
+                    });
+                }
+                Err(_) => self.malformed += 1,
+            }
+        }
+        out
+    }
+}

@@ -373,3 +373,38 @@ fn limit_is_symmetric_and_stays_in_range() {
     let l0 = limits::limit(INIT_PULSES, [2400; 6], 0, &max);
     assert_eq!(l0.pulses, INIT_PULSES, "T = 0 moves nothing");
 }
+
+#[test]
+fn the_receiver_reads_back_what_the_arm_writes() {
+    for cal in [Calibration::NONE, Calibration::AUTHORS] {
+        let cfg = BridgeConfig {
+            calibration: cal,
+            ..BridgeConfig::default()
+        };
+        let mut arm = Arm::new(cfg, Vec::new());
+        let mut rx = protocol::Receiver::new(cal, [1500; 6]);
+        arm.init().unwrap();
+        let mut t = 0;
+        for p in [
+            [1550, 1650, 1450, 1400, 1500],
+            [2400, 2300, 700, 900, 2400],
+            [600, 600, 600, 600, 600],
+        ] {
+            for open in [1.0, 0.0] {
+                t += 100;
+                arm.command(ms(t), &row(p, open)).unwrap();
+            }
+        }
+        let moves = rx.push(arm.sink());
+        assert_eq!(moves.len() as u64, arm.bridge.counters().executed + 1);
+        assert_eq!(moves[0].pulses, INIT_PULSES);
+        assert_eq!(moves[0].time_ms, None);
+        assert_eq!(rx.pulses(), arm.bridge.target(), "{cal:?}");
+        assert_eq!(moves.last().unwrap().time_ms, Some(400));
+        assert_eq!(rx.malformed(), 0);
+    }
+    let mut rx = protocol::Receiver::new(Calibration::NONE, INIT_PULSES);
+    assert!(rx.push(b"#0P99999\r#9P1500\r").len() == 1);
+    assert_eq!(rx.malformed(), 1);
+    assert_eq!(rx.pulses(), INIT_PULSES, "channel 9 is not an arm servo");
+}

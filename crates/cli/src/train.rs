@@ -108,7 +108,7 @@ pub fn to_tensors(
     let (task13, task17) = task_tensors(&b.tasks, dev)?;
     let (shape, colour) = class_labels(&b.tasks, dev)?;
     let joints: Vec<f32> = b.joints.iter().flatten().copied().collect();
-    let mut rng = Rng::derive(seed ^ 0x6e6f_6973_65, step);
+    let mut rng = Rng::derive(seed ^ 0x006e_6f69_7365, step);
     let mut normal = |k: usize| -> Vec<f32> { (0..k).map(|_| rng.normal()).collect() };
     let noise = normal(streams.len() * n * cfg.dz);
     let prior = normal(n * cfg.dz);
@@ -581,7 +581,7 @@ fn finetune_motor(
         names.into_iter().map(|k| data[k].clone()).collect()
     };
     let mut opt = optimizer(motor_vars, plan.motor_lr, plan.weight_decay)?;
-    let mut rng = Rng::derive(plan.seed ^ 0x6d6f_746f_72, 0);
+    let mut rng = Rng::derive(plan.seed ^ 0x006d_6f74_6f72, 0);
     let b = 16.min(index.len());
     for it in 0..plan.motor_steps {
         let picks: Vec<(usize, usize)> = (0..b).map(|_| index[rng.below(index.len())]).collect();

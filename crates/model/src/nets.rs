@@ -307,8 +307,7 @@ impl Generator {
             )?);
         }
         for i in 0..2 {
-            for (j, suffix) in ["_", "_p"].iter().enumerate() {
-                let _ = j;
+            for suffix in ["_", "_p"] {
                 res.push(Dbr::new(
                     vb.pp(format!("g{}{suffix}", i + 2)),
                     ch[i + 1],

@@ -124,11 +124,13 @@ pub enum Kind {
     ArmState = 7,
     /// [`crate::Health`].
     Health = 8,
+    /// [`crate::Episode`].
+    Episode = 9,
 }
 
 impl Kind {
     /// Every kind, in tag order.
-    pub const ALL: [Kind; 8] = [
+    pub const ALL: [Kind; 9] = [
         Kind::Frame,
         Kind::Task,
         Kind::Attention,
@@ -137,6 +139,7 @@ impl Kind {
         Kind::MotorCommand,
         Kind::ArmState,
         Kind::Health,
+        Kind::Episode,
     ];
 
     /// The kind of a tag byte.

@@ -20,7 +20,9 @@
 //! | `{service}/health` | [`Health`] | every service | best effort |
 //! | `{service}/alive` | liveliness token | every service | |
 
-use crate::{ArmState, Attention, Frame, Health, Latent, MotorCommand, Reconstruction, TaskMsg};
+use crate::{
+    ArmState, Attention, Episode, Frame, Health, Latent, MotorCommand, Reconstruction, TaskMsg,
+};
 use std::fmt;
 use std::marker::PhantomData;
 
@@ -159,7 +161,11 @@ impl<M> fmt::Display for Key<M> {
     }
 }
 
-/// Raw camera frames.
+/// Raw frames of the simulated camera (the simulator plays camera hardware).
+pub const SIM_FRAME: Topic<Frame> = Topic::new("sim", "frame");
+/// Finished episodes, judged by the simulator.
+pub const SIM_EPISODE: Topic<Episode> = Topic::new("sim", "episode");
+/// Camera frames, preprocessed to the model's input size.
 pub const CAMERA_FRAME: Topic<Frame> = Topic::new("camera", "frame");
 /// Augmented frames (pasted clutter).
 pub const AUGMENTOR_FRAME: Topic<Frame> = Topic::new("augmentor", "frame");
@@ -181,6 +187,11 @@ pub const TASK_SPEC: Topic<TaskMsg> = Topic::new("task", "spec");
 /// simulator process executes them. Reliable, blocking.
 pub fn arm_serial(robot: &Name) -> String {
     format!("{PREFIX}/{robot}/arm/ssc32")
+}
+
+/// Where `asor down` asks every launcher of `robot` to stop (an empty put).
+pub fn launcher_down(robot: &Name) -> String {
+    format!("{PREFIX}/{robot}/launcher/down")
 }
 
 /// The health key of one service.

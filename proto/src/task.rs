@@ -453,23 +453,16 @@ pub struct TaskMsg {
     pub task: TaskSpec,
 }
 
-impl crate::codec::Message for TaskMsg {
-    const KIND: crate::codec::Kind = crate::codec::Kind::Task;
-
-    fn header(&self) -> &crate::Header {
-        &self.header
+impl TaskMsg {
+    pub(crate) fn encode_spec(task: &TaskSpec, w: &mut crate::codec::Writer) {
+        w.u16(task.action.code() as u16);
+        w.u8(task.shape.index() as u8);
+        w.u8(task.colour.index() as u8);
     }
 
-    fn encode_body(&self, w: &mut crate::codec::Writer) {
-        w.u16(self.task.action.code() as u16);
-        w.u8(self.task.shape.index() as u8);
-        w.u8(self.task.colour.index() as u8);
-    }
-
-    fn decode_body(
+    pub(crate) fn decode_spec(
         r: &mut crate::codec::Reader<'_>,
-        header: crate::Header,
-    ) -> Result<Self, crate::DecodeError> {
+    ) -> Result<TaskSpec, crate::DecodeError> {
         use crate::DecodeError::BadValue;
         let code = r.u16()?;
         let action = Action::from_code(code.into()).ok_or(BadValue {
@@ -486,9 +479,28 @@ impl crate::codec::Message for TaskMsg {
             what: "task colour",
             value: c.into(),
         })?;
+        Ok(TaskSpec::new(action, shape, colour))
+    }
+}
+
+impl crate::codec::Message for TaskMsg {
+    const KIND: crate::codec::Kind = crate::codec::Kind::Task;
+
+    fn header(&self) -> &crate::Header {
+        &self.header
+    }
+
+    fn encode_body(&self, w: &mut crate::codec::Writer) {
+        TaskMsg::encode_spec(&self.task, w);
+    }
+
+    fn decode_body(
+        r: &mut crate::codec::Reader<'_>,
+        header: crate::Header,
+    ) -> Result<Self, crate::DecodeError> {
         Ok(TaskMsg {
             header,
-            task: TaskSpec::new(action, shape, colour),
+            task: TaskMsg::decode_spec(r)?,
         })
     }
 }

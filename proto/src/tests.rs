@@ -93,6 +93,18 @@ fn health() -> Health {
     }
 }
 
+fn episode() -> Episode {
+    Episode {
+        header: header("sim", 10),
+        task: "push the blue ring".parse().unwrap(),
+        outcome: Outcome::TargetFell,
+        seconds: 12.5,
+        frames: 25,
+        late_frames: 1,
+        seed: 0xdead_beef,
+    }
+}
+
 fn task() -> TaskMsg {
     TaskMsg {
         header: header("task", 9),
@@ -124,6 +136,7 @@ fn samples() -> Vec<(Kind, Vec<u8>, Check)> {
         rt(arm_state(Some(12_345_678))),
         rt(arm_state(None)),
         rt(health()),
+        rt(episode()),
     ]
 }
 
@@ -507,6 +520,7 @@ fn decode_any(b: &[u8]) -> Result<(), DecodeError> {
         Kind::MotorCommand => decode::<MotorCommand>(b).map(drop),
         Kind::ArmState => decode::<ArmState>(b).map(drop),
         Kind::Health => decode::<Health>(b).map(drop),
+        Kind::Episode => decode::<Episode>(b).map(drop),
     }
 }
 

@@ -14,13 +14,15 @@
 pub mod config;
 mod pubsub;
 mod shutdown;
+pub mod viz;
 
 #[cfg(test)]
 mod tests;
 
 pub use config::{Mode, RuntimeConfig};
-pub use pubsub::{Delivery, Latest, Publisher, Subscriber};
+pub use pubsub::{Delivery, Latest, Publisher, RawPublisher, RawSink, RawSubscriber, Subscriber};
 pub use shutdown::{Shutdown, ShutdownTrigger, shutdown, shutdown_on_signal};
+pub use viz::{Viz, VizArgs, VizTarget};
 
 use asor_proto::keys::{self, Key, Name, NameError, Topic};
 use asor_proto::{Counters, Header, Health, Message};
@@ -69,6 +71,8 @@ pub struct Stats {
     pub dropped_unsafe: AtomicU64,
     /// Commands clamped (set by the service).
     pub clamped: AtomicU64,
+    /// Service-specific counters, reported in [`Health::extra`].
+    extra: std::sync::Mutex<std::collections::BTreeMap<String, u64>>,
 }
 
 impl Stats {
@@ -85,7 +89,26 @@ impl Stats {
         }
     }
 
-    pub(crate) fn add(a: &AtomicU64, n: u64) {
+    /// Sets a service-specific counter (reported in [`Health::extra`]).
+    pub fn set_extra(&self, name: &str, value: u64) {
+        self.extra
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .insert(name.to_owned(), value);
+    }
+
+    /// The service-specific counters.
+    pub fn extra(&self) -> Vec<(String, u64)> {
+        self.extra
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .iter()
+            .map(|(k, v)| (k.clone(), *v))
+            .collect()
+    }
+
+    /// Adds `n` to one of the counters.
+    pub fn add(a: &AtomicU64, n: u64) {
         a.fetch_add(n, Ordering::Relaxed);
     }
 }
@@ -197,6 +220,17 @@ impl Node {
         Subscriber::declare(&self.session, key, self.stats.clone()).await
     }
 
+    /// A publisher of raw bytes on a key built by [`asor_proto::keys`]
+    /// (the simulated serial line, control signals).
+    pub async fn raw_publisher(&self, key: String) -> Result<RawPublisher, RuntimeError> {
+        RawPublisher::declare(&self.session, key, self.stats.clone()).await
+    }
+
+    /// A subscriber of raw bytes on a key built by [`asor_proto::keys`].
+    pub async fn raw_subscriber(&self, key: String) -> Result<RawSubscriber, RuntimeError> {
+        RawSubscriber::declare(&self.session, key, self.stats.clone()).await
+    }
+
     /// A latest-only subscriber: a message not read before the next one
     /// arrives is dropped and counted as stale.
     pub async fn latest<M: Message>(&self, topic: Topic<M>) -> Result<Latest<M>, RuntimeError> {
@@ -216,7 +250,7 @@ impl Node {
             in_hz: (c.received - last.0.received) as f32 / dt,
             out_hz: (c.published - last.0.published) as f32 / dt,
             counters: c,
-            extra: Vec::new(),
+            extra: self.stats.extra(),
         };
         *last = (c, now);
         h

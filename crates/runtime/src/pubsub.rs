@@ -236,3 +236,117 @@ impl<M: Message> Latest<M> {
         decode_counted(&self.stats, &key, &bytes)
     }
 }
+
+/// Publishes raw bytes (no codec envelope) on one key: the simulated serial
+/// line and control signals. Reliable and blocking.
+pub struct RawPublisher {
+    inner: zenoh::pubsub::Publisher<'static>,
+    stats: Arc<Stats>,
+}
+
+impl std::fmt::Debug for RawPublisher {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RawPublisher")
+            .field("key", &self.inner.key_expr().as_str())
+            .finish()
+    }
+}
+
+impl RawPublisher {
+    pub(crate) async fn declare(
+        session: &zenoh::Session,
+        key: String,
+        stats: Arc<Stats>,
+    ) -> Result<RawPublisher, RuntimeError> {
+        let inner = session
+            .declare_publisher(key)
+            .congestion_control(CongestionControl::Block)
+            .priority(Priority::Data)
+            .await
+            .map_err(zerr)?;
+        Ok(RawPublisher { inner, stats })
+    }
+
+    /// The key.
+    pub fn key(&self) -> &str {
+        self.inner.key_expr().as_str()
+    }
+
+    /// Publishes `bytes` as they are.
+    pub async fn put(&self, bytes: &[u8]) -> Result<(), RuntimeError> {
+        self.inner.put(bytes.to_vec()).await.map_err(zerr)?;
+        Stats::add(&self.stats.published, 1);
+        Ok(())
+    }
+
+    /// Whether any subscriber matches this publisher now.
+    pub async fn has_subscribers(&self) -> Result<bool, RuntimeError> {
+        Ok(self.inner.matching_status().await.map_err(zerr)?.matching())
+    }
+
+    /// A [`std::io::Write`]-like sink for blocking code: bytes are handed to
+    /// an unbounded queue and published in order by a task on the runtime.
+    pub fn into_sink(self) -> RawSink {
+        let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<Vec<u8>>();
+        let task = tokio::spawn(async move {
+            while let Some(b) = rx.recv().await {
+                if let Err(e) = self.put(&b).await {
+                    tracing::warn!(key = self.key(), error = %e, "raw bytes not sent");
+                }
+            }
+        });
+        RawSink { tx, _task: task }
+    }
+}
+
+/// Bytes queued for a [`RawPublisher`]; see [`RawPublisher::into_sink`].
+#[derive(Debug)]
+pub struct RawSink {
+    tx: tokio::sync::mpsc::UnboundedSender<Vec<u8>>,
+    _task: tokio::task::JoinHandle<()>,
+}
+
+impl RawSink {
+    /// Queues `bytes`; fails only when the publishing task has ended.
+    pub fn send(&self, bytes: &[u8]) -> std::io::Result<()> {
+        self.tx
+            .send(bytes.to_vec())
+            .map_err(|_| std::io::Error::new(std::io::ErrorKind::BrokenPipe, "bus closed"))
+    }
+}
+
+/// Receives raw bytes on a key (possibly a wildcard), in order, reliably.
+pub struct RawSubscriber {
+    inner: zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    stats: Arc<Stats>,
+}
+
+impl std::fmt::Debug for RawSubscriber {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RawSubscriber")
+            .field("key", &self.inner.key_expr().as_str())
+            .finish()
+    }
+}
+
+impl RawSubscriber {
+    pub(crate) async fn declare(
+        session: &zenoh::Session,
+        key: String,
+        stats: Arc<Stats>,
+    ) -> Result<RawSubscriber, RuntimeError> {
+        let inner = session.declare_subscriber(key).await.map_err(zerr)?;
+        Ok(RawSubscriber { inner, stats })
+    }
+
+    /// The next payload. Errors only when the session closes.
+    pub async fn recv(&self) -> Result<Vec<u8>, RuntimeError> {
+        let s = self
+            .inner
+            .recv_async()
+            .await
+            .map_err(|_| RuntimeError::Closed)?;
+        Stats::add(&self.stats.received, 1);
+        Ok(s.payload().to_bytes().into_owned())
+    }
+}

@@ -94,11 +94,14 @@ pub enum RowError {
 ///
 /// Channels 0..4 are `round(j · 2000)` (saturating to `u16`, so an absurd
 /// value becomes an out-of-range pulse that the safe-range check refuses);
-/// the gripper is `2400 − open · 1400` with `open` clamped to \[0, 1\], the
-/// authors' formula, so the flag 1 gives [`GRIPPER_OPEN`] and 0 gives
-/// [`GRIPPER_CLOSED`]. The last column is ignored.
+/// the gripper flag is thresholded at 0.5, as the demonstrations' gripper is
+/// binary: at least 0.5 gives [`GRIPPER_OPEN`], less gives
+/// [`GRIPPER_CLOSED`] (the authors' `2400 − open · 1400` at 1 and 0). The last
+/// column is ignored.
 ///
-/// `asor_world::Pulses::to_dataset_row` is the inverse; a test checks both.
+/// This is the same rule as `asor_world::Pulses::from_dataset_row`, which
+/// the offline evaluation uses, so the simulated pipeline and `asor eval`
+/// move the arm identically; an integration test checks the two agree.
 pub fn pulses_from_row(row: &[f32]) -> Result<[u16; CHANNELS], RowError> {
     if row.len() != 7 {
         return Err(RowError::Length(row.len()));
@@ -112,7 +115,11 @@ pub fn pulses_from_row(row: &[f32]) -> Result<[u16; CHANNELS], RowError> {
             .round()
             .clamp(0.0, f32::from(u16::MAX)) as u16;
     }
-    p[5] = (2400.0 - row[0].clamp(0.0, 1.0) * 1400.0).round() as u16;
+    p[5] = if row[0] >= 0.5 {
+        GRIPPER_OPEN
+    } else {
+        GRIPPER_CLOSED
+    };
     Ok(p)
 }
 

@@ -150,6 +150,25 @@ fn constants_agree_with_the_simulator() {
     );
 }
 
+/// The bridge and the offline evaluation (`asor_world::Pulses::from_dataset_row`)
+/// turn a policy's row into the same pulses, gripper threshold included, so
+/// the simulated pipeline moves the arm exactly as `asor eval` does.
+#[test]
+fn bridge_and_world_agree_on_every_row() {
+    let mut rng = asor_world::Rng::new(7);
+    for i in 0..5000 {
+        let mut r = [0f32; 7];
+        for v in &mut r {
+            *v = rng.range(-0.2, 1.4);
+        }
+        if i % 7 == 0 {
+            r[0] = [0.4999, 0.5, 0.5001, -3.0, 9.0][i % 5];
+        }
+        let world = asor_world::Pulses::from_dataset_row(&r).map(|p| p.0);
+        assert_eq!(pulses_from_row(&r).ok(), world, "{r:?}");
+    }
+}
+
 #[test]
 fn rows_become_pulses_as_the_simulator_writes_them() {
     for (pulses, open) in [

@@ -59,6 +59,6 @@ mod tests;
 pub use error::AugmentError;
 pub use layout::{Layout, LayoutItem, TargetMask};
 pub use live::LiveClutter;
-pub use preprocess::Preprocess;
+pub use preprocess::{Preprocess, chw_to_rgb};
 pub use sampler::{Batch, ElementInfo, Sampler, SamplerConfig};
 pub use sources::{EpisodeTarget, MaskSource, Sources};

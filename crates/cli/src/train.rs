@@ -470,16 +470,7 @@ fn to_image(x: &Tensor, s: usize) -> Result<rerun::Image> {
     ))
 }
 
-/// CHW floats in [-1, 1] → interleaved RGB bytes.
-pub fn chw_to_rgb(v: &[f32], s: usize) -> Vec<u8> {
-    let mut out = vec![0u8; 3 * s * s];
-    for c in 0..3 {
-        for i in 0..s * s {
-            out[i * 3 + c] = (((v[c * s * s + i] + 1.0) * 127.5).clamp(0.0, 255.0)) as u8;
-        }
-    }
-    out
-}
+pub use asor_augment::chw_to_rgb;
 
 /// One demonstration as motor training data: latents every row, targets every row.
 struct MotorSeq {

@@ -27,7 +27,7 @@ use asor_proto::TaskSpec;
 pub use config::{Method, ModelConfig};
 pub use layers::Mode;
 pub use model::{AsorModel, DIS_PREFIX, Losses, Stream, TrainBatch, Vision, streams_for, weights};
-pub use runner::{Runner, StepOutput};
+pub use runner::{AttentionStep, Runner, StepOutput, TaskCode, VisionStep};
 
 /// Errors of the model library.
 #[derive(Debug, thiserror::Error)]

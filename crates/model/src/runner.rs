@@ -26,11 +26,134 @@ pub struct StepOutput {
     pub latent: Vec<f32>,
 }
 
+/// A task's one-hot codes on the model's device, made once per episode.
+#[derive(Debug, Clone)]
+pub struct TaskCode {
+    spec: TaskSpec,
+    t13: Tensor,
+    t17: Tensor,
+}
+
+impl TaskCode {
+    /// The codes of `spec` on `dev`.
+    pub fn new(spec: TaskSpec, dev: &Device) -> Result<TaskCode, ModelError> {
+        let (t13, t17) = task_tensors(&[spec], dev)?;
+        Ok(TaskCode { spec, t13, t17 })
+    }
+
+    /// The task.
+    pub fn spec(&self) -> TaskSpec {
+        self.spec
+    }
+}
+
+/// The attention stage's output for one frame.
+#[derive(Debug, Clone)]
+pub struct AttentionStep {
+    /// The map, `side × side` row-major in [0, 1].
+    pub map: Vec<f32>,
+    /// The map's side (the model's `size / 8`).
+    pub side: usize,
+    /// The masked frame, CHW in [-1, 1].
+    pub masked: Vec<f32>,
+}
+
+/// The vision stage's output for one frame.
+#[derive(Debug, Clone)]
+pub struct VisionStep {
+    /// The latent mean (what the motor network reads at run time).
+    pub mean: Vec<f32>,
+    /// The latent log standard deviation.
+    pub log_std: Vec<f32>,
+    /// The reconstruction of the frame, CHW in [-1, 1].
+    pub reconstruction: Vec<f32>,
+}
+
+fn check_values(what: &str, v: &[f32], want: usize) -> Result<(), ModelError> {
+    if v.len() != want {
+        return Err(ModelError::Input(format!(
+            "{what} has {} values, the model takes {want}",
+            v.len()
+        )));
+    }
+    if let Some(bad) = v.iter().find(|x| !x.is_finite()) {
+        return Err(ModelError::Input(format!(
+            "{what} holds a non-finite value {bad}"
+        )));
+    }
+    Ok(())
+}
+
+impl AsorModel {
+    /// The attention stage on one preprocessed frame (CHW, `3·s·s` values
+    /// in [-1, 1]); `None` for methods without explicit attention.
+    pub fn attention_step(
+        &self,
+        chw: &[f32],
+        task: &TaskCode,
+    ) -> Result<Option<AttentionStep>, ModelError> {
+        let s = self.config().size;
+        check_values("frame", chw, 3 * s * s)?;
+        let x = Tensor::from_slice(chw, (1, 3, s, s), self.device())?;
+        let Some((out, masked)) = self.attend(&x, &task.t13, Mode::Eval)? else {
+            return Ok(None);
+        };
+        Ok(Some(AttentionStep {
+            map: out.mask.flatten_all()?.to_vec1()?,
+            side: self.config().att_side(),
+            masked: masked.flatten_all()?.to_vec1()?,
+        }))
+    }
+
+    /// The vision stage (encoder and generator) on the encoder's input: the
+    /// masked frame with explicit attention, else the preprocessed frame.
+    pub fn vision_step(&self, input: &[f32], task: &TaskCode) -> Result<VisionStep, ModelError> {
+        let cfg = self.config();
+        let s = cfg.size;
+        check_values("encoder input", input, 3 * s * s)?;
+        let dev = self.device();
+        let x = Tensor::from_slice(input, (1, 3, s, s), dev)?;
+        let zeros = Tensor::zeros((1, cfg.dz), candle_core::DType::F32, dev)?;
+        let e = self.encode(&x, &task.t13, &zeros, Mode::Eval)?;
+        let generated = self.generator.fwd(&e.z, Mode::Eval)?;
+        Ok(VisionStep {
+            mean: e.mean.flatten_all()?.to_vec1()?,
+            log_std: e.log_std.flatten_all()?.to_vec1()?,
+            reconstruction: generated.narrow(1, 0, 3)?.flatten_all()?.to_vec1()?,
+        })
+    }
+
+    /// A fresh motor state (start of an episode).
+    pub fn motor_state(&self) -> Result<MotorState, ModelError> {
+        Ok(self.motor.zero_state(1, self.device())?)
+    }
+
+    /// The motor stage: latent `z` (`dz` values) → the next command row
+    /// `[gripper, joint1..joint6]`, advancing `state`.
+    pub fn motor_row(
+        &self,
+        z: &[f32],
+        task: &TaskCode,
+        state: &mut MotorState,
+    ) -> Result<[f32; 7], ModelError> {
+        check_values("latent", z, self.config().dz)?;
+        let z = Tensor::from_slice(z, (1, z.len()), self.device())?;
+        let row: Vec<f32> = self
+            .motor_step(&task.t17, &z, state)?
+            .flatten_all()?
+            .to_vec1()?;
+        let mut out = [0f32; 7];
+        out.copy_from_slice(&row);
+        Ok(out)
+    }
+}
+
 /// A trained policy run one frame at a time (batch 1, batch norm with its
-/// running statistics, the latent's mean rather than a sample).
+/// running statistics, the latent's mean rather than a sample): the three
+/// stages of the services, chained in one process.
 pub struct Runner {
     model: AsorModel,
-    task: Option<(TaskSpec, Tensor, Tensor)>,
+    task: Option<TaskCode>,
     state: Option<MotorState>,
 }
 
@@ -51,61 +174,31 @@ impl Runner {
 
     /// Starts a new episode for `task`: the motor state is reset.
     pub fn reset(&mut self, task: TaskSpec) -> Result<(), ModelError> {
-        let (t13, t17) = task_tensors(&[task], self.model.device())?;
-        self.task = Some((task, t13, t17));
-        self.state = Some(self.model.motor.zero_state(1, self.model.device())?);
+        self.task = Some(TaskCode::new(task, self.model.device())?);
+        self.state = Some(self.model.motor_state()?);
         Ok(())
     }
 
     /// The current task.
     pub fn task(&self) -> Option<TaskSpec> {
-        self.task.as_ref().map(|t| t.0)
+        self.task.as_ref().map(TaskCode::spec)
     }
 
     /// One step on a preprocessed frame (CHW, `3·s·s` values in [-1, 1]).
     pub fn step(&mut self, chw: &[f32]) -> Result<StepOutput, ModelError> {
-        let cfg = self.model.config();
-        let s = cfg.size;
-        if chw.len() != 3 * s * s {
-            return Err(ModelError::Input(format!(
-                "frame has {} values, the model takes 3 x {s} x {s}",
-                chw.len()
-            )));
-        }
-        if let Some(bad) = chw.iter().find(|v| !v.is_finite()) {
-            return Err(ModelError::Input(format!(
-                "frame holds a non-finite value {bad}"
-            )));
-        }
-        let Some((_, t13, t17)) = &self.task else {
+        let (Some(task), Some(state)) = (&self.task, self.state.as_mut()) else {
             return Err(ModelError::Input("no task: call reset first".into()));
         };
-        let dev: &Device = self.model.device();
-        let x = Tensor::from_slice(chw, (1, 3, s, s), dev)?;
-        let zeros = Tensor::zeros((1, cfg.dz), candle_core::DType::F32, dev)?;
-        let v = self.model.vision(&x, t13, &zeros, Mode::Eval)?;
-        let state = self
-            .state
-            .as_mut()
-            .expect("reset sets the state with the task");
-        let row = self.model.motor_step(t17, &v.encoded.mean, state)?;
-        let row: Vec<f32> = row.flatten_all()?.to_vec1()?;
-        let mut out = [0f32; 7];
-        out.copy_from_slice(&row);
+        let att = self.model.attention_step(chw, task)?;
+        let input = att.as_ref().map_or(chw, |a| &a.masked[..]);
+        let v = self.model.vision_step(input, task)?;
+        let row = self.model.motor_row(&v.mean, task, state)?;
         Ok(StepOutput {
-            row: out,
-            attention: v
-                .attention
-                .as_ref()
-                .map(|a| a.mask.flatten_all().and_then(|t| t.to_vec1()))
-                .transpose()?,
-            masked: v
-                .masked
-                .as_ref()
-                .map(|m| m.flatten_all().and_then(|t| t.to_vec1()))
-                .transpose()?,
-            reconstruction: v.generated.narrow(1, 0, 3)?.flatten_all()?.to_vec1()?,
-            latent: v.encoded.mean.flatten_all()?.to_vec1()?,
+            row,
+            attention: att.as_ref().map(|a| a.map.clone()),
+            masked: att.map(|a| a.masked),
+            reconstruction: v.reconstruction,
+            latent: v.mean,
         })
     }
 }

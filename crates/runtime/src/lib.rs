@@ -12,16 +12,20 @@
 //! one): `#[tokio::main]` and `#[tokio::test(flavor = "multi_thread")]`.
 
 pub mod config;
+pub mod episode;
 mod pubsub;
 mod shutdown;
+pub mod stage;
 pub mod viz;
 
 #[cfg(test)]
 mod tests;
 
 pub use config::{Mode, RuntimeConfig};
+pub use episode::{TaskChange, TaskTracker};
 pub use pubsub::{Delivery, Latest, Publisher, RawPublisher, RawSink, RawSubscriber, Subscriber};
 pub use shutdown::{Shutdown, ShutdownTrigger, shutdown, shutdown_on_signal};
+pub use stage::Dropped;
 pub use viz::{Viz, VizArgs, VizTarget};
 
 use asor_proto::keys::{self, Key, Name, NameError, Topic};
@@ -287,6 +291,12 @@ impl Node {
 
     /// Closes the session: the token and every declaration go at once.
     pub async fn close(self) -> Result<(), RuntimeError> {
+        self.session.close().await.map_err(zerr)
+    }
+
+    /// Closes a shared node's session (the health task holds a clone until
+    /// its shutdown fires; other clones still alive keep nothing open).
+    pub async fn close_shared(self: Arc<Self>) -> Result<(), RuntimeError> {
         self.session.close().await.map_err(zerr)
     }
 }

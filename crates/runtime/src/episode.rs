@@ -1,0 +1,91 @@
+//! Which episode a stage is in: the task messages it has seen decide, and
+//! the frames, latents and commands of other episodes are not its business.
+
+use asor_proto::{Header, TaskMsg, TaskSpec};
+
+/// The current (episode id, task) of a stage.
+///
+/// Tasks are republished while an episode runs (so a restarted stage learns
+/// it); only a change of episode id or task starts a new episode.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct TaskTracker {
+    current: Option<(u64, TaskSpec)>,
+}
+
+/// What a task message meant to the stage.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TaskChange {
+    /// A new episode (or a new task in the same episode): reset per-episode state.
+    Started(u64, TaskSpec),
+    /// The task the stage already runs.
+    Same,
+}
+
+impl TaskTracker {
+    /// No task yet.
+    pub fn new() -> TaskTracker {
+        TaskTracker::default()
+    }
+
+    /// The current episode and task.
+    pub fn current(&self) -> Option<(u64, TaskSpec)> {
+        self.current
+    }
+
+    /// Takes in a task message.
+    pub fn update(&mut self, m: &TaskMsg) -> TaskChange {
+        let next = (m.header.episode_id, m.task);
+        if self.current == Some(next) {
+            TaskChange::Same
+        } else {
+            self.current = Some(next);
+            TaskChange::Started(next.0, next.1)
+        }
+    }
+
+    /// Whether a message of the episode in `h` belongs to the current one.
+    pub fn accepts(&self, h: &Header) -> bool {
+        self.current.is_some_and(|(e, _)| e == h.episode_id)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn msg(episode: u64, task: &str) -> TaskMsg {
+        TaskMsg {
+            header: Header {
+                episode_id: episode,
+                ..Header::new("task")
+            },
+            task: task.parse().unwrap(),
+        }
+    }
+
+    #[test]
+    fn only_a_new_episode_or_task_restarts() {
+        let mut t = TaskTracker::new();
+        let h = |e| Header {
+            episode_id: e,
+            ..Header::new("camera")
+        };
+        assert!(!t.accepts(&h(1)));
+        let bowl: TaskSpec = "pick up the red bowl".parse().unwrap();
+        assert_eq!(
+            t.update(&msg(1, "pick up the red bowl")),
+            TaskChange::Started(1, bowl)
+        );
+        assert_eq!(t.update(&msg(1, "pick up the red bowl")), TaskChange::Same);
+        assert!(t.accepts(&h(1)) && !t.accepts(&h(2)));
+        assert!(matches!(
+            t.update(&msg(1, "push the blue ring")),
+            TaskChange::Started(1, _)
+        ));
+        assert!(matches!(
+            t.update(&msg(2, "push the blue ring")),
+            TaskChange::Started(2, _)
+        ));
+        assert!(t.accepts(&h(2)) && !t.accepts(&h(1)));
+    }
+}

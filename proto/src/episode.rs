@@ -59,6 +59,11 @@ pub struct Episode {
     pub late_frames: u64,
     /// Seed the scene was drawn from (0 on a real robot).
     pub seed: u64,
+    /// Distance from the gripper to the target at the start (m; NaN-free,
+    /// 0 where unknown, as on a real robot).
+    pub start_distance_m: f32,
+    /// The smallest gripper–target distance during the episode (m).
+    pub min_distance_m: f32,
 }
 
 impl Episode {
@@ -82,6 +87,8 @@ impl Message for Episode {
         w.u64(self.frames);
         w.u64(self.late_frames);
         w.u64(self.seed);
+        w.f32(self.start_distance_m);
+        w.f32(self.min_distance_m);
     }
 
     fn decode_body(r: &mut Reader<'_>, header: Header) -> Result<Self, DecodeError> {
@@ -106,6 +113,8 @@ impl Message for Episode {
             frames: r.u64()?,
             late_frames: r.u64()?,
             seed: r.u64()?,
+            start_distance_m: r.f32("episode start distance")?,
+            min_distance_m: r.f32("episode min distance")?,
         })
     }
 }

@@ -102,6 +102,8 @@ fn episode() -> Episode {
         frames: 25,
         late_frames: 1,
         seed: 0xdead_beef,
+        start_distance_m: 0.25,
+        min_distance_m: 0.03,
     }
 }
 

@@ -120,6 +120,18 @@ impl Preprocess {
     }
 }
 
+/// The inverse of [`Preprocess::chw`] at the same size: CHW `f32` in
+/// `[-1, 1]` (`3·s·s` values) → RGB bytes, clamped.
+pub fn chw_to_rgb(v: &[f32], s: usize) -> Vec<u8> {
+    let mut out = vec![0u8; 3 * s * s];
+    for c in 0..3 {
+        for i in 0..s * s {
+            out[i * 3 + c] = (((v[c * s * s + i] + 1.0) * 127.5).clamp(0.0, 255.0)) as u8;
+        }
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -191,14 +203,3 @@ mod tests {
     }
 }
 
-/// The inverse of [`Preprocess::chw`] at the same size: CHW `f32` in
-/// `[-1, 1]` (`3·s·s` values) → RGB bytes, clamped.
-pub fn chw_to_rgb(v: &[f32], s: usize) -> Vec<u8> {
-    let mut out = vec![0u8; 3 * s * s];
-    for c in 0..3 {
-        for i in 0..s * s {
-            out[i * 3 + c] = (((v[c * s * s + i] + 1.0) * 127.5).clamp(0.0, 255.0)) as u8;
-        }
-    }
-    out
-}

@@ -99,7 +99,8 @@ fn overlay_follows_the_map() {
     let o = overlay(&[0.0, 1.0, 0.0, 0.0], 2, 4);
     assert_eq!(o.len(), 4 * 4 * 4);
     // Top-right quadrant attended, the rest transparent.
-    assert_eq!(o[(0 * 4 + 3) * 4 + 3], 170);
-    assert_eq!(o[(0 * 4 + 0) * 4 + 3], 0);
-    assert_eq!(o[(3 * 4 + 3) * 4 + 3], 0);
+    let alpha = |x: usize, y: usize| o[(y * 4 + x) * 4 + 3];
+    assert_eq!(alpha(3, 0), 170);
+    assert_eq!(alpha(0, 0), 0);
+    assert_eq!(alpha(3, 3), 0);
 }

@@ -51,3 +51,21 @@ fn rrd_reads_back_with_frames_commands_and_task() {
     }
     assert_eq!(rows.get("/task"), Some(&2), "{rows:?}");
 }
+
+/// The entity paths with at least one temporal row in a `.rrd` file
+/// (each with a leading `/`).
+pub fn entity_paths(rrd: &std::path::Path) -> Vec<String> {
+    let reader = std::io::BufReader::new(
+        std::fs::File::open(rrd).unwrap_or_else(|e| panic!("{}: {e}", rrd.display())),
+    );
+    let mut paths = std::collections::BTreeSet::new();
+    for msg in DecoderApp::decode_lazy(reader) {
+        if let LogMsg::ArrowMsg(_, arrow) = msg.unwrap() {
+            let chunk = Chunk::from_arrow_msg(&arrow).unwrap();
+            if !chunk.is_static() {
+                paths.insert(chunk.entity_path().to_string());
+            }
+        }
+    }
+    paths.into_iter().collect()
+}

@@ -152,11 +152,15 @@ impl Node {
             .await
             .map_err(zerr)?;
         tracing::info!(robot = %robot, service = %service, zid = %session.zid(), "joined the bus");
+        let stats = Arc::new(Stats::default());
+        // The process id, so an operator (or a test) can find the process
+        // behind a health report.
+        stats.set_extra("pid", u64::from(std::process::id()));
         Ok(Node {
             session,
             robot,
             service,
-            stats: Arc::new(Stats::default()),
+            stats,
             started: Instant::now(),
             _token: token,
         })

@@ -1,0 +1,398 @@
+//! The distributed pipeline, as real processes on loopback Zenoh: `asor up`
+//! with the single-host profile (simulator, camera, augmentor, attention,
+//! vision, motor, arm bridge) and the shipped checkpoint. The test joins the
+//! bus as one more peer to watch and to misbehave. Every wait is bounded.
+
+use asor_proto::keys::{self, Name};
+use asor_proto::*;
+use asor_runtime::{Delivery, Node, RuntimeConfig};
+use asor_tests::{asor, free_port, scratch};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Stdio};
+use std::time::{Duration, Instant};
+
+const PROFILE: &str = "deploy/profiles/single-host.json5";
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .unwrap()
+        .to_path_buf()
+}
+
+/// A running `asor up`, stopped (and its children with it) when dropped.
+struct Up {
+    child: Option<Child>,
+    router: String,
+    run_dir: PathBuf,
+}
+
+impl Up {
+    fn start(name: &str, robot: &str, extra: &[&str]) -> Up {
+        let run_dir = scratch(name);
+        let router = format!("tcp/127.0.0.1:{}", free_port());
+        let mut args = vec![
+            "up",
+            PROFILE,
+            "--router",
+            &router,
+            "--run-dir",
+            run_dir.to_str().unwrap(),
+            "--set",
+        ];
+        let robot_flag = format!("*.robot={robot}");
+        args.push(&robot_flag);
+        args.extend_from_slice(extra);
+        let child = asor(&args)
+            .current_dir(repo())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("spawning asor up");
+        Up {
+            child: Some(child),
+            router,
+            run_dir,
+        }
+    }
+
+    fn bus(&self, robot: &str) -> RuntimeConfig {
+        RuntimeConfig {
+            connect: vec![self.router.clone()],
+            ..RuntimeConfig::loopback(robot)
+        }
+    }
+
+    /// Waits for the launcher to exit by itself and returns its stdout.
+    fn wait(mut self, timeout: Duration) -> (bool, String, String) {
+        let child = self.child.take().unwrap();
+        let out = asor_tests::wait_with_deadline(child, timeout);
+        (
+            out.status.success(),
+            String::from_utf8_lossy(&out.stdout).into_owned(),
+            String::from_utf8_lossy(&out.stderr).into_owned(),
+        )
+    }
+}
+
+impl Drop for Up {
+    fn drop(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            // SIGTERM so the launcher stops its children in order.
+            let _ = std::process::Command::new("kill")
+                .args(["-TERM", &c.id().to_string()])
+                .status();
+            let deadline = Instant::now() + Duration::from_secs(20);
+            while Instant::now() < deadline {
+                if let Ok(Some(_)) = c.try_wait() {
+                    return;
+                }
+                std::thread::sleep(Duration::from_millis(50));
+            }
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+fn rt() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap()
+}
+
+async fn within<F: std::future::Future>(what: &str, d: Duration, f: F) -> F::Output {
+    tokio::time::timeout(d, f)
+        .await
+        .unwrap_or_else(|_| panic!("timed out after {d:?}: {what}"))
+}
+
+/// The newest health report of every service, listened to for `d`.
+async fn health(node: &Node, d: Duration) -> BTreeMap<String, Health> {
+    let sub = node
+        .subscriber_at(keys::health_all(node.robot()))
+        .await
+        .unwrap();
+    let mut out = BTreeMap::new();
+    let end = tokio::time::Instant::now() + d;
+    while let Ok(Ok(h)) = tokio::time::timeout_at(end, sub.recv()).await {
+        out.insert(h.service.clone(), h);
+    }
+    out
+}
+
+const SERVICES: [&str; 7] = [
+    "sim",
+    "camera",
+    "augmentor",
+    "attention",
+    "vision",
+    "motor",
+    "arm",
+];
+
+/// Waits until every service of the profile reports health.
+async fn all_up(node: &Node, timeout: Duration) -> BTreeMap<String, Health> {
+    let start = Instant::now();
+    loop {
+        let h = health(node, Duration::from_millis(1500)).await;
+        if SERVICES.iter().all(|s| h.contains_key(*s)) {
+            return h;
+        }
+        assert!(
+            start.elapsed() < timeout,
+            "services never all reported health; got {:?}",
+            h.keys().collect::<Vec<_>>()
+        );
+    }
+}
+
+fn task_msg(episode: u64, task: &str) -> TaskMsg {
+    TaskMsg {
+        header: Header {
+            episode_id: episode,
+            ..Header::new("test")
+        },
+        task: task.parse().unwrap(),
+    }
+}
+
+/// `asor up … --episodes 2`: two episodes of a task in clutter run through
+/// every process; the arm moves toward the target; the launcher prints the
+/// success and latency summary, writes it, merges the `.rrd` files, and
+/// stops everything.
+#[test]
+fn episodes_run_through_every_process_and_the_arm_moves_toward_the_target() {
+    let up = Up::start(
+        "pipeline-episodes",
+        "it-episodes",
+        &[
+            "--episodes",
+            "2",
+            "--task",
+            "push the red bowl from left to right",
+            "--clutter",
+            "2-3",
+            "--seed",
+            "1",
+            "--max-seconds",
+            "12",
+        ],
+    );
+    let run_dir = up.run_dir.clone();
+    let (ok, stdout, stderr) = up.wait(Duration::from_secs(600));
+    assert!(ok, "asor up failed\nstdout:\n{stdout}\nstderr:\n{stderr}");
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run_dir.join("summary.json")).unwrap())
+            .unwrap();
+    let episodes = summary["episodes"].as_array().expect("episodes in summary");
+    assert_eq!(episodes.len(), 2, "{summary}");
+    for e in episodes {
+        let frames = e["frames"].as_u64().unwrap();
+        assert!(frames >= 3, "an episode saw {frames} frames: {e}");
+        let start = e["start_distance_m"].as_f64().unwrap();
+        let min = e["min_distance_m"].as_f64().unwrap();
+        assert!(
+            min < start - 0.02,
+            "the arm did not move toward the target: start {start} m, closest {min} m"
+        );
+    }
+    let lat = &summary["latency"];
+    assert!(lat["frames"].as_u64().unwrap() >= 6, "{summary}");
+    let p50 = lat["p50_ms"].as_f64().unwrap();
+    let p99 = lat["p99_ms"].as_f64().unwrap();
+    assert!(p50 > 0.0 && p99 >= p50, "{lat}");
+    assert!(stdout.contains("p50"), "no latency summary printed:\n{stdout}");
+
+    // One recording with every stage's entities.
+    let rrd = run_dir.join("pipeline.rrd");
+    let paths = crate::rrd::entity_paths(&rrd);
+    for want in [
+        "sim/frame",
+        "camera/frame",
+        "attention/overlay/map",
+        "attention/masked",
+        "vision/reconstruction",
+        "motor/command/joint1",
+        "arm/latency/capture_to_command",
+    ] {
+        assert!(
+            paths.iter().any(|p| p.trim_start_matches('/') == want),
+            "{want} missing from {}: {paths:?}",
+            rrd.display()
+        );
+    }
+}
+
+/// Killing the motor process: the arm bridge holds within its watchdog
+/// time, the launcher restarts the motor, and the arm runs again.
+#[test]
+fn a_killed_motor_makes_the_bridge_hold_and_is_restarted() {
+    let robot = "it-kill";
+    let up = Up::start("pipeline-kill", robot, &["--set", "sim.max-seconds=600"]);
+    let rt = rt();
+    rt.block_on(async {
+        let node = within("joining the bus", Duration::from_secs(30), Node::open(&up.bus(robot), "test"))
+            .await
+            .unwrap();
+        let h = all_up(&node, Duration::from_secs(180)).await;
+        let motor_pid = h["motor"].extra.iter().find(|(k, _)| k == "pid").map(|(_, v)| *v);
+        let tasks = node.publisher(keys::TASK_SPEC, Delivery::Reliable).await.unwrap();
+        let states = node.subscriber(keys::ARM_STATE).await.unwrap();
+        // Drive an episode: the task is republished every second, as the driver does.
+        let t = task_msg(1, "pick up the red bowl");
+        let drive = {
+            let t = t.clone();
+            tokio::spawn(async move {
+                loop {
+                    let _ = tasks.put(&t).await;
+                    tokio::time::sleep(Duration::from_secs(1)).await;
+                }
+            })
+        };
+        within("commands reach the arm", Duration::from_secs(120), async {
+            loop {
+                let s = states.recv().await.unwrap();
+                if s.watchdog == WatchdogState::Running && s.latency_ns.is_some() {
+                    break;
+                }
+            }
+        })
+        .await;
+        let pid = motor_pid.expect("the motor reports its pid in health");
+        let killed = Instant::now();
+        assert!(std::process::Command::new("kill")
+            .args(["-KILL", &pid.to_string()])
+            .status()
+            .unwrap()
+            .success());
+        within("the bridge holds", Duration::from_secs(10), async {
+            loop {
+                let s = states.recv().await.unwrap();
+                if s.watchdog == WatchdogState::Holding {
+                    break;
+                }
+            }
+        })
+        .await;
+        let held_after = killed.elapsed();
+        // 500 ms watchdog, a 100 ms tick, and the bus: well under 2 s.
+        assert!(held_after < Duration::from_secs(2), "held only after {held_after:?}");
+        within("the motor is restarted and the arm runs again", Duration::from_secs(120), async {
+            loop {
+                let s = states.recv().await.unwrap();
+                if s.watchdog == WatchdogState::Running && s.latency_ns.is_some() {
+                    break;
+                }
+            }
+        })
+        .await;
+        let h = health(&node, Duration::from_millis(2500)).await;
+        let new_pid = h["motor"].extra.iter().find(|(k, _)| k == "pid").map(|(_, v)| *v);
+        assert!(new_pid.is_some() && new_pid != Some(pid), "motor pid {new_pid:?} after killing {pid}");
+        drive.abort();
+        node.close().await.unwrap();
+    });
+    drop(up);
+}
+
+fn encoded_garbage() -> Vec<(&'static str, Vec<u8>)> {
+    let frame = Frame {
+        header: Header::new("test"),
+        width: 4,
+        height: 4,
+        rgb: vec![0; 48],
+    };
+    let mut wrong_version = encode(&frame);
+    wrong_version[4] = 0x7f;
+    let nan_cmd = encode(&MotorCommand {
+        header: Header::new("test"),
+        row: [0.5, f32::NAN, 0.7, 0.7, 0.7, 0.7, 0.0],
+    });
+    let nan_latent = encode(&Latent {
+        header: Header::new("test"),
+        z: vec![f32::NAN; 32],
+        mean: vec![0.0; 32],
+        logstd: vec![0.0; 32],
+    });
+    let mut truncated = encode(&frame);
+    truncated.truncate(20);
+    vec![
+        ("random bytes", (0..200u32).map(|i| (i * 37 % 251) as u8).collect()),
+        ("wrong version", wrong_version),
+        ("NaN command", nan_cmd),
+        ("NaN latent", nan_latent),
+        ("truncated", truncated),
+        ("empty", Vec::new()),
+    ]
+}
+
+/// Garbage, wrong-version, truncated and NaN payloads on every topic are
+/// dropped and counted by every service; none crashes and the arm never
+/// moves for them.
+#[test]
+fn garbage_on_every_topic_is_dropped_and_counted() {
+    let robot = "it-garbage";
+    let up = Up::start("pipeline-garbage", robot, &[]);
+    let rt = rt();
+    rt.block_on(async {
+        let node = within("joining the bus", Duration::from_secs(30), Node::open(&up.bus(robot), "test"))
+            .await
+            .unwrap();
+        let before = all_up(&node, Duration::from_secs(180)).await;
+        let r = Name::new(robot).unwrap();
+        let topics = [
+            keys::SIM_FRAME.at(&r).to_string(),
+            keys::CAMERA_FRAME.at(&r).to_string(),
+            keys::AUGMENTOR_FRAME.at(&r).to_string(),
+            keys::ATTENTION_MAP.at(&r).to_string(),
+            keys::VISION_LATENT.at(&r).to_string(),
+            keys::MOTOR_COMMAND.at(&r).to_string(),
+            keys::ARM_STATE.at(&r).to_string(),
+            keys::TASK_SPEC.at(&r).to_string(),
+        ];
+        let garbage = encoded_garbage();
+        for key in &topics {
+            let p = node.raw_publisher(key.clone()).await.unwrap();
+            for (_, bytes) in &garbage {
+                p.put(bytes).await.unwrap();
+            }
+        }
+        // The serial line gets lines that are not SSC-32.
+        let serial = node.raw_publisher(keys::arm_serial(&r)).await.unwrap();
+        serial.put(b"#0P99999T1\r#x\rhello\r").await.unwrap();
+        // Every service that reads one of these topics counts what it dropped.
+        let readers = ["sim", "camera", "augmentor", "attention", "vision", "motor", "arm"];
+        let start = Instant::now();
+        let after = loop {
+            let h = health(&node, Duration::from_millis(1500)).await;
+            let counted = readers.iter().all(|s| {
+                h.get(*s).is_some_and(|x| {
+                    x.counters.dropped_malformed > before[*s].counters.dropped_malformed
+                })
+            });
+            if counted {
+                break h;
+            }
+            assert!(
+                start.elapsed() < Duration::from_secs(30),
+                "not every service counted the garbage: {:?}",
+                h.iter().map(|(k, v)| (k, v.counters.dropped_malformed)).collect::<Vec<_>>()
+            );
+        };
+        for s in readers {
+            assert!(
+                after[s].uptime_ns > before[s].uptime_ns,
+                "{s} restarted: it crashed on garbage"
+            );
+        }
+        let arm = &after["arm"];
+        let executed = arm.extra.iter().find(|(k, _)| k == "executed").map(|(_, v)| *v);
+        assert_eq!(executed.unwrap_or(0), 0, "the arm executed a garbage command");
+        node.close().await.unwrap();
+    });
+    drop(up);
+}

@@ -45,6 +45,22 @@ impl Preprocess {
         self.size == 0
     }
 
+    /// The frame resized to `size`×`size` as the model input sees it
+    /// (triangle filter; borrowed unchanged when it already has that size).
+    /// The camera service does this once, so later stages get exact copies.
+    pub fn resized<'a>(&self, frame: &'a RgbImage) -> Cow<'a, RgbImage> {
+        if frame.dimensions() == (self.size, self.size) {
+            Cow::Borrowed(frame)
+        } else {
+            Cow::Owned(imageops::resize(
+                frame,
+                self.size,
+                self.size,
+                FilterType::Triangle,
+            ))
+        }
+    }
+
     /// RGB frame (any size) → CHW `f32` in `[-1, 1]` (`x / 127.5 - 1`),
     /// resized to `size`×`size`, translated by `shift = (dx, dy)` pixels of
     /// the output: output pixel `(x, y)` shows input pixel `(x - dx, y - dy)`
@@ -76,16 +92,7 @@ impl Preprocess {
             out.fill(-1.0);
             return;
         }
-        let img: Cow<'_, RgbImage> = if frame.dimensions() == (self.size, self.size) {
-            Cow::Borrowed(frame)
-        } else {
-            Cow::Owned(imageops::resize(
-                frame,
-                self.size,
-                self.size,
-                FilterType::Triangle,
-            ))
-        };
+        let img = self.resized(frame);
         let lut = lut();
         let raw = img.as_raw();
         let plane = s * s;

@@ -1,0 +1,221 @@
+//! The arm bridge's service core: motor commands and ticks in, SSC-32
+//! bytes to a [`ByteSink`] and [`ArmState`]s out, latencies kept. No zenoh
+//! and no clock reads: the shell passes a monotonic `now` (for the
+//! watchdog) and the wall time in ns since the Unix epoch (for latency).
+
+use asor_proto::{ArmState, Header, MotorCommand, WatchdogState};
+use asor_ssc32::{
+    Bridge, BridgeConfig, BridgeCounters, ByteSink, Dropped, GroupMove, WatchdogAction,
+};
+use serde::Serialize;
+use std::time::Duration;
+
+/// Joint angles in radians (gripper: opening fraction) of servo pulses: the
+/// authors' servo formulas (the simulator's `Pulses::to_joints`; a test
+/// checks they agree, the bridge does not link the simulator).
+pub fn joints_from_pulses(p: [u16; 6]) -> [f32; 6] {
+    let p = p.map(f32::from);
+    [
+        ((1500.0 - p[0]) / 11.11).to_radians(),
+        (90.0 + (p[1] - 1500.0) / 6.6).to_radians(),
+        (90.0 - (p[2] - 1250.0) / 6.6).to_radians(),
+        ((p[3] - 1500.0) / 11.11 - 90.0).to_radians(),
+        ((p[4] - 1350.0) / 11.11).to_radians(),
+        (2400.0 - p[5]) / 1400.0,
+    ]
+}
+
+fn wire_state(s: asor_ssc32::WatchdogState) -> WatchdogState {
+    match s {
+        asor_ssc32::WatchdogState::Waiting => WatchdogState::Waiting,
+        asor_ssc32::WatchdogState::Running => WatchdogState::Running,
+        asor_ssc32::WatchdogState::Holding => WatchdogState::Holding,
+    }
+}
+
+/// Capture-to-command latencies of the executed commands.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Latencies {
+    ns: Vec<u64>,
+}
+
+/// What `{run_dir}/latency.json` holds.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct LatencySummary {
+    /// Executed commands measured.
+    pub frames: u64,
+    /// Median in ms.
+    pub p50_ms: f64,
+    /// 99th percentile in ms.
+    pub p99_ms: f64,
+    /// Largest in ms.
+    pub max_ms: f64,
+}
+
+impl Latencies {
+    /// Most latencies kept (about a day at 10 Hz); older ones are dropped.
+    pub const MAX: usize = 1 << 20;
+
+    /// Records one latency.
+    pub fn push(&mut self, ns: u64) {
+        if self.ns.len() >= Self::MAX {
+            self.ns.remove(0);
+        }
+        self.ns.push(ns);
+    }
+
+    /// Nearest-rank percentiles (zeros when none was measured).
+    pub fn summary(&self) -> LatencySummary {
+        let mut v = self.ns.clone();
+        v.sort_unstable();
+        let ms = |ns: u64| ns as f64 / 1e6;
+        let rank = |q: f64| {
+            let i = (q * v.len() as f64).ceil() as usize;
+            v.get(i.saturating_sub(1)).copied().map_or(0.0, ms)
+        };
+        LatencySummary {
+            frames: v.len() as u64,
+            p50_ms: rank(0.50),
+            p99_ms: rank(0.99),
+            max_ms: v.last().copied().map_or(0.0, ms),
+        }
+    }
+}
+
+/// The outcome of a command or a tick: the state to publish, and the write
+/// error if the sink failed (the targets have moved on regardless).
+#[derive(Debug)]
+pub struct Report {
+    /// The arm state after it.
+    pub state: ArmState,
+    /// Whether the watchdog tripped just now (the targets were re-sent).
+    pub held: bool,
+    /// The sink's error, if writing failed.
+    pub write_error: Option<std::io::Error>,
+}
+
+/// The arm bridge without its I/O.
+#[derive(Debug)]
+pub struct ArmCore<S> {
+    bridge: Bridge,
+    sink: S,
+    last: Header,
+    seq: u64,
+    latencies: Latencies,
+    last_latency: Option<u64>,
+}
+
+impl<S: ByteSink> ArmCore<S> {
+    /// A bridge writing to `sink`; call [`ArmCore::init`] first.
+    pub fn new(cfg: BridgeConfig, sink: S) -> ArmCore<S> {
+        ArmCore {
+            bridge: Bridge::new(cfg),
+            sink,
+            last: Header::new("arm"),
+            seq: 0,
+            latencies: Latencies::default(),
+            last_latency: None,
+        }
+    }
+
+    /// The core of the protocol.
+    pub fn bridge(&self) -> &Bridge {
+        &self.bridge
+    }
+
+    /// The sink.
+    pub fn sink(&self) -> &S {
+        &self.sink
+    }
+
+    /// The sink, to drain a buffer.
+    pub fn sink_mut(&mut self) -> &mut S {
+        &mut self.sink
+    }
+
+    /// The bridge's counters.
+    pub fn counters(&self) -> BridgeCounters {
+        self.bridge.counters()
+    }
+
+    /// The latencies measured so far.
+    pub fn latencies(&self) -> &Latencies {
+        &self.latencies
+    }
+
+    /// Writes the init line (the authors' pose and speeds).
+    pub fn init(&mut self) -> std::io::Result<()> {
+        let b = self.bridge.init();
+        self.sink.send(&b)
+    }
+
+    fn state(&mut self, latency_ns: Option<u64>) -> ArmState {
+        let pulses = self.bridge.target();
+        let watchdog = wire_state(self.bridge.watchdog());
+        let header = Header::derived(&self.last, "arm", self.seq);
+        self.seq += 1;
+        ArmState {
+            header,
+            pulses,
+            joints: joints_from_pulses(pulses),
+            held: watchdog != WatchdogState::Running,
+            watchdog,
+            latency_ns,
+        }
+    }
+
+    /// Executes one command at monotonic `now`, received at wall time
+    /// `wall_ns`. A malformed, non-finite or wholly unsafe row is dropped
+    /// (counted, nothing written, no state).
+    pub fn command(
+        &mut self,
+        now: Duration,
+        wall_ns: u64,
+        cmd: &MotorCommand,
+    ) -> Result<Report, Dropped> {
+        let e = self.bridge.command(now, &cmd.row)?;
+        let write_error = if e.wire.is_empty() {
+            None
+        } else {
+            self.sink.send(&e.wire).err()
+        };
+        let latency = wall_ns.saturating_sub(cmd.header.capture_ns);
+        self.latencies.push(latency);
+        self.last_latency = Some(latency);
+        self.last = cmd.header.clone();
+        Ok(Report {
+            state: self.state(Some(latency)),
+            held: false,
+            write_error,
+        })
+    }
+
+    /// The periodic tick: advances the watchdog; when it trips, the current
+    /// targets are sent again (every channel, the configured move time), so
+    /// the servos settle where the last safe command put them.
+    pub fn tick(&mut self, now: Duration) -> Report {
+        let action = self.bridge.tick(now);
+        let held = action == WatchdogAction::Hold;
+        let write_error = if held {
+            let cfg = self.bridge.config();
+            let target = self.bridge.target();
+            let line = GroupMove::new(
+                (0..target.len()).map(|ch| (ch as u8, cfg.calibration.apply(ch, target[ch]))),
+                Some(cfg.move_time_ms),
+            );
+            self.sink.send(line.format().as_bytes()).err()
+        } else {
+            None
+        };
+        Report {
+            state: self.state(None),
+            held,
+            write_error,
+        }
+    }
+
+    /// The latency of the last executed command.
+    pub fn last_latency(&self) -> Option<u64> {
+        self.last_latency
+    }
+}

@@ -209,4 +209,3 @@ mod tests {
         Preprocess { size: 2 }.chw_into(&RgbImage::new(2, 2), (0, 0), &mut [0.0; 5]);
     }
 }
-

@@ -110,6 +110,19 @@ struct Run {
     awaiting: Option<(u64, u64)>,
     /// Realtime: when the next control step is due.
     due_ns: u64,
+    /// Gripper–target distance at the start and the smallest since (m).
+    start_distance: f32,
+    min_distance: f32,
+}
+
+/// Distance from the grasp point to the target's centre (m); 0 without a target.
+fn tool_to_target(sim: &Sim) -> f32 {
+    let Some(i) = sim.spec().target else {
+        return 0.0;
+    };
+    let t = sim.joints().forward().tool;
+    let p = sim.object_pose(i).translation;
+    ((t[0] - p[0]).powi(2) + (t[1] - p[1]).powi(2) + (t[2] - p[2]).powi(2)).sqrt()
 }
 
 /// The simulator process without its I/O.
@@ -221,11 +234,13 @@ impl SimCore {
         let max_steps = (self.cfg.max_seconds / sim_cfg.control_period).round() as u32;
         // Lines from before the episode do not move its arm.
         self.fresh = false;
+        let sim = Sim::new(&spec, sim_cfg);
+        let d0 = tool_to_target(&sim);
         self.run = Some(Run {
             id: episode_id,
             task,
             seed,
-            sim: Sim::new(&spec, sim_cfg),
+            sim,
             k: 0,
             max_steps,
             frames: 0,
@@ -233,6 +248,8 @@ impl SimCore {
             published: false,
             awaiting: None,
             due_ns: now_ns,
+            start_distance: d0,
+            min_distance: d0,
         });
         Ok(aborted)
     }
@@ -355,6 +372,7 @@ impl SimCore {
         run.sim.step();
         run.k += 1;
         run.published = false;
+        run.min_distance = run.min_distance.min(tool_to_target(&run.sim));
         let o = run.sim.outcome();
         if o.success {
             return self.end(Outcome::Success, now_ns);
@@ -398,6 +416,8 @@ impl SimCore {
             frames: run.frames,
             late_frames: run.late_frames,
             seed: run.seed,
+            start_distance_m: run.start_distance,
+            min_distance_m: run.min_distance,
         };
         self.episode_seq += 1;
         e

@@ -4,6 +4,7 @@
 mod cli;
 mod crash;
 mod expert;
+mod launch;
 mod learn;
 mod premise;
 mod rrd;

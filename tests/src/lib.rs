@@ -6,31 +6,68 @@ use std::process::{Child, Command, Output};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
-/// Path of the `asor` binary of this build profile, built (once per test
-/// process) so the tests never run a stale binary: `cargo test` does not
-/// rebuild another package's binaries by itself.
-pub fn asor_bin() -> PathBuf {
-    static BIN: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
-    BIN.get_or_init(|| {
-        let exe = std::env::current_exe().expect("test executable path");
-        // target/<profile>/deps/it-<hash> -> target/<profile>/asor
-        let profile_dir = exe
-            .parent()
-            .and_then(Path::parent)
-            .expect("target profile dir")
-            .to_path_buf();
+/// The target directory of this build profile (`target/release`).
+pub fn profile_dir() -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable path");
+    // target/<profile>/deps/it-<hash> -> target/<profile>
+    exe.parent()
+        .and_then(Path::parent)
+        .expect("target profile dir")
+        .to_path_buf()
+}
+
+/// Builds every binary of the workspace once per test process (`cargo test`
+/// does not rebuild other packages' binaries by itself, so a test would
+/// otherwise run a stale one), and returns the directory holding them.
+/// `--workspace` keeps the features of the tests' own build, so nothing
+/// is rebuilt twice.
+pub fn build_bins() -> PathBuf {
+    static DIR: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = profile_dir();
         let mut cmd = Command::new(env!("CARGO"));
-        cmd.args(["build", "-p", "asor-cli", "--bin", "asor"]);
-        if profile_dir.file_name().is_some_and(|n| n == "release") {
+        cmd.args(["build", "--workspace", "--bins"]);
+        if dir.file_name().is_some_and(|n| n == "release") {
             cmd.arg("--release");
         }
-        let status = cmd
-            .status()
-            .expect("running cargo build for the asor binary");
-        assert!(status.success(), "building the asor binary failed");
-        profile_dir.join(format!("asor{}", std::env::consts::EXE_SUFFIX))
+        let status = cmd.status().expect("running cargo build for the binaries");
+        assert!(status.success(), "building the workspace binaries failed");
+        dir
     })
     .clone()
+}
+
+/// Path of a workspace binary (`asor`, `asor-motor`, `asor-fake-service`, …),
+/// built by [`build_bins`]; panics with the reason when it does not exist.
+pub fn bin(name: &str) -> PathBuf {
+    let p = build_bins().join(format!("{name}{}", std::env::consts::EXE_SUFFIX));
+    assert!(
+        p.is_file(),
+        "{} does not exist: no workspace crate builds a binary named {name}",
+        p.display()
+    );
+    p
+}
+
+/// Whether a workspace binary exists (for tests of services not merged yet).
+pub fn has_bin(name: &str) -> bool {
+    build_bins()
+        .join(format!("{name}{}", std::env::consts::EXE_SUFFIX))
+        .is_file()
+}
+
+/// Path of the `asor` binary of this build profile.
+pub fn asor_bin() -> PathBuf {
+    bin("asor")
+}
+
+/// A free TCP port on 127.0.0.1 (released before returning; good enough
+/// for a router the test starts at once).
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .map(|a| a.port())
+        .expect("a free port")
 }
 
 /// A fresh, empty scratch directory, unique per test and process.

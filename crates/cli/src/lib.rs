@@ -1,11 +1,13 @@
 //! The `asor` command line: recording simulated datasets, viewing them in
 //! Rerun, checking the expert, importing the authors' data, and measuring the
-//! pasted-versus-rendered gap ASOR relies on.
+//! pasted-versus-rendered gap ASOR relies on; launching the distributed
+//! pipeline (`launch`).
 
 pub mod evaluate;
 pub mod expert_check;
 pub mod frames;
 pub mod inspect;
+pub mod launch;
 pub mod policy;
 pub mod premise;
 pub mod record;
@@ -23,8 +25,9 @@ use std::time::Instant;
 
 /// Sets up `tracing` once for the process (`RUST_LOG` overrides the level).
 pub fn init_tracing() {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
+        tracing_subscriber::EnvFilter::new("info,zenoh=warn,zenoh_transport=warn")
+    });
     tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
@@ -92,6 +95,17 @@ enum Command {
         #[arg(long, default_value_t = 4)]
         rows: usize,
     },
+    /// Launch the pipeline of a profile: router, services in order, supervision.
+    Up(launch::UpArgs),
+    /// Ask the running launcher of a robot to stop, and wait until it has.
+    Down(launch::DownArgs),
+    /// The services of a robot: alive, rates, drop counters.
+    Status(launch::StatusArgs),
+    /// Publish a task (the episode driver's job, by hand).
+    Task(launch::TaskArgs),
+    /// The pipeline's main job: the single-host profile with the shipped
+    /// checkpoint runs a few episodes in clutter and writes one recording.
+    Demo(launch::DemoArgs),
 }
 
 /// `asor train`.
@@ -388,6 +402,11 @@ pub fn run(args: impl IntoIterator<Item = OsString>) -> Result<()> {
             println!("wrote {}", out.display());
             Ok(())
         }
+        Command::Up(a) => launch::up_cmd(a),
+        Command::Down(a) => launch::down_cmd(a),
+        Command::Status(a) => launch::status_cmd(a),
+        Command::Task(a) => launch::task_cmd(a),
+        Command::Demo(a) => launch::demo_cmd(a),
     }
 }
 

@@ -1,0 +1,864 @@
+//! The pipeline launcher: `asor up`, `asor down`, `asor status`,
+//! `asor task` and `asor demo`.
+//!
+//! `asor up PROFILE` hosts the Zenoh router in-process (unless the profile
+//! names none), starts the profile's services one after the other (each once
+//! the previous one's liveliness token is seen), restarts those that exit
+//! with a back-off, and stops them in reverse order on Ctrl-C / SIGTERM, on
+//! `asor down`, or when `--episodes` are done. The decisions are pure
+//! ([`supervisor`], [`driver`]); this module does the I/O.
+
+mod children;
+pub mod driver;
+pub mod merge;
+pub mod profile;
+pub mod status;
+pub mod supervisor;
+
+use anyhow::{Context, Result, bail};
+use asor_proto::keys::{self, Name};
+use asor_proto::{Header, TaskMsg, TaskSpec};
+use asor_runtime::{Delivery, Mode, Node, RuntimeConfig, Shutdown, VizTarget};
+use children::{ChildHandle, Exited};
+use clap::ValueEnum;
+use profile::{CommonFlags, Profile};
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::{Duration, Instant, SystemTime};
+use supervisor::{Action, Exit, Supervisor};
+use tokio::sync::mpsc;
+use zenoh::sample::SampleKind;
+
+/// How long a stopped child may take before it is killed.
+pub const STOP_GRACE: Duration = Duration::from_secs(5);
+
+/// `asor up`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct UpArgs {
+    /// Launch profile (JSON5), e.g. deploy/profiles/single-host.json5.
+    pub profile: PathBuf,
+    /// Run directory: logs/, the services' .rrd files, pipeline.rrd, summary.json.
+    #[arg(long, default_value = "runs/latest")]
+    pub run_dir: PathBuf,
+    /// Host the router on this endpoint instead of the profile's.
+    #[arg(long)]
+    pub router: Option<String>,
+    /// Where the services' Rerun logs go.
+    #[arg(long, value_enum, default_value = "save")]
+    pub rerun: VizTarget,
+    /// Log images only for every n-th frame.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
+    pub image_every: u64,
+    /// Override a service flag: SERVICE.FLAG=VALUE (e.g. motor.checkpoint=runs/x); repeatable.
+    #[arg(long = "set", value_name = "SERVICE.FLAG=VALUE")]
+    pub set: Vec<String>,
+    /// Run this many episodes, print the results and stop.
+    #[arg(long)]
+    pub episodes: Option<u64>,
+    /// The task of the episodes.
+    #[arg(long, default_value = "pick up the red bowl")]
+    pub task: String,
+    /// Distractors beside the target (passed to the sim service): `none`, `N` or `N-M`.
+    #[arg(long)]
+    pub clutter: Option<String>,
+    /// Scene seed (passed to the sim service).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Simulated time limit per episode (passed to the sim service; the driver waits 3x + 60 s).
+    #[arg(long)]
+    pub max_seconds: Option<f64>,
+    /// Directory of the service binaries (default: next to the `asor` executable).
+    #[arg(long, hide = true)]
+    pub bin_dir: Option<PathBuf>,
+}
+
+/// `asor down`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct DownArgs {
+    #[command(flatten)]
+    pub bus: RuntimeConfig,
+    /// Seconds to wait for a launcher to hear the request and to stop.
+    #[arg(long, default_value_t = 60.0)]
+    pub wait: f64,
+}
+
+/// `asor status`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct StatusArgs {
+    #[command(flatten)]
+    pub bus: RuntimeConfig,
+    /// Seconds to listen to health reports.
+    #[arg(long, default_value_t = 2.0)]
+    pub seconds: f64,
+}
+
+/// `asor task`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct TaskArgs {
+    /// The task sentence, e.g. "pick up the red bowl".
+    pub task: String,
+    /// Episode id of the task.
+    #[arg(long, default_value_t = 1)]
+    pub episode: u64,
+    /// Republish every second for this many seconds (0: once).
+    #[arg(long, default_value_t = 0.0)]
+    pub repeat_for: f64,
+    /// Seconds to wait for a subscriber.
+    #[arg(long, default_value_t = 10.0)]
+    pub wait: f64,
+    #[command(flatten)]
+    pub bus: RuntimeConfig,
+}
+
+/// `asor demo`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct DemoArgs {
+    /// Episodes.
+    #[arg(long, default_value_t = 3)]
+    pub episodes: u64,
+    /// The task.
+    #[arg(long, default_value = "pick up the red bowl")]
+    pub task: String,
+    /// Distractors beside the target.
+    #[arg(long, default_value = "2-3")]
+    pub clutter: String,
+    /// Scene seed.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Run directory (recreated).
+    #[arg(long, default_value = "runs/demo")]
+    pub run_dir: PathBuf,
+    /// The profile.
+    #[arg(long, default_value = "deploy/profiles/single-host.json5")]
+    pub profile: PathBuf,
+}
+
+fn runtime() -> Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("starting the async runtime")
+}
+
+fn secs(s: f64, what: &str) -> Result<Duration> {
+    Duration::try_from_secs_f64(s).map_err(|_| anyhow::anyhow!("{what}: {s} is not a duration"))
+}
+
+/// Runs `asor up` until a signal, `asor down` or the episodes' end.
+pub fn up_cmd(args: UpArgs) -> Result<()> {
+    runtime()?.block_on(async {
+        let shutdown = asor_runtime::shutdown_on_signal();
+        up(args, shutdown).await.map(|_| ())
+    })
+}
+
+/// `asor demo`: the single-host profile, a few episodes in clutter, one recording.
+pub fn demo_cmd(a: DemoArgs) -> Result<()> {
+    if !a.profile.is_file() {
+        bail!(
+            "{} not found: run `asor demo` from the repository root",
+            a.profile.display()
+        );
+    }
+    let ck = Path::new("models/asor-ea-cpu");
+    if !ck.join("config.json").is_file() {
+        bail!(
+            "the shipped checkpoint {} is missing: run `asor demo` from the repository root",
+            ck.display()
+        );
+    }
+    if a.run_dir.exists() {
+        std::fs::remove_dir_all(&a.run_dir)
+            .with_context(|| format!("removing {}", a.run_dir.display()))?;
+    }
+    let up = UpArgs {
+        profile: a.profile,
+        run_dir: a.run_dir.clone(),
+        router: None,
+        rerun: VizTarget::Save,
+        image_every: 1,
+        set: Vec::new(),
+        episodes: Some(a.episodes),
+        task: a.task,
+        clutter: Some(a.clutter),
+        seed: Some(a.seed),
+        max_seconds: None,
+        bin_dir: None,
+    };
+    let rrd = runtime()?.block_on(async {
+        let shutdown = asor_runtime::shutdown_on_signal();
+        up(up, shutdown).await
+    })?;
+    match rrd {
+        Some(p) => println!(
+            "recording: {p}\nopen it with: pip install rerun-sdk==0.36.3; rerun {p}",
+            p = p.display()
+        ),
+        None => println!("no recording was written"),
+    }
+    Ok(())
+}
+
+/// Why `up` stopped.
+#[derive(Debug)]
+enum Stopped {
+    Signal,
+    Down,
+    EpisodesDone,
+}
+
+fn unix_ms() -> u128 {
+    SystemTime::now()
+        .duration_since(SystemTime::UNIX_EPOCH)
+        .map(|d| d.as_millis())
+        .unwrap_or(0)
+}
+
+fn unix_ns() -> u64 {
+    SystemTime::now()
+        .duration_since(SystemTime::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(0)
+}
+
+fn parse_task(s: &str) -> Result<TaskSpec> {
+    let tasks = crate::parse_tasks(s)?;
+    match tasks[..] {
+        [t] => Ok(t),
+        _ => bail!("give one task, not {}", tasks.len()),
+    }
+}
+
+fn bin_dir(args: &UpArgs) -> Result<PathBuf> {
+    if let Some(d) = &args.bin_dir {
+        return Ok(d.clone());
+    }
+    let exe = std::env::current_exe().context("finding the asor executable")?;
+    Ok(exe
+        .parent()
+        .context("the asor executable has no directory")?
+        .to_path_buf())
+}
+
+/// The profile as this run will use it: overrides applied, episode flags
+/// passed to the simulator.
+pub fn prepare_profile(args: &UpArgs) -> Result<Profile> {
+    let mut p = Profile::load(&args.profile)?;
+    if let Some(r) = &args.router {
+        profile::check_endpoint(r).map_err(|e| anyhow::anyhow!("--router: {e}"))?;
+        p.router = Some(r.clone());
+    }
+    p.apply_overrides(&args.set).map_err(anyhow::Error::msg)?;
+    let passed = [
+        ("clutter", args.clutter.clone()),
+        ("seed", args.seed.map(|s| s.to_string())),
+        ("max-seconds", args.max_seconds.map(|s| s.to_string())),
+    ];
+    if let Some(c) = &args.clutter {
+        crate::parse_clutter(c)?;
+    }
+    match p.service_running("asor-sim") {
+        Some(sim) => {
+            for (flag, v) in &passed {
+                if let Some(v) = v {
+                    profile::set_flag(&mut sim.args, flag, v);
+                }
+            }
+        }
+        None if passed.iter().any(|(_, v)| v.is_some()) => {
+            tracing::warn!(
+                "this profile runs no simulator: --clutter, --seed and --max-seconds go to the sim service elsewhere"
+            );
+        }
+        None => {}
+    }
+    Ok(p)
+}
+
+/// `asor up`; returns the merged recording's path, if one was written.
+pub async fn up(args: UpArgs, mut shutdown: Shutdown) -> Result<Option<PathBuf>> {
+    let profile = prepare_profile(&args)?;
+    let task = match args.episodes {
+        Some(0) => bail!("--episodes must be at least 1"),
+        Some(_) => Some(parse_task(&args.task).context("--task")?),
+        None => None,
+    };
+    let bins = bin_dir(&args)?;
+    let launch_start = SystemTime::now();
+    let run_dir = &args.run_dir;
+    let logs = run_dir.join("logs");
+    std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
+    let recording_id = format!("{}-{}", profile.name, unix_ms());
+    let rerun = VizTarget::to_possible_value(&args.rerun)
+        .map(|v| v.get_name().to_owned())
+        .unwrap_or_else(|| "save".into());
+
+    // The launcher's own node: the router itself, or a peer of an external one.
+    let bus = match &profile.router {
+        Some(ep) => RuntimeConfig {
+            mode: Some(Mode::Router),
+            listen: vec![ep.clone()],
+            connect: vec!["none".into()],
+            ..RuntimeConfig::loopback(profile.robot.as_str())
+        },
+        None => RuntimeConfig {
+            zenoh_config: profile.zenoh_config.clone(),
+            ..RuntimeConfig::loopback(profile.robot.as_str())
+        },
+    };
+    let node = Arc::new(Node::open(&bus, "launcher").await.with_context(
+        || match &profile.router {
+            Some(ep) => {
+                format!("hosting the router on {ep} (is another launcher or zenohd running?)")
+            }
+            None => "joining the bus".to_owned(),
+        },
+    )?);
+    match &profile.router {
+        Some(ep) => println!(
+            "router on {ep}; profile {}; run dir {}",
+            profile.name,
+            run_dir.display()
+        ),
+        None => println!(
+            "joined the bus; profile {}; run dir {}",
+            profile.name,
+            run_dir.display()
+        ),
+    }
+    let common = CommonFlags {
+        robot: profile.robot.to_string(),
+        connect: profile.router.as_deref().map(profile::dial_endpoint),
+        zenoh_config: profile.zenoh_config.clone(),
+        run_dir: run_dir.clone(),
+        recording_id: recording_id.clone(),
+        rerun: rerun.clone(),
+        image_every: args.image_every,
+    };
+    let plan: Vec<(PathBuf, Vec<String>, PathBuf)> = profile
+        .services
+        .iter()
+        .map(|s| {
+            (
+                s.bin.program(&bins),
+                profile::child_args(&common, s),
+                logs.join(format!("{}.log", s.name)),
+            )
+        })
+        .collect();
+    for (s, (program, _, _)) in profile.services.iter().zip(&plan) {
+        if !program.is_file() {
+            bail!(
+                "service `{}`: {} not found (build the services: cargo build --release --workspace)",
+                s.name,
+                program.display()
+            );
+        }
+    }
+
+    let result = supervise(
+        &node,
+        &profile,
+        &plan,
+        task.map(|t| {
+            (
+                t,
+                args.episodes.unwrap_or(0),
+                args.max_seconds.unwrap_or(60.0),
+            )
+        }),
+        &mut shutdown,
+    )
+    .await;
+    if let Ok(n) = Arc::try_unwrap(node) {
+        let _ = n.close().await;
+    }
+    let outcome = result?;
+
+    if let Some((rows, mut lat)) = outcome.episodes {
+        let task = task.unwrap_or(TaskSpec::PAPER[0]);
+        let s = driver::Summary::new(
+            &profile.name,
+            &task,
+            &recording_id,
+            args.episodes.unwrap_or(0),
+            &rows,
+            driver::latency(&mut lat),
+        );
+        print!("{}", s.table());
+        let path = run_dir.join("summary.json");
+        std::fs::write(&path, serde_json::to_string_pretty(&s)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+        println!("summary: {}", path.display());
+    }
+    let rrd = if args.rerun == VizTarget::Save {
+        let inputs: Vec<PathBuf> = merge::service_rrds(run_dir)?
+            .into_iter()
+            .filter(|p| {
+                std::fs::metadata(p)
+                    .and_then(|m| m.modified())
+                    .is_ok_and(|t| t >= launch_start)
+            })
+            .collect();
+        if inputs.is_empty() {
+            None
+        } else {
+            let out = run_dir.join(merge::PIPELINE_RRD);
+            merge::merge(&inputs, &out, &recording_id)?;
+            println!("merged {} recordings into {}", inputs.len(), out.display());
+            Some(out)
+        }
+    } else {
+        None
+    };
+    println!("stopped ({:?})", outcome.why);
+    Ok(rrd)
+}
+
+struct Outcome {
+    why: Stopped,
+    episodes: Option<(Vec<driver::EpisodeRow>, Vec<u64>)>,
+}
+
+type DriverResult = Result<(Vec<driver::EpisodeRow>, Vec<u64>)>;
+
+async fn supervise(
+    node: &Arc<Node>,
+    profile: &Profile,
+    plan: &[(PathBuf, Vec<String>, PathBuf)],
+    episodes: Option<(TaskSpec, u64, f64)>,
+    shutdown: &mut Shutdown,
+) -> Result<Outcome> {
+    let robot = &profile.robot;
+    let alive_sub = node
+        .session()
+        .liveliness()
+        .declare_subscriber(keys::alive_all(robot))
+        .history(true)
+        .await
+        .map_err(|e| anyhow::anyhow!("liveliness subscriber: {e}"))?;
+    let down = node.raw_subscriber(keys::launcher_down(robot)).await?;
+    let (exit_tx, mut exit_rx) = mpsc::unbounded_channel::<Exited>();
+    let mut sv = Supervisor::new(
+        profile
+            .services
+            .iter()
+            .map(|s| (s.restart, s.ready_timeout)),
+    );
+    let mut handles: Vec<Option<ChildHandle>> = profile.services.iter().map(|_| None).collect();
+    let mut generations = vec![0u32; profile.services.len()];
+    let mut alive: BTreeSet<String> = BTreeSet::new();
+    let index_of: BTreeMap<&str, usize> = profile
+        .services
+        .iter()
+        .enumerate()
+        .map(|(i, s)| (s.name.as_str(), i))
+        .collect();
+    let t0 = Instant::now();
+    let mut driver_task: Option<tokio::task::JoinHandle<DriverResult>> = None;
+    let (driver_stop, driver_shutdown) = asor_runtime::shutdown();
+    let mut episode_result = None;
+
+    let why: Result<Stopped> = loop {
+        let now = Instant::now();
+        let mut failed = None;
+        for action in sv.poll(now) {
+            match action {
+                Action::Spawn(i) => {
+                    let s = &profile.services[i];
+                    if !sv.started_up() && alive.contains(s.name.as_str()) {
+                        failed = Some(anyhow::anyhow!(
+                            "a `{}` of robot {robot} is already on the bus (another launcher, or a leftover process?)",
+                            s.name
+                        ));
+                        break;
+                    }
+                    let (program, argv, log) = &plan[i];
+                    generations[i] += 1;
+                    match children::spawn(i, generations[i], program, argv, log, exit_tx.clone()) {
+                        Ok(h) => {
+                            tracing::info!(service = %s.name, pid = h.pid, start = generations[i], "started");
+                            handles[i] = Some(h);
+                            sv.spawned(i, now);
+                        }
+                        Err(e) => {
+                            failed = Some(anyhow::anyhow!("starting {}: {e}", program.display()));
+                            break;
+                        }
+                    }
+                }
+                Action::Fail(i, f) => {
+                    let s = &profile.services[i];
+                    let supervisor::Failure::ReadyTimeout(d) = f;
+                    let why = format!("was not alive within {:.0} s", d.as_secs_f64());
+                    failed = Some(startup_error(&s.name, &why, &plan[i].2));
+                    break;
+                }
+            }
+        }
+        if let Some(e) = failed {
+            break Err(e);
+        }
+        if sv.started_up() && driver_task.is_none() && episode_result.is_none() {
+            println!(
+                "{} services alive in {:.1} s",
+                profile.services.len(),
+                t0.elapsed().as_secs_f64()
+            );
+            match episodes {
+                Some((task, n, max_s)) => {
+                    driver_task = Some(tokio::spawn(drive(
+                        Arc::clone(node),
+                        task,
+                        n,
+                        max_s,
+                        driver_shutdown.clone(),
+                    )));
+                }
+                None => {
+                    println!("supervising; stop with Ctrl-C or `asor down --robot {robot}`");
+                    // No driver: mark it as never coming.
+                    episode_result = Some(None);
+                }
+            }
+        }
+        let deadline = sv
+            .next_deadline()
+            .unwrap_or_else(|| now + Duration::from_secs(3600));
+        tokio::select! {
+            () = shutdown.wait() => break Ok(Stopped::Signal),
+            r = down.recv() => match r {
+                Ok(_) => {
+                    println!("`asor down` received");
+                    break Ok(Stopped::Down);
+                }
+                Err(e) => break Err(anyhow::anyhow!("launcher-down subscriber: {e}")),
+            },
+            s = alive_sub.recv_async() => {
+                let Ok(s) = s else { break Err(anyhow::anyhow!("liveliness subscriber closed")) };
+                let Some(name) = status::service_of_alive_key(s.key_expr().as_str()) else { continue };
+                let name = name.to_owned();
+                let idx = index_of.get(name.as_str()).copied();
+                match s.kind() {
+                    SampleKind::Put => {
+                        if let Some(i) = idx && handles[i].is_some() {
+                            if sv.started_up() {
+                                tracing::info!(service = %name, "alive again");
+                            } else {
+                                tracing::info!(service = %name, after_s = t0.elapsed().as_secs_f64(), "alive");
+                            }
+                            sv.alive(i);
+                        }
+                        alive.insert(name);
+                    }
+                    SampleKind::Delete => {
+                        if idx.is_some() && sv.started_up() {
+                            tracing::warn!(service = %name, "left the bus");
+                        }
+                        alive.remove(&name);
+                    }
+                }
+            }
+            e = exit_rx.recv() => {
+                let Some(e) = e else { continue };
+                if generations[e.index] != e.generation { continue }
+                handles[e.index] = None;
+                let s = &profile.services[e.index];
+                let status = e.status.map_or("unknown status".to_owned(), |s| s.to_string());
+                match sv.exited(e.index, Instant::now()) {
+                    Exit::Restart { after, attempt } => tracing::warn!(
+                        service = %s.name, %status, restart = attempt,
+                        in_s = after.as_secs_f64(),
+                        log = %plan[e.index].2.display(),
+                        "exited; restarting"
+                    ),
+                    Exit::StayDown => tracing::warn!(
+                        service = %s.name, %status, log = %plan[e.index].2.display(),
+                        "exited; not restarted (restart: false)"
+                    ),
+                    Exit::Fail => break Err(startup_error(&s.name, &format!("exited during start-up ({status})"), &plan[e.index].2)),
+                    Exit::Stopping => {}
+                }
+            }
+            r = async { driver_task.as_mut().expect("guarded").await }, if driver_task.is_some() => {
+                driver_task = None;
+                match r {
+                    Ok(Ok(v)) => {
+                        episode_result = Some(Some(v));
+                        break Ok(Stopped::EpisodesDone);
+                    }
+                    Ok(Err(e)) => break Err(e.context("episode driver")),
+                    Err(e) => break Err(anyhow::anyhow!("episode driver panicked: {e}")),
+                }
+            }
+            () = tokio::time::sleep_until(deadline.into()) => {}
+        }
+    };
+
+    // Stop: the driver first, then the services, last started first.
+    driver_stop.fire();
+    if let Some(t) = driver_task.take()
+        && let Ok(Ok(v)) = t.await
+    {
+        episode_result = Some(Some(v));
+    }
+    for i in sv.stop() {
+        let Some(h) = handles[i].take() else { continue };
+        let name = &profile.services[i].name;
+        h.terminate();
+        let generation = h.generation;
+        let exited = wait_exit(&mut exit_rx, i, generation, STOP_GRACE, &mut handles).await;
+        if !exited {
+            tracing::warn!(service = %name, "did not stop within {} s; killing it", STOP_GRACE.as_secs());
+            h.kill();
+            wait_exit(
+                &mut exit_rx,
+                i,
+                generation,
+                Duration::from_secs(2),
+                &mut handles,
+            )
+            .await;
+        } else {
+            tracing::info!(service = %name, "stopped");
+        }
+    }
+    let why = why?;
+    Ok(Outcome {
+        why,
+        episodes: episode_result.flatten(),
+    })
+}
+
+/// Waits up to `t` for the exit of start `generation` of service `i`; other exits
+/// that arrive meanwhile clear their handles.
+async fn wait_exit(
+    rx: &mut mpsc::UnboundedReceiver<Exited>,
+    i: usize,
+    generation: u32,
+    t: Duration,
+    handles: &mut [Option<ChildHandle>],
+) -> bool {
+    let deadline = tokio::time::Instant::now() + t;
+    loop {
+        match tokio::time::timeout_at(deadline, rx.recv()).await {
+            Ok(Some(e)) if e.index == i && e.generation == generation => return true,
+            Ok(Some(e)) => {
+                if handles[e.index]
+                    .as_ref()
+                    .is_some_and(|h| h.generation == e.generation)
+                {
+                    handles[e.index] = None;
+                }
+            }
+            Ok(None) | Err(_) => return false,
+        }
+    }
+}
+
+fn startup_error(name: &Name, why: &str, log: &Path) -> anyhow::Error {
+    anyhow::anyhow!(
+        "service `{name}` {why}; its log {} ends:\n{}",
+        log.display(),
+        children::log_tail(log, 15)
+    )
+}
+
+/// The episode driver: episodes 1..=n of `task`, the simulator's reports and
+/// every executed command's latency.
+async fn drive(
+    node: Arc<Node>,
+    task: TaskSpec,
+    n: u64,
+    max_seconds: f64,
+    mut stop: Shutdown,
+) -> DriverResult {
+    let publisher = node.publisher(keys::TASK_SPEC, Delivery::Reliable).await?;
+    let episodes = node.subscriber(keys::SIM_EPISODE).await?;
+    let states = node.subscriber(keys::ARM_STATE).await?;
+    let mut d = driver::Driver::new(n, driver::episode_timeout(max_seconds));
+    let mut latencies = Vec::new();
+    let mut announced = 0;
+    loop {
+        let now = Instant::now();
+        match d.poll(now) {
+            driver::Step::Done => break,
+            driver::Step::Publish(k) => {
+                if k != announced {
+                    println!("episode {k}/{n}: {task}");
+                    announced = k;
+                }
+                let seq = publisher.next_seq();
+                let msg = TaskMsg {
+                    header: Header {
+                        episode_id: k,
+                        capture_ns: unix_ns(),
+                        ..node.header(seq)
+                    },
+                    task,
+                };
+                publisher.put(&msg).await?;
+                continue;
+            }
+            driver::Step::Wait => {}
+        }
+        let deadline = d.next_deadline().unwrap_or(now + driver::REPUBLISH);
+        // Biased: arm states sent before an episode's report are counted
+        // before the report can end the run.
+        tokio::select! {
+            biased;
+            () = stop.wait() => break,
+            st = states.recv() => {
+                if let Some(ns) = st?.latency_ns {
+                    latencies.push(ns);
+                }
+            }
+            ep = episodes.recv() => {
+                let ep = ep?;
+                if d.on_episode(&ep)
+                    && let Some(r) = d.rows().last()
+                {
+                    println!(
+                        "episode {}/{n}: {} after {:.1} s ({} frames, {} late)",
+                        r.episode, r.outcome, r.seconds, r.frames, r.late_frames
+                    );
+                }
+            }
+            () = tokio::time::sleep_until(deadline.into()) => {}
+        }
+    }
+    Ok((d.rows().to_vec(), latencies))
+}
+
+fn bus_node_name(base: &str) -> String {
+    format!("{base}-{}", std::process::id())
+}
+
+/// `asor down`: asks every launcher of the robot to stop and waits until it has.
+pub fn down_cmd(a: DownArgs) -> Result<()> {
+    runtime()?.block_on(async {
+        let wait = secs(a.wait, "--wait")?;
+        let node = Node::open(&a.bus, &bus_node_name("down")).await?;
+        let robot = node.robot().clone();
+        let launcher = keys::alive(&robot, &Name::new("launcher")?);
+        let gone = node
+            .session()
+            .liveliness()
+            .declare_subscriber(launcher.as_str())
+            .history(true)
+            .await
+            .map_err(|e| anyhow::anyhow!("liveliness subscriber: {e}"))?;
+        let p = node.raw_publisher(keys::launcher_down(&robot)).await?;
+        let deadline = tokio::time::Instant::now() + wait;
+        while !p.has_subscribers().await? {
+            if tokio::time::Instant::now() >= deadline {
+                bail!("no launcher of robot {robot} is listening (is `asor up` running, and on this bus?)");
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        p.put(&[]).await?;
+        println!("asked the launcher of {robot} to stop");
+        let stopped = tokio::time::timeout_at(deadline, async {
+            while let Ok(s) = gone.recv_async().await {
+                if s.kind() == SampleKind::Delete {
+                    return true;
+                }
+            }
+            false
+        })
+        .await;
+        let _ = node.close().await;
+        match stopped {
+            Ok(true) => {
+                println!("launcher stopped");
+                Ok(())
+            }
+            _ => bail!("the launcher did not stop within {:.0} s", a.wait),
+        }
+    })
+}
+
+/// `asor status`: alive services and their last health report.
+pub fn status_cmd(a: StatusArgs) -> Result<()> {
+    runtime()?.block_on(async {
+        let listen = secs(a.seconds, "--seconds")?;
+        let me = bus_node_name("status");
+        let node = Node::open(&a.bus, &me).await?;
+        let robot = node.robot().clone();
+        let health = node.subscriber_at(keys::health_all(&robot)).await?;
+        let mut reports = BTreeMap::new();
+        let deadline = tokio::time::Instant::now() + listen;
+        while let Ok(h) = tokio::time::timeout_at(deadline, health.recv()).await {
+            let h = h?;
+            reports.insert(h.service.clone(), h);
+        }
+        let replies = node
+            .session()
+            .liveliness()
+            .get(keys::alive_all(&robot))
+            .timeout(Duration::from_secs(2))
+            .await
+            .map_err(|e| anyhow::anyhow!("liveliness query: {e}"))?;
+        let mut alive = BTreeSet::new();
+        while let Ok(r) = replies.recv_async().await {
+            if let Ok(s) = r.result()
+                && let Some(name) = status::service_of_alive_key(s.key_expr().as_str())
+                && name != me
+                && !name.starts_with("down-")
+                && !name.starts_with("status-")
+            {
+                alive.insert(name.to_owned());
+            }
+        }
+        let _ = node.close().await;
+        println!("robot {robot}:");
+        print!("{}", status::table(&alive, &reports));
+        Ok(())
+    })
+}
+
+/// `asor task`: publishes a task once a subscriber listens.
+pub fn task_cmd(a: TaskArgs) -> Result<()> {
+    let task = parse_task(&a.task)?;
+    runtime()?.block_on(async {
+        let wait = secs(a.wait, "--wait")?;
+        let repeat = secs(a.repeat_for, "--repeat-for")?;
+        let node = Node::open(&a.bus, "task").await?;
+        let p = node.publisher(keys::TASK_SPEC, Delivery::Reliable).await?;
+        let deadline = tokio::time::Instant::now() + wait;
+        while !p.has_subscribers().await? {
+            if tokio::time::Instant::now() >= deadline {
+                bail!(
+                    "nothing subscribes to the task of robot {} within {:.0} s",
+                    node.robot(),
+                    a.wait
+                );
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        let start = Instant::now();
+        let mut tick = tokio::time::interval(driver::REPUBLISH);
+        loop {
+            tick.tick().await;
+            let msg = TaskMsg {
+                header: Header {
+                    episode_id: a.episode,
+                    capture_ns: unix_ns(),
+                    ..node.header(p.next_seq())
+                },
+                task,
+            };
+            p.put(&msg).await?;
+            if start.elapsed() >= repeat {
+                break;
+            }
+        }
+        println!("published \"{task}\" as episode {}", a.episode);
+        let _ = node.close().await;
+        Ok(())
+    })
+}
+
+#[cfg(test)]
+mod deploy_tests;

@@ -1,0 +1,529 @@
+//! Launch profiles: which services one host runs, in which order, with which
+//! flags, and where the bus is.
+//!
+//! A profile is a JSON5 file (`deploy/profiles/*.json5`):
+//!
+//! ```json5
+//! {
+//!   name: "single-host",
+//!   robot: "al5d",                    // optional, default al5d
+//!   router: "tcp/127.0.0.1:7447",     // hosted by the launcher; null: an external router
+//!   zenoh_config: null,               // optional Zenoh JSON5 file for the children
+//!   services: [                       // started in this order, stopped in reverse
+//!     { name: "sim", bin: "asor-sim", args: ["--clock", "lockstep"], ready_timeout_s: 20, restart: true },
+//!   ],
+//! }
+//! ```
+//!
+//! `bin` is a pipeline binary's name (found next to the `asor` executable) or
+//! a path (it holds a `/`; relative to the current directory). A pipeline
+//! binary joins the bus under a fixed service name, and the launcher waits
+//! for that name's liveliness token, so `name` must be it.
+
+use asor_proto::keys::Name;
+use serde::Deserialize;
+use std::path::{Path, PathBuf};
+
+/// The pipeline's binaries and the service names they join the bus as.
+pub const SERVICE_BINS: [(&str, &str); 7] = [
+    ("asor-sim", "sim"),
+    ("asor-camera", "camera"),
+    ("asor-augmentor", "augmentor"),
+    ("asor-attention", "attention"),
+    ("asor-vision", "vision"),
+    ("asor-motor", "motor"),
+    ("asor-arm-bridge", "arm"),
+];
+
+/// The service name a pipeline binary joins the bus as.
+pub fn service_of_bin(bin: &str) -> Option<&'static str> {
+    SERVICE_BINS
+        .iter()
+        .find(|(b, _)| *b == bin)
+        .map(|(_, s)| *s)
+}
+
+/// Why a profile was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum ProfileError {
+    /// The file could not be read.
+    #[error("reading {path}: {source}")]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// The text is not JSON5 of a profile's shape.
+    #[error("{path}: {why}")]
+    Syntax {
+        /// The file (or `<text>`).
+        path: String,
+        /// The parser's message.
+        why: String,
+    },
+    /// The text parsed but says something impossible.
+    #[error("{path}: {why}")]
+    Invalid {
+        /// The file (or `<text>`).
+        path: String,
+        /// What is wrong.
+        why: String,
+    },
+}
+
+fn default_robot() -> String {
+    "al5d".to_owned()
+}
+
+fn default_ready_timeout() -> f64 {
+    30.0
+}
+
+fn default_restart() -> bool {
+    true
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ProfileFile {
+    name: String,
+    #[serde(default = "default_robot")]
+    robot: String,
+    #[serde(default)]
+    router: Option<String>,
+    #[serde(default)]
+    zenoh_config: Option<PathBuf>,
+    services: Vec<ServiceFile>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ServiceFile {
+    name: String,
+    bin: String,
+    #[serde(default)]
+    args: Vec<String>,
+    #[serde(default = "default_ready_timeout")]
+    ready_timeout_s: f64,
+    #[serde(default = "default_restart")]
+    restart: bool,
+}
+
+/// How a service's program is found.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Bin {
+    /// A pipeline binary by name, next to the `asor` executable.
+    Service(String),
+    /// A program at a path (resolved against the current directory).
+    Path(PathBuf),
+}
+
+impl Bin {
+    /// The program to run, looking for pipeline binaries in `bin_dir`.
+    pub fn program(&self, bin_dir: &Path) -> PathBuf {
+        match self {
+            Bin::Service(name) => bin_dir.join(format!("{name}{}", std::env::consts::EXE_SUFFIX)),
+            Bin::Path(p) => p.clone(),
+        }
+    }
+
+    /// A short name for logs.
+    pub fn display(&self) -> String {
+        match self {
+            Bin::Service(n) => n.clone(),
+            Bin::Path(p) => p.display().to_string(),
+        }
+    }
+}
+
+/// One service of a profile.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ServiceSpec {
+    /// Service name on the bus (its liveliness token), and the log file's name.
+    pub name: Name,
+    /// The program.
+    pub bin: Bin,
+    /// The profile's own flags for it (after the common ones).
+    pub args: Vec<String>,
+    /// How long it may take to declare its liveliness token.
+    pub ready_timeout: std::time::Duration,
+    /// Whether it is restarted when it exits.
+    pub restart: bool,
+}
+
+/// A validated profile.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Profile {
+    /// Its name.
+    pub name: String,
+    /// The robot every service serves.
+    pub robot: Name,
+    /// The endpoint the launcher hosts a router on, or `None` for an external one.
+    pub router: Option<String>,
+    /// A Zenoh JSON5 file passed to every child (`--zenoh-config`).
+    pub zenoh_config: Option<PathBuf>,
+    /// Services in start order.
+    pub services: Vec<ServiceSpec>,
+}
+
+/// Checks an endpoint of the transports this build has: `tcp/HOST:PORT`.
+pub fn check_endpoint(ep: &str) -> Result<(), String> {
+    let Some(addr) = ep.strip_prefix("tcp/") else {
+        return Err(format!(
+            "endpoint {ep:?} must be tcp/HOST:PORT (this build has the TCP transport only)"
+        ));
+    };
+    let Some((host, port)) = addr.rsplit_once(':') else {
+        return Err(format!("endpoint {ep:?} has no :PORT"));
+    };
+    if host.is_empty() || host.contains('/') || host.contains(char::is_whitespace) {
+        return Err(format!("endpoint {ep:?} has no valid host"));
+    }
+    port.parse::<u16>()
+        .map_err(|_| format!("endpoint {ep:?}: port {port:?} is not a number in 0..=65535"))?;
+    Ok(())
+}
+
+impl Profile {
+    /// Reads and validates a profile file.
+    pub fn load(path: &Path) -> Result<Profile, ProfileError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ProfileError::Read {
+            path: path.to_owned(),
+            source,
+        })?;
+        Profile::parse(&text, &path.display().to_string())
+    }
+
+    /// Parses and validates profile text; `origin` names it in errors.
+    pub fn parse(text: &str, origin: &str) -> Result<Profile, ProfileError> {
+        let f: ProfileFile = json5::from_str(text).map_err(|e| ProfileError::Syntax {
+            path: origin.to_owned(),
+            why: e.to_string(),
+        })?;
+        let invalid = |why: String| ProfileError::Invalid {
+            path: origin.to_owned(),
+            why,
+        };
+        if f.name.trim().is_empty() {
+            return Err(invalid("`name` is empty".into()));
+        }
+        let robot =
+            Name::new(&f.robot).map_err(|e| invalid(format!("robot {:?}: {e}", f.robot)))?;
+        if let Some(ep) = &f.router {
+            check_endpoint(ep).map_err(|e| invalid(format!("router: {e}")))?;
+        }
+        if f.router.is_none() && f.zenoh_config.is_none() {
+            return Err(invalid(
+                "`router` is null and there is no `zenoh_config`: the services would find no router"
+                    .into(),
+            ));
+        }
+        if f.services.is_empty() {
+            return Err(invalid("`services` is empty".into()));
+        }
+        let mut services: Vec<ServiceSpec> = Vec::new();
+        for s in f.services {
+            let name = Name::new(&s.name)
+                .map_err(|e| invalid(format!("service name {:?}: {e}", s.name)))?;
+            if services.iter().any(|o| o.name == name) {
+                return Err(invalid(format!("service `{name}` appears twice")));
+            }
+            let bin = if s.bin.contains('/') {
+                Bin::Path(PathBuf::from(&s.bin))
+            } else {
+                match service_of_bin(&s.bin) {
+                    Some(expected) if expected == name.as_str() => Bin::Service(s.bin.clone()),
+                    Some(expected) => {
+                        return Err(invalid(format!(
+                            "service `{name}` runs {}, which joins the bus as `{expected}`: name it `{expected}`",
+                            s.bin
+                        )));
+                    }
+                    None => {
+                        let known: Vec<&str> = SERVICE_BINS.iter().map(|(b, _)| *b).collect();
+                        return Err(invalid(format!(
+                            "service `{name}`: unknown bin {:?} (known: {}; or give a path with a `/`)",
+                            s.bin,
+                            known.join(", ")
+                        )));
+                    }
+                }
+            };
+            if !(s.ready_timeout_s.is_finite()
+                && s.ready_timeout_s > 0.0
+                && s.ready_timeout_s <= 3600.0)
+            {
+                return Err(invalid(format!(
+                    "service `{name}`: ready_timeout_s {} must be in (0, 3600]",
+                    s.ready_timeout_s
+                )));
+            }
+            services.push(ServiceSpec {
+                name,
+                bin,
+                args: s.args,
+                ready_timeout: std::time::Duration::from_secs_f64(s.ready_timeout_s),
+                restart: s.restart,
+            });
+        }
+        Ok(Profile {
+            name: f.name,
+            robot,
+            router: f.router,
+            zenoh_config: f.zenoh_config,
+            services,
+        })
+    }
+
+    /// The service running `bin`, if any.
+    pub fn service_running(&mut self, bin: &str) -> Option<&mut ServiceSpec> {
+        self.services
+            .iter_mut()
+            .find(|s| s.bin == Bin::Service(bin.to_owned()))
+    }
+
+    /// Applies `--set SERVICE.FLAG=VALUE` overrides.
+    pub fn apply_overrides(&mut self, sets: &[String]) -> Result<(), String> {
+        for s in sets {
+            let (target, value) = s
+                .split_once('=')
+                .ok_or_else(|| format!("--set {s:?}: expected SERVICE.FLAG=VALUE"))?;
+            let (service, flag) = target
+                .split_once('.')
+                .ok_or_else(|| format!("--set {s:?}: expected SERVICE.FLAG=VALUE"))?;
+            if flag.is_empty() || flag.starts_with('-') {
+                return Err(format!(
+                    "--set {s:?}: give the flag without dashes (motor.checkpoint=DIR)"
+                ));
+            }
+            let spec = self
+                .services
+                .iter_mut()
+                .find(|x| x.name.as_str() == service)
+                .ok_or_else(|| format!("--set {s:?}: this profile has no service `{service}`"))?;
+            set_flag(&mut spec.args, flag, value);
+        }
+        Ok(())
+    }
+}
+
+/// Sets `--flag value` in `args`: replaces the value of its last occurrence
+/// (`--flag value` or `--flag=value`), or appends the pair.
+pub fn set_flag(args: &mut Vec<String>, flag: &str, value: &str) {
+    let long = format!("--{flag}");
+    let eq = format!("--{flag}=");
+    for i in (0..args.len()).rev() {
+        if args[i] == long && i + 1 < args.len() {
+            args[i + 1] = value.to_owned();
+            return;
+        }
+        if args[i].starts_with(&eq) {
+            args[i] = format!("{eq}{value}");
+            return;
+        }
+    }
+    args.push(long);
+    args.push(value.to_owned());
+}
+
+/// Flags every child gets before its profile args.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct CommonFlags {
+    /// Robot name.
+    pub robot: String,
+    /// The router endpoint to dial, if the launcher knows it.
+    pub connect: Option<String>,
+    /// The Zenoh file to read, if any.
+    pub zenoh_config: Option<PathBuf>,
+    /// The run directory.
+    pub run_dir: PathBuf,
+    /// One recording id for every process of the run.
+    pub recording_id: String,
+    /// `save`, `spawn`, `connect` or `off`.
+    pub rerun: String,
+    /// Images every n-th frame.
+    pub image_every: u64,
+}
+
+/// The argument list of one child: the common flags, then the service's own.
+pub fn child_args(common: &CommonFlags, service: &ServiceSpec) -> Vec<String> {
+    let mut a = vec!["--robot".to_owned(), common.robot.clone()];
+    if let Some(z) = &common.zenoh_config {
+        a.push("--zenoh-config".into());
+        a.push(z.display().to_string());
+    }
+    if let Some(c) = &common.connect {
+        a.push("--connect".into());
+        a.push(c.clone());
+    }
+    a.extend([
+        "--run-dir".to_owned(),
+        common.run_dir.display().to_string(),
+        "--recording-id".to_owned(),
+        common.recording_id.clone(),
+        "--rerun".to_owned(),
+        common.rerun.clone(),
+        "--image-every".to_owned(),
+        common.image_every.to_string(),
+    ]);
+    a.extend(service.args.iter().cloned());
+    a
+}
+
+/// The endpoint a child dials for a router listening on `listen`: a router
+/// on every interface (`0.0.0.0`, `[::]`) is dialled on loopback.
+pub fn dial_endpoint(listen: &str) -> String {
+    for any in ["tcp/0.0.0.0:", "tcp/[::]:"] {
+        if let Some(port) = listen.strip_prefix(any) {
+            return format!("tcp/127.0.0.1:{port}");
+        }
+    }
+    listen.to_owned()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const GOOD: &str = r#"
+    // comment
+    {
+      name: "t",
+      router: "tcp/127.0.0.1:7447",
+      services: [
+        { name: "sim", bin: "asor-sim", args: ["--clock", "lockstep"] },
+        { name: "arm", bin: "asor-arm-bridge", restart: false, ready_timeout_s: 5 },
+        { name: "fake", bin: "./target/fake" },
+      ],
+    }"#;
+
+    fn err(text: &str) -> String {
+        Profile::parse(text, "p.json5").unwrap_err().to_string()
+    }
+
+    #[test]
+    fn parses_a_profile_with_defaults() {
+        let p = Profile::parse(GOOD, "p").unwrap();
+        assert_eq!(p.robot.as_str(), "al5d");
+        assert_eq!(p.router.as_deref(), Some("tcp/127.0.0.1:7447"));
+        assert_eq!(p.services.len(), 3);
+        assert_eq!(p.services[0].args, ["--clock", "lockstep"]);
+        assert!(p.services[0].restart);
+        assert_eq!(p.services[0].ready_timeout.as_secs(), 30);
+        assert!(!p.services[1].restart);
+        assert_eq!(p.services[1].ready_timeout.as_secs(), 5);
+        assert_eq!(p.services[2].bin, Bin::Path("./target/fake".into()));
+        assert_eq!(
+            p.services[0].bin.program(Path::new("/x")),
+            PathBuf::from(format!("/x/asor-sim{}", std::env::consts::EXE_SUFFIX))
+        );
+    }
+
+    #[test]
+    fn refuses_bad_profiles_with_clear_errors() {
+        let e = err(
+            r#"{name: "t", router: "tcp/127.0.0.1:7447", services: [{name: "x", bin: "asor-nope"}]}"#,
+        );
+        assert!(
+            e.contains("unknown bin \"asor-nope\"") && e.contains("asor-motor"),
+            "{e}"
+        );
+        let e = err(
+            r#"{name: "t", router: "tcp/127.0.0.1:7447", services: [{name: "sim", bin: "asor-sim"}, {name: "sim", bin: "asor-sim"}]}"#,
+        );
+        assert!(e.contains("`sim` appears twice"), "{e}");
+        let e = err(
+            r#"{name: "t", router: "udp/127.0.0.1:7447", services: [{name: "sim", bin: "asor-sim"}]}"#,
+        );
+        assert!(e.contains("router") && e.contains("tcp/HOST:PORT"), "{e}");
+        let e = err(
+            r#"{name: "t", router: "tcp/127.0.0.1:99999", services: [{name: "sim", bin: "asor-sim"}]}"#,
+        );
+        assert!(e.contains("port"), "{e}");
+        let e = err(
+            r#"{name: "t", router: "tcp/127.0.0.1", services: [{name: "sim", bin: "asor-sim"}]}"#,
+        );
+        assert!(e.contains("no :PORT"), "{e}");
+        let e = err(r#"{name: "t", router: null, services: [{name: "sim", bin: "asor-sim"}]}"#);
+        assert!(e.contains("no `zenoh_config`"), "{e}");
+        let e = err(
+            r#"{name: "t", router: "tcp/127.0.0.1:7447", services: [{name: "motor", bin: "asor-arm-bridge"}]}"#,
+        );
+        assert!(e.contains("name it `arm`"), "{e}");
+        let e = err(
+            r#"{name: "t", router: "tcp/127.0.0.1:7447", services: [{name: "a/b", bin: "./x"}]}"#,
+        );
+        assert!(e.contains("invalid character"), "{e}");
+        let e = err(
+            r#"{name: "t", router: "tcp/127.0.0.1:7447", services: [{name: "sim", bin: "asor-sim", restrat: true}]}"#,
+        );
+        assert!(e.contains("restrat"), "{e}");
+        let e = err(r#"{name: "t", router: "tcp/127.0.0.1:7447", services: []}"#);
+        assert!(e.contains("empty"), "{e}");
+        let e = err(
+            r#"{name: "t", router: "tcp/127.0.0.1:7447", services: [{name: "sim", bin: "asor-sim", ready_timeout_s: 0}]}"#,
+        );
+        assert!(e.contains("ready_timeout_s"), "{e}");
+        let e = err("{name: ");
+        assert!(e.starts_with("p.json5: "), "{e}");
+    }
+
+    #[test]
+    fn overrides_replace_or_append_flags() {
+        let mut p = Profile::parse(GOOD, "p").unwrap();
+        p.apply_overrides(&[
+            "sim.clock=realtime".into(),
+            "sim.seed=7".into(),
+            "arm.backend=sim".into(),
+        ])
+        .unwrap();
+        assert_eq!(p.services[0].args, ["--clock", "realtime", "--seed", "7"]);
+        assert_eq!(p.services[1].args, ["--backend", "sim"]);
+        let mut a = vec!["--x=1".to_owned()];
+        set_flag(&mut a, "x", "2");
+        assert_eq!(a, ["--x=2"]);
+        assert!(
+            p.apply_overrides(&["nope.x=1".into()])
+                .unwrap_err()
+                .contains("no service `nope`")
+        );
+        assert!(p.apply_overrides(&["sim.x".into()]).is_err());
+        assert!(p.apply_overrides(&["sim.--x=1".into()]).is_err());
+    }
+
+    #[test]
+    fn children_get_the_common_flags_first() {
+        let p = Profile::parse(GOOD, "p").unwrap();
+        let common = CommonFlags {
+            robot: "al5d".into(),
+            connect: Some("tcp/127.0.0.1:7447".into()),
+            zenoh_config: None,
+            run_dir: "runs/x".into(),
+            recording_id: "rec".into(),
+            rerun: "save".into(),
+            image_every: 3,
+        };
+        assert_eq!(
+            child_args(&common, &p.services[0]),
+            [
+                "--robot",
+                "al5d",
+                "--connect",
+                "tcp/127.0.0.1:7447",
+                "--run-dir",
+                "runs/x",
+                "--recording-id",
+                "rec",
+                "--rerun",
+                "save",
+                "--image-every",
+                "3",
+                "--clock",
+                "lockstep"
+            ]
+        );
+        assert_eq!(dial_endpoint("tcp/0.0.0.0:7447"), "tcp/127.0.0.1:7447");
+        assert_eq!(dial_endpoint("tcp/10.0.0.2:7447"), "tcp/10.0.0.2:7447");
+    }
+}

@@ -1,0 +1,245 @@
+//! `asor up` / `down` / `status` against stand-in services
+//! (`asor-fake-service`): real processes, a real router, deadlines.
+
+use asor_tests::{asor, bin, eventually, free_port, run, scratch, wait_with_deadline};
+use rerun::external::re_log_encoding::DecoderApp;
+use rerun::log::{Chunk, LogMsg};
+use std::collections::BTreeSet;
+use std::path::Path;
+use std::process::Stdio;
+use std::time::Duration;
+
+fn write_profile(dir: &Path, services: &[(&str, &[&str], f64)]) -> std::path::PathBuf {
+    let fake = bin("asor-fake-service");
+    let list: Vec<String> = services
+        .iter()
+        .map(|(name, args, ready)| {
+            let mut a: Vec<String> = args.iter().map(|s| (*s).to_owned()).collect();
+            if !a.iter().any(|s| s == "--service") {
+                a.extend(["--service".to_owned(), (*name).to_owned()]);
+            }
+            format!(
+                "{{ name: {name:?}, bin: {:?}, args: {a:?}, ready_timeout_s: {ready} }}",
+                fake.display().to_string()
+            )
+        })
+        .collect();
+    let text = format!(
+        "{{ name: \"test\", robot: \"it{}\", router: \"tcp/127.0.0.1:7447\", services: [{}] }}",
+        std::process::id(),
+        list.join(", ")
+    );
+    let path = dir.join("profile.json5");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+fn entity_paths(rrd: &Path) -> BTreeSet<String> {
+    let reader = std::io::BufReader::new(std::fs::File::open(rrd).unwrap());
+    let mut paths = BTreeSet::new();
+    for msg in DecoderApp::decode_lazy(reader) {
+        if let LogMsg::ArrowMsg(_, arrow) = msg.unwrap() {
+            let chunk = Chunk::from_arrow_msg(&arrow).unwrap();
+            if !chunk.is_static() {
+                paths.insert(chunk.entity_path().to_string());
+            }
+        }
+    }
+    paths
+}
+
+/// Episodes end to end: the driver publishes each task until the stand-in
+/// simulator reports it, prints the table, writes summary.json, passes the
+/// simulator flags on, and merges every service's recording.
+#[test]
+fn up_runs_episodes_and_merges_the_recordings() {
+    let dir = scratch("launch-episodes");
+    let profile = write_profile(&dir, &[("sim", &["--sim"], 20.0), ("arm", &[], 20.0)]);
+    let run_dir = dir.join("run");
+    let router = format!("tcp/127.0.0.1:{}", free_port());
+    let o = run(
+        asor(&[
+            "up",
+            profile.to_str().unwrap(),
+            "--router",
+            &router,
+            "--run-dir",
+            run_dir.to_str().unwrap(),
+            "--episodes",
+            "2",
+            "--task",
+            "pick up the red bowl",
+            "--clutter",
+            "2-3",
+            "--seed",
+            "7",
+        ]),
+        Duration::from_secs(90),
+    );
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr),
+    );
+    assert!(o.status.success(), "stdout: {stdout}\nstderr: {stderr}");
+    assert!(stdout.contains("success 2/2"), "{stdout}");
+    assert!(stdout.contains("over 6 frames"), "{stdout}");
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run_dir.join("summary.json")).unwrap())
+            .unwrap();
+    assert_eq!(summary["successes"], 2);
+    assert_eq!(summary["rows"][1]["seed"], 7);
+    assert_eq!(summary["latency"]["max_ms"], 3.0);
+    let sim_log = std::fs::read_to_string(run_dir.join("logs/sim.log")).unwrap();
+    assert!(
+        sim_log.contains("--clutter 2-3") && sim_log.contains("--seed 7"),
+        "{sim_log}"
+    );
+    assert!(
+        sim_log.contains(&format!("--connect {router}")),
+        "{sim_log}"
+    );
+    let paths = entity_paths(&run_dir.join("pipeline.rrd"));
+    assert!(
+        paths.contains("/fake/sim") && paths.contains("/fake/arm"),
+        "{paths:?}"
+    );
+}
+
+/// A crashing service is restarted; `asor status` sees both; `asor down`
+/// stops the launcher, which kills a child that ignores SIGTERM.
+#[test]
+fn up_restarts_a_crash_and_stops_on_down() {
+    let dir = scratch("launch-down");
+    let marker = dir.join("crashed");
+    let profile = write_profile(
+        &dir,
+        // The flaky one starts last, so its crash (300 ms after its token)
+        // comes after start-up, where exits are restarted, not fatal.
+        &[
+            ("stubborn", &["--ignore-term"], 20.0),
+            ("flaky", &["--crash-once", marker.to_str().unwrap()], 20.0),
+        ],
+    );
+    let run_dir = dir.join("run");
+    let port = free_port();
+    let router = format!("tcp/127.0.0.1:{port}");
+    let robot = format!("it{}", std::process::id());
+    let child = asor(&[
+        "up",
+        profile.to_str().unwrap(),
+        "--router",
+        &router,
+        "--run-dir",
+        run_dir.to_str().unwrap(),
+        "--rerun",
+        "off",
+    ])
+    .stdout(Stdio::piped())
+    .stderr(Stdio::piped())
+    .spawn()
+    .unwrap();
+    let log = run_dir.join("logs/flaky.log");
+    let restarted = eventually(Duration::from_secs(60), || {
+        std::fs::read_to_string(&log).is_ok_and(|t| t.matches("=== asor up: start").count() >= 2)
+    });
+    let status_ok = restarted
+        && eventually(Duration::from_secs(30), || {
+            let o = run(
+                asor(&[
+                    "status",
+                    "--robot",
+                    &robot,
+                    "--connect",
+                    &router,
+                    "--seconds",
+                    "0.5",
+                ]),
+                Duration::from_secs(30),
+            );
+            let t = String::from_utf8_lossy(&o.stdout).to_string();
+            o.status.success()
+                && t.lines()
+                    .any(|l| l.starts_with("flaky") && l.contains(" yes "))
+                && t.lines()
+                    .any(|l| l.starts_with("stubborn") && l.contains(" yes "))
+        });
+    let down = run(
+        asor(&[
+            "down",
+            "--robot",
+            &robot,
+            "--connect",
+            &router,
+            "--wait",
+            "30",
+        ]),
+        Duration::from_secs(60),
+    );
+    let o = wait_with_deadline(child, Duration::from_secs(60));
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(restarted, "no restart; stderr: {stderr}");
+    assert!(status_ok, "status never showed both; stderr: {stderr}");
+    assert!(
+        down.status.success(),
+        "down: {}",
+        String::from_utf8_lossy(&down.stderr)
+    );
+    assert!(o.status.success(), "{stderr}");
+    assert!(stderr.contains("exited; restarting"), "{stderr}");
+    assert!(stderr.contains("killing it"), "{stderr}");
+}
+
+/// A service that never declares its token fails the launch with its log.
+#[test]
+fn up_fails_clearly_when_a_service_is_never_alive() {
+    let dir = scratch("launch-ready");
+    // The stand-in joins as `other`, so `silent` is never alive.
+    let profile = write_profile(&dir, &[("silent", &["--service", "other"], 1.0)]);
+    let router = format!("tcp/127.0.0.1:{}", free_port());
+    let run_dir = dir.join("run");
+    let o = run(
+        asor(&[
+            "up",
+            profile.to_str().unwrap(),
+            "--router",
+            &router,
+            "--run-dir",
+            run_dir.to_str().unwrap(),
+        ]),
+        Duration::from_secs(60),
+    );
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert!(
+        stderr.contains("service `silent` was not alive within 1 s"),
+        "{stderr}"
+    );
+    assert!(
+        stderr.contains("argv: "),
+        "the log's tail is shown: {stderr}"
+    );
+}
+
+/// Bad profiles and flags are refused before anything starts.
+#[test]
+fn up_refuses_a_bad_profile() {
+    let dir = scratch("launch-bad");
+    let p = dir.join("bad.json5");
+    std::fs::write(
+        &p,
+        r#"{ name: "x", router: "tcp/127.0.0.1:7447", services: [{ name: "motor", bin: "asor-motr" }] }"#,
+    )
+    .unwrap();
+    let o = run(asor(&["up", p.to_str().unwrap()]), Duration::from_secs(30));
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert!(stderr.contains("unknown bin \"asor-motr\""), "{stderr}");
+    let shipped =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/profiles/single-host.json5");
+    let o = run(
+        asor(&["up", shipped.to_str().unwrap(), "--set", "nope.x=1"]),
+        Duration::from_secs(30),
+    );
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("no service `nope`"));
+}

@@ -6,5 +6,6 @@ mod crash;
 mod expert;
 mod launch;
 mod learn;
+mod pipeline;
 mod premise;
 mod rrd;

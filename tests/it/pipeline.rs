@@ -13,6 +13,8 @@ use std::process::{Child, Stdio};
 use std::time::{Duration, Instant};
 
 const PROFILE: &str = "deploy/profiles/single-host.json5";
+/// The profile's robot name.
+const ROBOT: &str = "al5d";
 
 fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -29,7 +31,8 @@ struct Up {
 }
 
 impl Up {
-    fn start(name: &str, robot: &str, extra: &[&str]) -> Up {
+    /// Each test has its own router port, so its processes meet only each other.
+    fn start(name: &str, extra: &[&str]) -> Up {
         let run_dir = scratch(name);
         let router = format!("tcp/127.0.0.1:{}", free_port());
         let mut args = vec![
@@ -39,10 +42,7 @@ impl Up {
             &router,
             "--run-dir",
             run_dir.to_str().unwrap(),
-            "--set",
         ];
-        let robot_flag = format!("*.robot={robot}");
-        args.push(&robot_flag);
         args.extend_from_slice(extra);
         let child = asor(&args)
             .current_dir(repo())
@@ -57,10 +57,10 @@ impl Up {
         }
     }
 
-    fn bus(&self, robot: &str) -> RuntimeConfig {
+    fn bus(&self) -> RuntimeConfig {
         RuntimeConfig {
             connect: vec![self.router.clone()],
-            ..RuntimeConfig::loopback(robot)
+            ..RuntimeConfig::loopback(ROBOT)
         }
     }
 
@@ -168,7 +168,6 @@ fn task_msg(episode: u64, task: &str) -> TaskMsg {
 fn episodes_run_through_every_process_and_the_arm_moves_toward_the_target() {
     let up = Up::start(
         "pipeline-episodes",
-        "it-episodes",
         &[
             "--episodes",
             "2",
@@ -188,7 +187,7 @@ fn episodes_run_through_every_process_and_the_arm_moves_toward_the_target() {
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(run_dir.join("summary.json")).unwrap())
             .unwrap();
-    let episodes = summary["episodes"].as_array().expect("episodes in summary");
+    let episodes = summary["rows"].as_array().expect("episode rows in summary");
     assert_eq!(episodes.len(), 2, "{summary}");
     for e in episodes {
         let frames = e["frames"].as_u64().unwrap();
@@ -205,7 +204,10 @@ fn episodes_run_through_every_process_and_the_arm_moves_toward_the_target() {
     let p50 = lat["p50_ms"].as_f64().unwrap();
     let p99 = lat["p99_ms"].as_f64().unwrap();
     assert!(p50 > 0.0 && p99 >= p50, "{lat}");
-    assert!(stdout.contains("p50"), "no latency summary printed:\n{stdout}");
+    assert!(
+        stdout.contains("p50"),
+        "no latency summary printed:\n{stdout}"
+    );
 
     // One recording with every stage's entities.
     let rrd = run_dir.join("pipeline.rrd");
@@ -231,16 +233,26 @@ fn episodes_run_through_every_process_and_the_arm_moves_toward_the_target() {
 /// time, the launcher restarts the motor, and the arm runs again.
 #[test]
 fn a_killed_motor_makes_the_bridge_hold_and_is_restarted() {
-    let robot = "it-kill";
-    let up = Up::start("pipeline-kill", robot, &["--set", "sim.max-seconds=600"]);
+    let up = Up::start("pipeline-kill", &["--set", "sim.max-seconds=600"]);
     let rt = rt();
     rt.block_on(async {
-        let node = within("joining the bus", Duration::from_secs(30), Node::open(&up.bus(robot), "test"))
+        let node = within(
+            "joining the bus",
+            Duration::from_secs(30),
+            Node::open(&up.bus(), "test"),
+        )
+        .await
+        .unwrap();
+        let h = all_up(&node, Duration::from_secs(180)).await;
+        let motor_pid = h["motor"]
+            .extra
+            .iter()
+            .find(|(k, _)| k == "pid")
+            .map(|(_, v)| *v);
+        let tasks = node
+            .publisher(keys::TASK_SPEC, Delivery::Reliable)
             .await
             .unwrap();
-        let h = all_up(&node, Duration::from_secs(180)).await;
-        let motor_pid = h["motor"].extra.iter().find(|(k, _)| k == "pid").map(|(_, v)| *v);
-        let tasks = node.publisher(keys::TASK_SPEC, Delivery::Reliable).await.unwrap();
         let states = node.subscriber(keys::ARM_STATE).await.unwrap();
         // Drive an episode: the task is republished every second, as the driver does.
         let t = task_msg(1, "pick up the red bowl");
@@ -264,11 +276,13 @@ fn a_killed_motor_makes_the_bridge_hold_and_is_restarted() {
         .await;
         let pid = motor_pid.expect("the motor reports its pid in health");
         let killed = Instant::now();
-        assert!(std::process::Command::new("kill")
-            .args(["-KILL", &pid.to_string()])
-            .status()
-            .unwrap()
-            .success());
+        assert!(
+            std::process::Command::new("kill")
+                .args(["-KILL", &pid.to_string()])
+                .status()
+                .unwrap()
+                .success()
+        );
         within("the bridge holds", Duration::from_secs(10), async {
             loop {
                 let s = states.recv().await.unwrap();
@@ -280,19 +294,33 @@ fn a_killed_motor_makes_the_bridge_hold_and_is_restarted() {
         .await;
         let held_after = killed.elapsed();
         // 500 ms watchdog, a 100 ms tick, and the bus: well under 2 s.
-        assert!(held_after < Duration::from_secs(2), "held only after {held_after:?}");
-        within("the motor is restarted and the arm runs again", Duration::from_secs(120), async {
-            loop {
-                let s = states.recv().await.unwrap();
-                if s.watchdog == WatchdogState::Running && s.latency_ns.is_some() {
-                    break;
+        assert!(
+            held_after < Duration::from_secs(2),
+            "held only after {held_after:?}"
+        );
+        within(
+            "the motor is restarted and the arm runs again",
+            Duration::from_secs(120),
+            async {
+                loop {
+                    let s = states.recv().await.unwrap();
+                    if s.watchdog == WatchdogState::Running && s.latency_ns.is_some() {
+                        break;
+                    }
                 }
-            }
-        })
+            },
+        )
         .await;
         let h = health(&node, Duration::from_millis(2500)).await;
-        let new_pid = h["motor"].extra.iter().find(|(k, _)| k == "pid").map(|(_, v)| *v);
-        assert!(new_pid.is_some() && new_pid != Some(pid), "motor pid {new_pid:?} after killing {pid}");
+        let new_pid = h["motor"]
+            .extra
+            .iter()
+            .find(|(k, _)| k == "pid")
+            .map(|(_, v)| *v);
+        assert!(
+            new_pid.is_some() && new_pid != Some(pid),
+            "motor pid {new_pid:?} after killing {pid}"
+        );
         drive.abort();
         node.close().await.unwrap();
     });
@@ -321,7 +349,10 @@ fn encoded_garbage() -> Vec<(&'static str, Vec<u8>)> {
     let mut truncated = encode(&frame);
     truncated.truncate(20);
     vec![
-        ("random bytes", (0..200u32).map(|i| (i * 37 % 251) as u8).collect()),
+        (
+            "random bytes",
+            (0..200u32).map(|i| (i * 37 % 251) as u8).collect(),
+        ),
         ("wrong version", wrong_version),
         ("NaN command", nan_cmd),
         ("NaN latent", nan_latent),
@@ -335,15 +366,18 @@ fn encoded_garbage() -> Vec<(&'static str, Vec<u8>)> {
 /// moves for them.
 #[test]
 fn garbage_on_every_topic_is_dropped_and_counted() {
-    let robot = "it-garbage";
-    let up = Up::start("pipeline-garbage", robot, &[]);
+    let up = Up::start("pipeline-garbage", &[]);
     let rt = rt();
     rt.block_on(async {
-        let node = within("joining the bus", Duration::from_secs(30), Node::open(&up.bus(robot), "test"))
-            .await
-            .unwrap();
+        let node = within(
+            "joining the bus",
+            Duration::from_secs(30),
+            Node::open(&up.bus(), "test"),
+        )
+        .await
+        .unwrap();
         let before = all_up(&node, Duration::from_secs(180)).await;
-        let r = Name::new(robot).unwrap();
+        let r = Name::new(ROBOT).unwrap();
         let topics = [
             keys::SIM_FRAME.at(&r).to_string(),
             keys::CAMERA_FRAME.at(&r).to_string(),
@@ -365,7 +399,15 @@ fn garbage_on_every_topic_is_dropped_and_counted() {
         let serial = node.raw_publisher(keys::arm_serial(&r)).await.unwrap();
         serial.put(b"#0P99999T1\r#x\rhello\r").await.unwrap();
         // Every service that reads one of these topics counts what it dropped.
-        let readers = ["sim", "camera", "augmentor", "attention", "vision", "motor", "arm"];
+        let readers = [
+            "sim",
+            "camera",
+            "augmentor",
+            "attention",
+            "vision",
+            "motor",
+            "arm",
+        ];
         let start = Instant::now();
         let after = loop {
             let h = health(&node, Duration::from_millis(1500)).await;
@@ -380,7 +422,9 @@ fn garbage_on_every_topic_is_dropped_and_counted() {
             assert!(
                 start.elapsed() < Duration::from_secs(30),
                 "not every service counted the garbage: {:?}",
-                h.iter().map(|(k, v)| (k, v.counters.dropped_malformed)).collect::<Vec<_>>()
+                h.iter()
+                    .map(|(k, v)| (k, v.counters.dropped_malformed))
+                    .collect::<Vec<_>>()
             );
         };
         for s in readers {
@@ -390,8 +434,16 @@ fn garbage_on_every_topic_is_dropped_and_counted() {
             );
         }
         let arm = &after["arm"];
-        let executed = arm.extra.iter().find(|(k, _)| k == "executed").map(|(_, v)| *v);
-        assert_eq!(executed.unwrap_or(0), 0, "the arm executed a garbage command");
+        let executed = arm
+            .extra
+            .iter()
+            .find(|(k, _)| k == "executed")
+            .map(|(_, v)| *v);
+        assert_eq!(
+            executed.unwrap_or(0),
+            0,
+            "the arm executed a garbage command"
+        );
         node.close().await.unwrap();
     });
     drop(up);

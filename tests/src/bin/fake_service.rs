@@ -104,6 +104,8 @@ async fn main() -> anyhow::Result<()> {
                         frames: 3,
                         late_frames: 0,
                         seed: args.seed.unwrap_or(0),
+                        start_distance_m: 0.3,
+                        min_distance_m: 0.1,
                     };
                     episodes.put(&ep).await?;
                 }

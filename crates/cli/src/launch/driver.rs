@@ -47,6 +47,10 @@ pub struct EpisodeRow {
     pub late_frames: u64,
     /// The scene seed.
     pub seed: u64,
+    /// Gripper–target distance at the start (m).
+    pub start_distance_m: f64,
+    /// The closest the gripper came to the target (m).
+    pub min_distance_m: f64,
 }
 
 /// The driver's state.
@@ -93,6 +97,8 @@ impl Driver {
                 frames: 0,
                 late_frames: 0,
                 seed: 0,
+                start_distance_m: 0.0,
+                min_distance_m: 0.0,
             });
             self.advance();
             return self.poll(now);
@@ -126,6 +132,8 @@ impl Driver {
             frames: ep.frames,
             late_frames: ep.late_frames,
             seed: ep.seed,
+            start_distance_m: f64::from(ep.start_distance_m),
+            min_distance_m: f64::from(ep.min_distance_m),
         });
         self.advance();
         true
@@ -270,6 +278,8 @@ mod tests {
             frames: 25,
             late_frames: 1,
             seed: 99,
+            start_distance_m: 0.3,
+            min_distance_m: 0.1,
         }
     }
 

@@ -172,7 +172,7 @@ pub fn demo_cmd(a: DemoArgs) -> Result<()> {
         std::fs::remove_dir_all(&a.run_dir)
             .with_context(|| format!("removing {}", a.run_dir.display()))?;
     }
-    let up = UpArgs {
+    let args = UpArgs {
         profile: a.profile,
         run_dir: a.run_dir.clone(),
         router: None,
@@ -188,7 +188,7 @@ pub fn demo_cmd(a: DemoArgs) -> Result<()> {
     };
     let rrd = runtime()?.block_on(async {
         let shutdown = asor_runtime::shutdown_on_signal();
-        up(up, shutdown).await
+        up(args, shutdown).await
     })?;
     match rrd {
         Some(p) => println!(
@@ -258,7 +258,8 @@ pub fn prepare_profile(args: &UpArgs) -> Result<Profile> {
     if let Some(c) = &args.clutter {
         crate::parse_clutter(c)?;
     }
-    match p.service_running("asor-sim") {
+    // The simulator is whatever joins the bus as `sim` (a stand-in in tests).
+    match p.service_named("sim") {
         Some(sim) => {
             for (flag, v) in &passed {
                 if let Some(v) = v {

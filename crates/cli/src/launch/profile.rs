@@ -276,11 +276,9 @@ impl Profile {
         })
     }
 
-    /// The service running `bin`, if any.
-    pub fn service_running(&mut self, bin: &str) -> Option<&mut ServiceSpec> {
-        self.services
-            .iter_mut()
-            .find(|s| s.bin == Bin::Service(bin.to_owned()))
+    /// The service that joins the bus as `name`, if any.
+    pub fn service_named(&mut self, name: &str) -> Option<&mut ServiceSpec> {
+        self.services.iter_mut().find(|s| s.name.as_str() == name)
     }
 
     /// Applies `--set SERVICE.FLAG=VALUE` overrides.

@@ -424,7 +424,7 @@ impl Row {
 
 /// The paths in the order round `r` runs them.
 fn order(r: usize) -> [Path; 2] {
-    if r % 2 == 0 {
+    if r.is_multiple_of(2) {
         [Path::Ours, Path::Raw]
     } else {
         [Path::Raw, Path::Ours]
@@ -532,7 +532,7 @@ fn print_tables(rows: &[Row]) {
 /// One line: how far ours is from raw, at the worst size for each measure.
 fn verdict(rows: &[Row]) -> String {
     use Path::{Ours, Raw};
-    fn worst<'a>(rows: &'a [Row], f: impl Fn(&Row) -> f64, high: bool) -> Option<(f64, &'a Row)> {
+    fn worst(rows: &[Row], f: impl Fn(&Row) -> f64, high: bool) -> Option<(f64, &Row)> {
         let key = |r: &&Row| if high { f(r) } else { -f(r) };
         rows.iter()
             .max_by(|a, b| key(a).total_cmp(&key(b)))

@@ -117,12 +117,15 @@ pub struct DemoArgs {
     /// Episodes.
     #[arg(long, default_value_t = 3)]
     pub episodes: u64,
-    /// The task.
-    #[arg(long, default_value = "pick up the red bowl")]
+    /// The task (the shipped checkpoint's best in clutter: 8/20 in `asor eval`).
+    #[arg(long, default_value = "push the red bowl from left to right")]
     pub task: String,
     /// Distractors beside the target.
     #[arg(long, default_value = "2-3")]
     pub clutter: String,
+    /// Simulated time limit per episode (s).
+    #[arg(long, default_value_t = 30.0)]
+    pub max_seconds: f64,
     /// Scene seed.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -183,7 +186,7 @@ pub fn demo_cmd(a: DemoArgs) -> Result<()> {
         task: a.task,
         clutter: Some(a.clutter),
         seed: Some(a.seed),
-        max_seconds: None,
+        max_seconds: Some(a.max_seconds),
         bin_dir: None,
     };
     let rrd = runtime()?.block_on(async {

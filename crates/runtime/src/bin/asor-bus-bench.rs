@@ -72,6 +72,13 @@ struct Args {
     /// are skipped once it is spent (both paths always get the same rounds).
     #[arg(long, default_value_t = 3.0)]
     budget_s: f64,
+    /// The launch profile of the end-to-end run (the real processes with the
+    /// shipped CPU checkpoint); `none` skips it. Run from the repository root.
+    #[arg(long, default_value = "deploy/profiles/single-host.json5")]
+    e2e_profile: String,
+    /// Episodes of the end-to-end run.
+    #[arg(long, default_value_t = 3)]
+    e2e_episodes: u32,
 }
 
 /// An image size in pixels.
@@ -590,10 +597,73 @@ async fn run(a: &Args) -> Res<()> {
     }
     print_tables(&rows);
     println!("\n{}", verdict(&rows));
-    println!("load average at end: {}", loadavg());
     drop(bus);
     tx.close().await?;
     rx.close().await?;
+    if a.e2e_profile != "none" {
+        e2e(a)?;
+    }
+    println!("load average at end: {}", loadavg());
+    Ok(())
+}
+
+/// The end-to-end camera → command latency: `asor up` (the `asor` binary
+/// beside this one) runs the profile's real processes on a private router
+/// for a few episodes; the arm bridge measured every frame's capture →
+/// command latency, and the launcher's `summary.json` holds the percentiles.
+fn e2e(a: &Args) -> Res<()> {
+    let exe = std::env::current_exe()?;
+    let asor = exe.with_file_name(format!("asor{}", std::env::consts::EXE_SUFFIX));
+    if !asor.is_file() {
+        return Err(format!(
+            "{} is not built (cargo build --release --workspace)",
+            asor.display()
+        )
+        .into());
+    }
+    let run_dir = std::env::temp_dir().join(format!("asor-bus-bench-e2e-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&run_dir);
+    let router = format!("tcp/127.0.0.1:{}", free_port()?);
+    let episodes = a.e2e_episodes.to_string();
+    println!(
+        "\nend to end: asor up {} --episodes {episodes} (push the red bowl, clutter 2-3, lockstep, CPU checkpoint) ...",
+        a.e2e_profile
+    );
+    let out = std::process::Command::new(&asor)
+        .args(["up", &a.e2e_profile, "--router", &router, "--run-dir"])
+        .arg(&run_dir)
+        .args([
+            "--episodes",
+            &episodes,
+            "--task",
+            "push the red bowl from left to right",
+            "--clutter",
+            "2-3",
+            "--seed",
+            "1",
+            "--max-seconds",
+            "12",
+            "--rerun",
+            "off",
+        ])
+        .env("RUST_LOG", "warn")
+        .output()?;
+    if !out.status.success() {
+        return Err(format!("asor up failed: {}", String::from_utf8_lossy(&out.stderr)).into());
+    }
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run_dir.join("summary.json"))?)?;
+    let l = &summary["latency"];
+    println!(
+        "camera capture -> arm command, {} frames, 7 processes on loopback: p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms ({} of {} episodes succeeded)",
+        l["frames"],
+        l["p50_ms"].as_f64().unwrap_or(f64::NAN),
+        l["p99_ms"].as_f64().unwrap_or(f64::NAN),
+        l["max_ms"].as_f64().unwrap_or(f64::NAN),
+        summary["successes"],
+        summary["episodes"]
+    );
+    let _ = std::fs::remove_dir_all(&run_dir);
     Ok(())
 }
 

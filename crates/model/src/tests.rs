@@ -180,11 +180,41 @@ fn gradients_reach_every_trainable_variable() {
     }
 }
 
+/// Redraws every weight from a fixed seed (candle's CPU generator cannot be
+/// seeded, and a test on its draws would be flaky).
+fn seed_weights(vm: &VarMap, seed: u64) {
+    let data = vm.data().lock().unwrap();
+    let mut names: Vec<&String> = data.keys().filter(|k| k.ends_with("weight")).collect();
+    names.sort();
+    let mut state = seed | 1;
+    let mut uniform = move || {
+        // xorshift64*, then the top 24 bits as a float in (0, 1).
+        state ^= state >> 12;
+        state ^= state << 25;
+        state ^= state >> 27;
+        ((state.wrapping_mul(0x2545_f491_4f6c_dd1d) >> 40) as f32 + 0.5) / (1u64 << 24) as f32
+    };
+    for name in names {
+        let var = &data[name];
+        let v: Vec<f32> = (0..var.elem_count())
+            .map(|_| {
+                let (u1, u2) = (uniform(), uniform());
+                (-2.0 * u1.ln()).sqrt()
+                    * (std::f32::consts::TAU * u2).cos()
+                    * crate::layers::INIT_STD as f32
+            })
+            .collect();
+        var.set(&Tensor::from_vec(v, var.shape(), var.device()).unwrap())
+            .unwrap();
+    }
+}
+
 #[test]
 fn overfitting_a_handful_of_frames_lowers_the_loss() {
     let dev = Device::Cpu;
     let cfg = ModelConfig::tiny(Method::AsorEa);
     let (vm, model) = checkpoint::trainable(&cfg, None, &dev).unwrap();
+    seed_weights(&vm, 7);
     let b = batch(&cfg, 2, 5);
     let vars: Vec<Var> = trainable_vars(&vm, false)
         .into_iter()

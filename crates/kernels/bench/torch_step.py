@@ -335,6 +335,84 @@ class Asor:
         return loss_net, rec
 
 
+def layer_list(net):
+    """The convolutions of `net` ('vae', 'vae64', 'ea'), as asor-kernels-bench --layers
+    lists them: (runs per step, kind, n, c_in, c_out, k, s, p, input size, input needs grad)."""
+    out = []
+
+    def conv(n, ci, co, k, s, p, h, dx=True, t=1):
+        out.append((t, "conv", n, ci, co, k, s, p, h, dx))
+
+    def deconv(n, ci, co, k, s, p, h, t=1):
+        out.append((t, "deconv", n, ci, co, k, s, p, h, True))
+
+    if net in ("vae", "vae64"):
+        w = 32 if net == "vae" else 64
+        ch = [3, w, 2 * w, 4 * w, 8 * w]
+        for i in range(4):
+            conv(32, ch[i], ch[i + 1], 4, 2, 1, 64 >> i, dx=i > 0)
+        for i in range(4):
+            deconv(32, ch[4 - i], ch[3 - i], 4, 2, 1, 4 << i)
+        return out
+    n, nd, w = 40, 56, 32
+    for dx1 in (False, True):
+        conv(n, 3, w, 3, 2, 1, 64, dx1)
+        conv(n, w, w, 3, 1, 1, 32)
+        conv(n, w, 2 * w, 3, 2, 1, 32)
+        conv(n, 2 * w, 2 * w, 3, 1, 1, 16, t=2)
+        conv(n, 2 * w, 4 * w, 3, 2, 1, 16)
+        conv(n, 4 * w, 4 * w, 3, 1, 1, 8, t=2)
+    conv(n, 4 * w, 8 * w, 3, 1, 1, 8)
+    conv(n, 4 * w, 8 * w, 3, 2, 1, 8)
+    deconv(n, 8 * w, 4 * w, 2, 2, 0, 4)
+    deconv(n, 4 * w, 4 * w, 3, 1, 1, 8, t=2)
+    deconv(n, 4 * w, 2 * w, 2, 2, 0, 8)
+    deconv(n, 2 * w, 2 * w, 3, 1, 1, 16, t=2)
+    deconv(n, 2 * w, w, 2, 2, 0, 16)
+    deconv(n, w, w, 3, 1, 1, 32)
+    deconv(n, w, 6, 2, 2, 0, 32)
+    conv(nd, 6, w, 4, 2, 1, 64, t=2)
+    conv(nd, w, 2 * w, 4, 2, 1, 32, t=2)
+    conv(nd, 2 * w, 2 * w, 3, 1, 1, 16, t=4)
+    conv(nd, 2 * w, 4 * w, 4, 2, 1, 16, t=2)
+    conv(nd, 4 * w, 4 * w, 3, 1, 1, 8, t=4)
+    conv(nd, 4 * w, 8 * w, 4, 2, 1, 8, t=2)
+    return out
+
+
+def layers(net, runs):
+    """Per-layer forward and forward + backward times (ms, medians), like asor-kernels-bench --layers."""
+    print(f"== per-layer times, {net} (median of {runs}, ms; xN = runs per step)")
+    tot = [0.0, 0.0]
+    for t, kind, n, ci, co, k, s, p, h, dx in layer_list(net):
+        x = torch.randn(n, ci, h, h, requires_grad=dx)
+        if kind == "conv":
+            w = torch.randn(co, ci, k, k, requires_grad=True)
+            fn = lambda: F.conv2d(x, w, b, s, p)  # noqa: E731
+        else:
+            w = torch.randn(ci, co, k, k, requires_grad=True)
+            fn = lambda: F.conv_transpose2d(x, w, b, s, p)  # noqa: E731
+        b = torch.randn(co, requires_grad=True)
+        g = torch.randn_like(fn())
+
+        def fb():
+            fn().backward(g)
+
+        med = []
+        for f in (fn, fb):
+            f()
+            ts = []
+            for _ in range(runs):
+                a = time.perf_counter()
+                f()
+                ts.append(time.perf_counter() - a)
+            med.append(statistics.median(ts) * 1e3)
+        tot[0] += t * med[0]
+        tot[1] += t * med[1]
+        print(f"   {kind:<6} {ci:>4}->{co:<4} k{k}s{s}p{p} n{n} in {h:>3} x{t}  fwd {med[0]:7.2f}  fwd+bwd {med[1]:7.2f}")
+    print(f"   total (x runs per step) fwd {tot[0]:.1f}  fwd+bwd {tot[1]:.1f}")
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--net", default="vae")
@@ -343,11 +421,15 @@ def main():
     ap.add_argument("--per-stream", type=int, default=8)
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--layers", action="store_true", help="time each convolution of --net on its own")
     ap.add_argument("--serve", action="store_true", help="after a warm-up step, print READY and run one timed step per 'step' line on stdin")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
     print(f"# torch {torch.__version__}, {torch.get_num_threads()} threads")
+    if a.layers:
+        layers(a.net if a.net != "vae" or a.width == 32 else "vae64", a.runs)
+        return
     if a.net == "vae":
         net = Vae(a.width)
         x = torch.rand(a.batch, 3, 64, 64) * 2 - 1

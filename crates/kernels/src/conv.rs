@@ -6,7 +6,7 @@ use candle_core::{
 };
 
 use crate::KernelError;
-use crate::cpu::{self, Geom};
+use crate::cpu::{self, Act, Geom};
 
 /// Hyper-parameters of a 2-D (transposed) convolution; square kernels, the
 /// same value on both axes, one group — what candle's own ops take.
@@ -157,8 +157,8 @@ fn wrap<T>(r: std::result::Result<T, KernelError>) -> Result<T> {
 struct ConvOp {
     kind: Kind,
     cfg: ConvCfg,
-    /// Slope of a fused leaky ReLU (0 = ReLU), if any.
-    act: Option<f32>,
+    /// A fused activation, if any.
+    act: Option<Act>,
 }
 
 impl ConvOp {
@@ -215,12 +215,14 @@ impl ConvOp {
     /// is neither a variable nor computed from one, e.g. the network's input
     /// image) is skipped, as PyTorch does. Both come from one op so they
     /// share the transposed gradient and the column matrix.
-    /// The gradient before the fused activation: `grad ⊙ act'(res)`; the
-    /// sign of the output equals the sign of the pre-activation for slope ≥ 0.
+    /// The gradient before the fused activation: `grad ⊙ act'(res)`, from
+    /// the op's output `res`. For a leaky ReLU (slope ≥ 0) the output has the
+    /// pre-activation's sign; tanh′ = 1 − tanh².
     fn pre_act_grad(&self, res: &Tensor, grad: &Tensor) -> Result<Tensor> {
         let grad = grad.contiguous()?;
         match self.act {
-            Some(a) => res.apply_op2_no_bwd(&grad, &crate::ops::LeakyReluBwd(a)),
+            Some(Act::Leaky(a)) => res.apply_op2_no_bwd(&grad, &crate::ops::LeakyReluBwd(a)),
+            Some(Act::Tanh) => res.apply_op2_no_bwd(&grad, &crate::ops::TanhBwd),
             None => Ok(grad),
         }
     }
@@ -348,8 +350,14 @@ impl CustomOp3 for BwdOp {
             Kind::Conv => wrap(cpu::conv_bwd(g, x, dy, w, self.need_dx, self.need_dw)),
             Kind::ConvT => wrap(cpu::conv_t_bwd(g, dy, x, w, self.need_dx, self.need_dw)),
         })?;
-        let mut out = dx.unwrap_or_default();
-        out.extend(dw.unwrap_or_default());
+        // dx comes with room for dw (no re-allocation and copy of dx).
+        let out = match (dx, dw) {
+            (Some(mut dx), Some(dw)) => {
+                dx.extend_from_slice(&dw);
+                dx
+            }
+            (dx, dw) => dx.or(dw).unwrap_or_default(),
+        };
         let n = out.len();
         Ok((CpuStorage::F32(out), Shape::from(n)))
     }
@@ -397,13 +405,28 @@ pub fn conv2d_act(
     cfg: ConvCfg,
     act: Option<f64>,
 ) -> Result<Tensor> {
+    conv2d_with(x, w, b, cfg, act.map(|a| Act::Leaky(a as f32)))
+}
+
+/// `tanh(conv2d(x, w, b))` as one fused op.
+pub fn conv2d_tanh(x: &Tensor, w: &Tensor, b: Option<&Tensor>, cfg: ConvCfg) -> Result<Tensor> {
+    conv2d_with(x, w, b, cfg, Some(Act::Tanh))
+}
+
+fn conv2d_with(
+    x: &Tensor,
+    w: &Tensor,
+    b: Option<&Tensor>,
+    cfg: ConvCfg,
+    act: Option<Act>,
+) -> Result<Tensor> {
     let mut all = vec![x, w];
     all.extend(b);
     if fast_path(&all) {
         let op = ConvOp {
             kind: Kind::Conv,
             cfg,
-            act: act.map(|a| a as f32),
+            act,
         };
         let (x, w) = (x.contiguous()?, w.contiguous()?);
         return match b {
@@ -416,9 +439,15 @@ pub fn conv2d_act(
         Some(b) => y.broadcast_add(&b.reshape((1, b.elem_count(), 1, 1))?)?,
         None => y,
     };
+    reference_act(&y, act)
+}
+
+/// The activation with candle's own ops (the non-fused path).
+fn reference_act(y: &Tensor, act: Option<Act>) -> Result<Tensor> {
     match act {
-        Some(a) => crate::leaky_relu(&y, a),
-        None => Ok(y),
+        Some(Act::Leaky(a)) => crate::leaky_relu(y, a as f64),
+        Some(Act::Tanh) => y.tanh(),
+        None => Ok(y.clone()),
     }
 }
 
@@ -443,13 +472,33 @@ pub fn conv_transpose2d_act(
     cfg: ConvCfg,
     act: Option<f64>,
 ) -> Result<Tensor> {
+    conv_transpose2d_with(x, w, b, cfg, act.map(|a| Act::Leaky(a as f32)))
+}
+
+/// `tanh(conv_transpose2d(x, w, b))` as one fused op.
+pub fn conv_transpose2d_tanh(
+    x: &Tensor,
+    w: &Tensor,
+    b: Option<&Tensor>,
+    cfg: ConvCfg,
+) -> Result<Tensor> {
+    conv_transpose2d_with(x, w, b, cfg, Some(Act::Tanh))
+}
+
+fn conv_transpose2d_with(
+    x: &Tensor,
+    w: &Tensor,
+    b: Option<&Tensor>,
+    cfg: ConvCfg,
+    act: Option<Act>,
+) -> Result<Tensor> {
     let mut all = vec![x, w];
     all.extend(b);
     if fast_path(&all) {
         let op = ConvOp {
             kind: Kind::ConvT,
             cfg,
-            act: act.map(|a| a as f32),
+            act,
         };
         let (x, w) = (x.contiguous()?, w.contiguous()?);
         return match b {
@@ -462,10 +511,7 @@ pub fn conv_transpose2d_act(
         Some(b) => y.broadcast_add(&b.reshape((1, b.elem_count(), 1, 1))?)?,
         None => y,
     };
-    match act {
-        Some(a) => crate::leaky_relu(&y, a),
-        None => Ok(y),
-    }
+    reference_act(&y, act)
 }
 
 /// A convolution layer with candle_nn's parameter names, layout and
@@ -519,6 +565,10 @@ impl Conv2d {
     /// `leaky_relu(self.forward(x), slope)` as one fused op (`slope` 0 = ReLU).
     pub fn forward_act(&self, x: &Tensor, slope: f64) -> Result<Tensor> {
         conv2d_act(x, &self.weight, self.bias.as_ref(), self.cfg, Some(slope))
+    }
+    /// `tanh(self.forward(x))` as one fused op.
+    pub fn forward_tanh(&self, x: &Tensor) -> Result<Tensor> {
+        conv2d_tanh(x, &self.weight, self.bias.as_ref(), self.cfg)
     }
 }
 
@@ -596,6 +646,10 @@ impl ConvTranspose2d {
     /// `leaky_relu(self.forward(x), slope)` as one fused op (`slope` 0 = ReLU).
     pub fn forward_act(&self, x: &Tensor, slope: f64) -> Result<Tensor> {
         conv_transpose2d_act(x, &self.weight, self.bias.as_ref(), self.cfg, Some(slope))
+    }
+    /// `tanh(self.forward(x))` as one fused op.
+    pub fn forward_tanh(&self, x: &Tensor) -> Result<Tensor> {
+        conv_transpose2d_tanh(x, &self.weight, self.bias.as_ref(), self.cfg)
     }
 }
 

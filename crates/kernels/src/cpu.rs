@@ -171,11 +171,39 @@ impl Scratch {
 impl Drop for Scratch {
     fn drop(&mut self) {
         let mut pool = POOL.lock().unwrap_or_else(|e| e.into_inner());
-        // Keep a handful of buffers: enough for the two live at once per call.
-        if pool.len() < 8 {
-            pool.push(std::mem::take(&mut self.0));
+        let buf = std::mem::take(&mut self.0);
+        // Enough buffers for every one live at once in a pass on each
+        // thread (column matrix, transposed gradient, partial weight
+        // gradient, col2im plane); when full, the smallest one goes, so the
+        // large sizes a network needs stay pooled instead of being
+        // re-allocated (and zeroed) on every call.
+        if pool.len() < POOL_BUFFERS {
+            pool.push(buf);
+        } else if let Some((i, _)) = pool
+            .iter()
+            .enumerate()
+            .min_by_key(|(_, b)| b.len())
+            .filter(|(_, b)| b.len() < buf.len())
+        {
+            pool[i] = buf;
         }
     }
+}
+
+/// Buffers kept in the scratch pool.
+const POOL_BUFFERS: usize = 16;
+
+/// A zeroed buffer of `len` elements with room for `extra` more. Large ones
+/// are zeroed by the worker threads (the caller is the one thread driving
+/// candle's graph; a serial multi-MB memset there left the other cores idle).
+pub(crate) fn zeroed(len: usize, extra: usize) -> Vec<f32> {
+    let mut v = Vec::with_capacity(len + extra);
+    if len < 1 << 16 {
+        v.resize(len, 0.0);
+    } else {
+        v.par_extend(rayon::iter::repeat_n(0f32, len).with_min_len(1 << 14));
+    }
+    v
 }
 
 /// Kernel worker count: the crate's knob, at least 1.
@@ -550,6 +578,26 @@ fn sub(g: &Geom, n: usize) -> Geom {
     Geom { n, ..*g }
 }
 
+/// An activation fused into a convolution, applied to its output in place
+/// while the output is still in cache.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Act {
+    /// Leaky ReLU with this slope (0 is ReLU).
+    Leaky(f32),
+    /// Hyperbolic tangent.
+    Tanh,
+}
+
+impl Act {
+    /// Applies the activation to `x` in place.
+    pub fn apply(self, x: &mut [f32]) {
+        match self {
+            Act::Leaky(a) => leaky_relu_inplace(x, a),
+            Act::Tanh => x.iter_mut().for_each(|v| *v = v.tanh()),
+        }
+    }
+}
+
 /// Leaky ReLU in place (`slope` 0 is ReLU).
 pub fn leaky_relu_inplace(x: &mut [f32], slope: f32) {
     crate::ops::simd(
@@ -577,21 +625,21 @@ pub fn conv_fwd(
     conv_fwd_act(g, img, w, bias, None)
 }
 
-/// [`conv_fwd`] followed by a leaky ReLU of slope `act` (if given), applied
-/// to each group's output while it is still in cache.
+/// [`conv_fwd`] followed by the activation `act` (if given), applied to each
+/// group's output while it is still in cache.
 pub fn conv_fwd_act(
     g: &Geom,
     img: &[f32],
     w: &[f32],
     bias: Option<&[f32]>,
-    act: Option<f32>,
+    act: Option<Act>,
 ) -> Result<Vec<f32>, KernelError> {
     check(img.len(), g.image_len(), "conv image")?;
     check(w.len(), g.weight_len(), "conv weight")?;
     let plan = Plan::new(g);
     let (k, p) = (g.k(), g.p());
     let (isz, osz) = (g.c * g.h * g.w, g.o * p);
-    let mut out = vec![0f32; g.out_len()];
+    let mut out = zeroed(g.out_len(), 0);
     out.par_chunks_mut(plan.gs * osz)
         .zip(img.par_chunks(plan.gs * isz))
         .try_for_each(|(o, x)| {
@@ -637,7 +685,7 @@ pub fn conv_fwd_act(
                 profile::time(3, || cnp_to_ncp(sg.n, g.o, p, tmp, bias, o));
             }
             if let Some(a) = act {
-                profile::time(5, || leaky_relu_inplace(o, a));
+                profile::time(5, || a.apply(o));
             }
             Ok(())
         })?;
@@ -703,20 +751,32 @@ pub fn conv_bwd_data(
     conv_bwd_data_act(g, dout, w, bias, None)
 }
 
-/// [`conv_bwd_data`] followed by a leaky ReLU of slope `act` (if given):
-/// the fused transposed-convolution forward.
+/// [`conv_bwd_data`] followed by the activation `act` (if given): the fused
+/// transposed-convolution forward.
 pub fn conv_bwd_data_act(
     g: &Geom,
     dout: &[f32],
     w: &[f32],
     bias: Option<&[f32]>,
-    act: Option<f32>,
+    act: Option<Act>,
+) -> Result<Vec<f32>, KernelError> {
+    bwd_data(g, dout, w, bias, act, 0)
+}
+
+/// [`conv_bwd_data_act`] into a buffer with room for `extra` more elements.
+fn bwd_data(
+    g: &Geom,
+    dout: &[f32],
+    w: &[f32],
+    bias: Option<&[f32]>,
+    act: Option<Act>,
+    extra: usize,
 ) -> Result<Vec<f32>, KernelError> {
     check(dout.len(), g.out_len(), "conv output grad")?;
     check(w.len(), g.weight_len(), "conv weight")?;
     let plan = Plan::new(g);
     let (isz, osz) = (g.c * g.h * g.w, g.o * g.p());
-    let mut img = vec![0f32; g.image_len()];
+    let mut img = zeroed(g.image_len(), extra);
     img.par_chunks_mut(plan.gs * isz)
         .zip(dout.par_chunks(plan.gs * osz))
         .try_for_each(|(x, d)| {
@@ -726,7 +786,7 @@ pub fn conv_bwd_data_act(
                 profile::time(4, || add_bias(g.c, g.h * g.w, b, x));
             }
             if let Some(a) = act {
-                profile::time(5, || leaky_relu_inplace(x, a));
+                profile::time(5, || a.apply(x));
             }
             Ok(())
         })?;
@@ -772,15 +832,67 @@ fn bwd_weight_group(
     )
 }
 
-/// `[k, o]` → `[o, k]`.
-fn transpose_ko(k: usize, o: usize, src: &[f32]) -> Vec<f32> {
+/// `dw[o, k] = Σ_parts part[k, o]`: sums the per-run partial weight
+/// gradients (each `[k, o]`) and transposes, in one pass, in parallel over
+/// rows of `dw`, tiled so both sides stay in cache.
+fn reduce_transpose_ko(k: usize, o: usize, parts: &[Scratch]) -> Vec<f32> {
+    const T: usize = 16;
     let mut dst = vec![0f32; k * o];
-    for (oi, row) in dst.chunks_exact_mut(k).enumerate() {
-        for (ki, v) in row.iter_mut().enumerate() {
-            *v = src[ki * o + oi];
-        }
+    if parts.is_empty() {
+        return dst;
     }
+    dst.par_chunks_mut(T * k)
+        .enumerate()
+        .for_each(|(ob, rows)| {
+            let o0 = ob * T;
+            let on = rows.len() / k;
+            for k0 in (0..k).step_by(T) {
+                let kn = T.min(k - k0);
+                for (pi, part) in parts.iter().enumerate() {
+                    let src = &part.0[..k * o];
+                    for ki in k0..k0 + kn {
+                        let s = &src[ki * o + o0..ki * o + o0 + on];
+                        for (oi, &v) in s.iter().enumerate() {
+                            let d = &mut rows[oi * k + ki];
+                            *d = if pi == 0 { v } else { *d + v };
+                        }
+                    }
+                }
+            }
+        });
     dst
+}
+
+/// Splits `groups` into `threads()` contiguous runs (fewer if there are
+/// fewer groups): each run is one thread's share of a weight-gradient pass.
+fn runs(groups: usize) -> Vec<std::ops::Range<usize>> {
+    let t = threads().min(groups).max(1);
+    (0..t)
+        .map(|r| r * groups / t..(r + 1) * groups / t)
+        .collect()
+}
+
+/// Runs `f(run, piece, acc)` for each run in parallel, each accumulating into
+/// its own pooled `[k, o]` partial weight gradient of `wlen` elements (which
+/// `f` must overwrite on its first group); returns the partials.
+fn weight_partials<P, F>(
+    runs: Vec<std::ops::Range<usize>>,
+    pieces: Vec<P>,
+    wlen: usize,
+    f: F,
+) -> Result<Vec<Scratch>, KernelError>
+where
+    P: Send,
+    F: Fn(std::ops::Range<usize>, P, &mut [f32]) -> Result<(), KernelError> + Sync,
+{
+    runs.into_par_iter()
+        .zip(pieces)
+        .map(|(run, piece)| {
+            let mut acc = Scratch::take(wlen);
+            f(run, piece, &mut acc.0[..wlen])?;
+            Ok(acc)
+        })
+        .collect()
 }
 
 /// The group's column matrix: the image itself for a one-sample pointwise
@@ -793,18 +905,6 @@ fn group_col<'a>(sg: &Geom, x: &'a [f32], buf: &'a mut Scratch) -> &'a [f32] {
     let c = &mut buf.0[..len];
     profile::time(0, || im2col(sg, x, c));
     c
-}
-
-/// Sums per-thread partial weight gradients.
-fn reduce_dw(parts: Vec<Vec<f32>>, len: usize) -> Vec<f32> {
-    let mut it = parts.into_iter();
-    let mut acc = it.next().unwrap_or_else(|| vec![0f32; len]);
-    for p in it {
-        for (a, b) in acc.iter_mut().zip(&p) {
-            *a += *b;
-        }
-    }
-    acc
 }
 
 /// Weight gradient `[o, c, kh, kw]` of [`conv_fwd`] given the image and the output gradient.
@@ -832,28 +932,35 @@ pub fn conv_bwd(
     check(w.len(), g.weight_len(), "conv weight")?;
     let plan = Plan::for_weight(g);
     let (isz, osz, wlen) = (g.c * g.h * g.w, g.o * g.p(), g.weight_len());
+    // Room for the weight gradient, which the caller appends.
     let dimg = if need_dimg {
-        Some(conv_bwd_data(g, dout, w, None)?)
+        Some(bwd_data(
+            g,
+            dout,
+            w,
+            None,
+            None,
+            if need_dw { wlen } else { 0 },
+        )?)
     } else {
         None
     };
     let dw = if need_dw {
-        let parts: Vec<Vec<f32>> = img
-            .par_chunks(plan.gs * isz)
-            .zip(dout.par_chunks(plan.gs * osz))
-            .try_fold(
-                || (vec![0f32; wlen], false),
-                |(mut acc, started), (x, d)| {
-                    let sg = sub(g, d.len() / osz);
-                    let mut buf = Scratch::take(sg.k() * sg.np());
-                    let col = group_col(&sg, x, &mut buf);
-                    bwd_weight_group(&sg, col, d, &mut acc, started, plan.gemm_threads)?;
-                    Ok::<_, KernelError>((acc, true))
-                },
-            )
-            .map(|r| r.map(|(a, _)| a))
-            .collect::<Result<_, _>>()?;
-        Some(transpose_ko(g.k(), g.o, &reduce_dw(parts, wlen)))
+        let (gsz_i, gsz_o) = (plan.gs * isz, plan.gs * osz);
+        let runs = runs(g.n.div_ceil(plan.gs));
+        let pieces = vec![(); runs.len()];
+        let parts = weight_partials(runs, pieces, wlen, |run, (), acc| {
+            for (i, gi) in run.enumerate() {
+                let x = &img[gi * gsz_i..((gi + 1) * gsz_i).min(img.len())];
+                let d = &dout[gi * gsz_o..((gi + 1) * gsz_o).min(dout.len())];
+                let sg = sub(g, d.len() / osz);
+                let mut buf = Scratch::take(sg.k() * sg.np());
+                let col = group_col(&sg, x, &mut buf);
+                bwd_weight_group(&sg, col, d, acc, i > 0, plan.gemm_threads)?;
+            }
+            Ok(())
+        })?;
+        Some(profile::time(3, || reduce_transpose_ko(g.k(), g.o, &parts)))
     } else {
         None
     };
@@ -882,81 +989,80 @@ pub fn conv_t_bwd(
     };
     let (k, p) = (g.k(), g.p());
     let (isz, osz, wlen) = (g.c * g.h * g.w, g.o * p, g.weight_len());
+    let (gsz_i, gsz_o) = (plan.gs * isz, plan.gs * osz);
+    let runs = runs(g.n.div_ceil(plan.gs));
     let mut dx = if need_dx {
-        vec![0f32; g.out_len()]
+        zeroed(g.out_len(), if need_dw { wlen } else { 0 })
     } else {
         Vec::new()
     };
-    let dx_chunks: Vec<&mut [f32]> = if need_dx {
-        dx.chunks_mut(plan.gs * osz).collect()
-    } else {
-        Vec::new()
-    };
-    let groups: Vec<(usize, &[f32], &[f32])> = dimg
-        .chunks(plan.gs * isz)
-        .zip(x.chunks(plan.gs * osz))
-        .enumerate()
-        .map(|(i, (a, b))| (i, a, b))
-        .collect();
-    let mut dx_slots: Vec<Option<&mut [f32]>> = dx_chunks.into_iter().map(Some).collect();
-    dx_slots.resize_with(groups.len(), || None);
-    let parts: Vec<Vec<f32>> = groups
-        .into_par_iter()
-        .zip(dx_slots.into_par_iter())
-        .try_fold(
-            || (Vec::new(), false),
-            |(mut acc, started): (Vec<f32>, bool), ((_, di, xg), dxg)| {
+    // Each run's slice of dx (empty when dx is not wanted).
+    let mut pieces: Vec<&mut [f32]> = Vec::with_capacity(runs.len());
+    let mut rest: &mut [f32] = &mut dx;
+    for r in &runs {
+        let len = if need_dx {
+            (r.end * gsz_o).min(g.out_len()) - r.start * gsz_o
+        } else {
+            0
+        };
+        let (head, tail) = rest.split_at_mut(len);
+        pieces.push(head);
+        rest = tail;
+    }
+    let parts = weight_partials(
+        runs,
+        pieces,
+        if need_dw { wlen } else { 0 },
+        |run, dxr, acc| {
+            let start = run.start;
+            for (i, gi) in run.enumerate() {
+                let di = &dimg[gi * gsz_i..((gi + 1) * gsz_i).min(dimg.len())];
+                let xg = &x[gi * gsz_o..((gi + 1) * gsz_o).min(x.len())];
                 let sg = sub(g, xg.len() / osz);
                 let np = sg.np();
                 let mut buf = Scratch::take(k * np);
                 let col = group_col(&sg, di, &mut buf);
                 if need_dw {
-                    if acc.is_empty() {
-                        acc = vec![0f32; wlen];
-                    }
-                    bwd_weight_group(&sg, col, xg, &mut acc, started, plan.gemm_threads)?;
+                    bwd_weight_group(&sg, col, xg, acc, i > 0, plan.gemm_threads)?;
                 }
-                if let Some(o) = dxg {
-                    if sg.n == 1 {
-                        sgemm(
-                            g.o,
-                            p,
-                            k,
-                            o,
-                            p,
-                            false,
-                            MatRef::rows(w, k),
-                            MatRef::rows(col, p),
-                            plan.gemm_threads,
-                        )?;
-                    } else {
-                        let mut tmp_buf = Scratch::take(g.o * np);
-                        let tmp = &mut tmp_buf.0[..g.o * np];
-                        sgemm(
-                            g.o,
-                            np,
-                            k,
-                            tmp,
-                            np,
-                            false,
-                            MatRef::rows(w, k),
-                            MatRef::rows(col, np),
-                            plan.gemm_threads,
-                        )?;
-                        profile::time(3, || cnp_to_ncp(sg.n, g.o, p, tmp, None, o));
-                    }
+                if !need_dx {
+                    continue;
                 }
-                Ok::<_, KernelError>((acc, need_dw))
-            },
-        )
-        .map(|r| r.map(|(a, _)| a))
-        .collect::<Result<_, _>>()?;
+                let o = &mut dxr[(gi - start) * gsz_o..(gi - start) * gsz_o + xg.len()];
+                if sg.n == 1 {
+                    sgemm(
+                        g.o,
+                        p,
+                        k,
+                        o,
+                        p,
+                        false,
+                        MatRef::rows(w, k),
+                        MatRef::rows(col, p),
+                        plan.gemm_threads,
+                    )?;
+                } else {
+                    let mut tmp_buf = Scratch::take(g.o * np);
+                    let tmp = &mut tmp_buf.0[..g.o * np];
+                    sgemm(
+                        g.o,
+                        np,
+                        k,
+                        tmp,
+                        np,
+                        false,
+                        MatRef::rows(w, k),
+                        MatRef::rows(col, np),
+                        plan.gemm_threads,
+                    )?;
+                    profile::time(3, || cnp_to_ncp(sg.n, g.o, p, tmp, None, o));
+                }
+            }
+            Ok(())
+        },
+    )?;
     let dw = if need_dw {
-        Some(transpose_ko(
-            g.k(),
-            g.o,
-            &reduce_dw(parts.into_iter().filter(|p| !p.is_empty()).collect(), wlen),
-        ))
+        Some(profile::time(3, || reduce_transpose_ko(g.k(), g.o, &parts)))
     } else {
         None
     };

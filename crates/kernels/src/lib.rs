@@ -7,7 +7,8 @@
 //!   written against this crate runs unchanged (same weights, same results)
 //!   on a GPU.
 //! * [`conv2d_act`] / [`conv_transpose2d_act`] / [`batch_norm_act`] fuse a
-//!   following leaky ReLU (or ReLU) into the op; [`leaky_relu`],
+//!   following leaky ReLU (or ReLU) into the op, [`conv2d_tanh`] /
+//!   [`conv_transpose2d_tanh`] a tanh; [`leaky_relu`], [`tanh`], [`mse`], [`add`],
 //!   [`batch_norm`] and the [`AdamW`] optimizer are fused, threaded versions
 //!   of what showed up hot next to the convolutions.
 //! * [`set_enabled`] switches the fast path off globally (the benchmark uses
@@ -25,9 +26,12 @@ mod ops;
 mod optim;
 
 pub use conv::{
-    Conv2d, ConvCfg, ConvTranspose2d, conv_transpose2d, conv_transpose2d_act, conv2d, conv2d_act,
+    Conv2d, ConvCfg, ConvTranspose2d, conv_transpose2d, conv_transpose2d_act,
+    conv_transpose2d_tanh, conv2d, conv2d_act, conv2d_tanh,
 };
-pub use ops::{batch_norm, batch_norm_act, leaky_relu};
+pub use ops::{
+    BatchStats, add, batch_norm, batch_norm_act, batch_norm_act_stats, leaky_relu, mse, tanh,
+};
 pub use optim::{AdamW, AdamWState};
 
 /// Errors raised by the kernels (surfaced to candle as `candle_core::Error::Wrapped`).

@@ -62,7 +62,7 @@ impl CustomOp1 for LeakyRelu {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let x = f32_slice(s, l)?;
         let a = self.0;
-        let mut y = vec![0f32; x.len()];
+        let mut y = crate::cpu::zeroed(x.len(), 0);
         crate::cpu::profile::time(5, || {
             y.par_chunks_mut(CHUNK)
                 .zip(x.par_chunks(CHUNK))
@@ -107,7 +107,7 @@ impl candle_core::CustomOp2 for LeakyReluBwd {
             )));
         }
         let a = self.0;
-        let mut d = vec![0f32; x.len()];
+        let mut d = crate::cpu::zeroed(x.len(), 0);
         d.par_chunks_mut(CHUNK)
             .zip(x.par_chunks(CHUNK).zip(g.par_chunks(CHUNK)))
             .for_each(|(d, (x, g))| {
@@ -122,6 +122,205 @@ impl candle_core::CustomOp2 for LeakyReluBwd {
             });
         Ok((CpuStorage::F32(d), l1.shape().clone()))
     }
+}
+
+/// `grad ⊙ (1 − y²)`, tanh's backward from its output `y`; arguments (y, grad).
+pub(crate) struct TanhBwd;
+
+impl candle_core::CustomOp2 for TanhBwd {
+    fn name(&self) -> &'static str {
+        "asor-tanh-bwd"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let y = f32_slice(s1, l1)?;
+        let g = f32_slice(s2, l2)?;
+        if y.len() != g.len() {
+            return Err(candle_core::Error::wrap(KernelError::Shape("tanh grad")));
+        }
+        let mut d = Vec::with_capacity(y.len());
+        y.par_iter()
+            .zip(g)
+            .map(|(&y, &g)| g * (1.0 - y * y))
+            .collect_into_vec(&mut d);
+        Ok((CpuStorage::F32(d), l1.shape().clone()))
+    }
+}
+
+struct Tanh;
+
+impl CustomOp1 for Tanh {
+    fn name(&self) -> &'static str {
+        "asor-tanh"
+    }
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = f32_slice(s, l)?;
+        let mut y = Vec::with_capacity(x.len());
+        crate::cpu::profile::time(5, || {
+            x.par_iter()
+                .with_min_len(CHUNK / 4)
+                .map(|v| v.tanh())
+                .collect_into_vec(&mut y)
+        });
+        Ok((CpuStorage::F32(y), l.shape().clone()))
+    }
+    fn bwd(&self, _x: &Tensor, res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let g = grad.contiguous()?;
+        Ok(Some(res.apply_op2_no_bwd(&g, &TanhBwd)?))
+    }
+}
+
+/// `tanh(x)` with autograd: threaded on the CPU for f32 (candle's runs on
+/// one thread, and its backward is four tensor ops), candle's op elsewhere.
+pub fn tanh(x: &Tensor) -> Result<Tensor> {
+    if fast(x) {
+        return x.contiguous()?.apply_op1(Tanh);
+    }
+    x.tanh()
+}
+
+/// Mean squared error of two same-shape tensors, a scalar.
+struct Mse;
+
+impl candle_core::CustomOp2 for Mse {
+    fn name(&self) -> &'static str {
+        "asor-mse"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (a, b) = (f32_slice(s1, l1)?, f32_slice(s2, l2)?);
+        if a.len() != b.len() || a.is_empty() {
+            return Err(candle_core::Error::wrap(KernelError::Shape("mse operands")));
+        }
+        // f64 partial sums: an image batch is 10^5–10^6 terms.
+        let sum: f64 = a
+            .par_chunks(CHUNK)
+            .zip(b.par_chunks(CHUNK))
+            .map(|(a, b)| {
+                a.iter()
+                    .zip(b)
+                    .map(|(&x, &y)| {
+                        let d = (x - y) as f64;
+                        d * d
+                    })
+                    .sum::<f64>()
+            })
+            .sum();
+        Ok((
+            CpuStorage::F32(vec![(sum / a.len() as f64) as f32]),
+            Shape::from(()),
+        ))
+    }
+    fn bwd(
+        &self,
+        a: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let scale = 2.0 * grad.to_dtype(DType::F32)?.to_scalar::<f32>()? / a.elem_count() as f32;
+        let da = a.apply_op2_no_bwd(b, &ScaledDiff(scale))?;
+        let db = if b.track_op() { Some(da.neg()?) } else { None };
+        let da = if a.track_op() { Some(da) } else { None };
+        Ok((da, db))
+    }
+}
+
+/// `scale · (a − b)`; arguments (a, b).
+struct ScaledDiff(f32);
+
+impl candle_core::CustomOp2 for ScaledDiff {
+    fn name(&self) -> &'static str {
+        "asor-scaled-diff"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (a, b) = (f32_slice(s1, l1)?, f32_slice(s2, l2)?);
+        if a.len() != b.len() {
+            return Err(candle_core::Error::wrap(KernelError::Shape("mse grad")));
+        }
+        let k = self.0;
+        let mut d = Vec::with_capacity(a.len());
+        a.par_iter()
+            .zip(b)
+            .map(|(&x, &y)| k * (x - y))
+            .collect_into_vec(&mut d);
+        Ok((CpuStorage::F32(d), l1.shape().clone()))
+    }
+}
+
+/// Mean squared error `mean((a − b)²)` as one fused, threaded op with its
+/// own backward (candle's is five single-threaded tensor ops each way) on
+/// the CPU for f32; candle's ops elsewhere.
+pub fn mse(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    if fast(a) && fast(b) && a.shape() == b.shape() {
+        return a.contiguous()?.apply_op2(&b.contiguous()?, Mse);
+    }
+    (a - b)?.sqr()?.mean_all()
+}
+
+/// `a + b` for same-shape tensors.
+struct Add;
+
+impl candle_core::CustomOp2 for Add {
+    fn name(&self) -> &'static str {
+        "asor-add"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (a, b) = (f32_slice(s1, l1)?, f32_slice(s2, l2)?);
+        if a.len() != b.len() {
+            return Err(candle_core::Error::wrap(KernelError::Shape("add operands")));
+        }
+        let mut d = Vec::with_capacity(a.len());
+        crate::cpu::profile::time(5, || {
+            a.par_iter()
+                .with_min_len(CHUNK / 4)
+                .zip(b)
+                .map(|(&x, &y)| x + y)
+                .collect_into_vec(&mut d)
+        });
+        Ok((CpuStorage::F32(d), l1.shape().clone()))
+    }
+    fn bwd(
+        &self,
+        a: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let keep = |t: &Tensor| t.track_op().then(|| grad.clone());
+        Ok((keep(a), keep(b)))
+    }
+}
+
+/// `a + b` (same shapes; residual connections), threaded on the CPU for f32
+/// (candle's add runs on one thread); candle's add elsewhere.
+pub fn add(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    if fast(a) && fast(b) && a.shape() == b.shape() {
+        return a.contiguous()?.apply_op2(&b.contiguous()?, Add);
+    }
+    a + b
 }
 
 /// Leaky ReLU, `x > 0 ? x : slope · x` (ASOR uses slope 0.2), with autograd.
@@ -247,7 +446,7 @@ struct BatchNorm {
     act: Option<f32>,
     /// The forward pass's statistics, kept for the backward pass (which then
     /// needs no statistics passes of its own).
-    stats: std::sync::Mutex<Option<BnStats>>,
+    stats: std::sync::Arc<std::sync::Mutex<Option<BnStats>>>,
 }
 
 /// Applies `f(sample, channel, plane_in, plane_out)` to every `p`-long plane
@@ -341,7 +540,7 @@ impl BatchNorm {
         let scale: Vec<f32> = (0..c).map(|ci| rstd[ci] * gamma[ci]).collect();
         let shift: Vec<f32> = (0..c).map(|ci| beta[ci] - mean[ci] * scale[ci]).collect();
         let act = self.act;
-        let mut y = vec![0f32; x.len()];
+        let mut y = crate::cpu::zeroed(x.len(), 0);
         per_plane(c, p, &mut y, |b, ci, y| {
             let x = &x[(b * c + ci) * p..(b * c + ci + 1) * p];
             let (sc, sh) = (scale[ci], shift[ci]);
@@ -502,7 +701,7 @@ impl BatchNormBwd {
         };
         let m = (n * p) as f32;
         let len = x.len();
-        let mut out = vec![0f32; len + 2 * c];
+        let mut out = crate::cpu::zeroed(len + 2 * c, 0);
         let (dx, tail) = out.split_at_mut(len);
         per_plane(c, p, dx, |b, ci, dx| {
             let r = (b * c + ci) * p..(b * c + ci + 1) * p;
@@ -547,21 +746,61 @@ pub fn batch_norm_act(
     eps: f64,
     act: Option<f64>,
 ) -> Result<Tensor> {
+    Ok(batch_norm_act_stats(x, gamma, beta, eps, act)?.0)
+}
+
+/// A training-mode batch norm's batch statistics, per channel.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BatchStats {
+    /// The batch mean.
+    pub mean: Vec<f32>,
+    /// The batch variance (biased: divided by `count`).
+    pub var: Vec<f32>,
+    /// Elements per channel the statistics are over (`n · h · w`).
+    pub count: usize,
+}
+
+/// [`batch_norm_act`], also returning the batch statistics it normalised
+/// with when it ran the fused op (`None` on candle's path), so running
+/// averages need no statistics passes of their own.
+pub fn batch_norm_act_stats(
+    x: &Tensor,
+    gamma: &Tensor,
+    beta: &Tensor,
+    eps: f64,
+    act: Option<f64>,
+) -> Result<(Tensor, Option<BatchStats>)> {
     if fast(x) && fast(gamma) && fast(beta) {
+        let stats = std::sync::Arc::new(std::sync::Mutex::new(None));
         let op = BatchNorm {
             eps,
             act: act.map(|a| a as f32),
-            stats: std::sync::Mutex::new(None),
+            stats: stats.clone(),
         };
-        return x
+        let y = x
             .contiguous()?
-            .apply_op3(&gamma.contiguous()?, &beta.contiguous()?, op);
+            .apply_op3(&gamma.contiguous()?, &beta.contiguous()?, op)?;
+        let (n, _, p) = ncp(x.dims()).map_err(candle_core::Error::wrap)?;
+        let batch = stats.lock().ok().and_then(|st| {
+            st.as_ref().map(|st: &BnStats| BatchStats {
+                mean: st.mean.clone(),
+                // rstd = 1/sqrt(var + eps), so var = 1/rstd² − eps.
+                var: st
+                    .rstd
+                    .iter()
+                    .map(|&r| ((1.0 / (r as f64 * r as f64)) - eps).max(0.0) as f32)
+                    .collect(),
+                count: n * p,
+            })
+        });
+        return Ok((y, batch));
     }
     let y = batch_norm_candle(x, gamma, beta, eps)?;
-    match act {
-        Some(a) => candle_nn::ops::leaky_relu(&y, a),
-        None => Ok(y),
-    }
+    let y = match act {
+        Some(a) => candle_nn::ops::leaky_relu(&y, a)?,
+        None => y,
+    };
+    Ok((y, None))
 }
 
 /// Batch norm from candle ops (the non-CPU path).

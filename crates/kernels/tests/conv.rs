@@ -516,6 +516,39 @@ fn fused_activation_matches_separate_ops() -> Result<()> {
     Ok(())
 }
 
+#[test]
+fn fused_tanh_matches_separate_ops() -> Result<()> {
+    let mut seed = 0x7a4_1234;
+    for c in cases().into_iter().skip(1).step_by(3) {
+        let (x, w, b) = inputs(&c, &mut seed)?;
+        let fused = |c: &Case, x: &Tensor, w: &Tensor, b: Option<&Tensor>| {
+            if c.transposed {
+                asor_kernels::conv_transpose2d_tanh(x, w, b, c.cfg)
+            } else {
+                asor_kernels::conv2d_tanh(x, w, b, c.cfg)
+            }
+        };
+        // Forward: against candle's own convolution and tanh.
+        let e = rel_err(
+            &fused(&c, &x, &w, b.as_ref())?,
+            &reference(&c, &x, &w, b.as_ref())?.tanh()?,
+        )?;
+        assert!(e < 1e-4, "{c:?}: fused tanh forward rel err {e}");
+        // Gradients: against the separate ops, candle's tanh and its backward
+        // after this crate's convolution (candle's own convolution backward
+        // fails on some of these cases; the conv gradients themselves are
+        // checked against naive loops and finite differences above).
+        let sep = |c: &Case, x: &Tensor, w: &Tensor, b: Option<&Tensor>| ours(c, x, w, b)?.tanh();
+        let g_f = grads_with(&c, &fused, &x, &w, b.as_ref(), 5)?;
+        let g_s = grads_with(&c, &sep, &x, &w, b.as_ref(), 5)?;
+        for (k, (a, r)) in g_f.iter().zip(&g_s).enumerate() {
+            let e = rel_err(a, r)?;
+            assert!(e < 1e-4, "{c:?}: fused tanh grad #{k} rel err {e}");
+        }
+    }
+    Ok(())
+}
+
 type ConvFn = dyn Fn(&Case, &Tensor, &Tensor, Option<&Tensor>) -> Result<Tensor>;
 
 /// Like `grads`, for any closure, and with `x` a plain tensor when `x_is_var`

@@ -1,6 +1,6 @@
 //! Fused ops and the fused optimizer against candle compositions and finite differences.
 
-use asor_kernels::{batch_norm, leaky_relu};
+use asor_kernels::{add, batch_norm, batch_norm_act_stats, leaky_relu, mse, tanh};
 use candle_core::{D, DType, Device, Result, Tensor, Var};
 use candle_nn::Optimizer;
 
@@ -108,6 +108,95 @@ fn leaky_relu_matches_candle() -> Result<()> {
         let reference = move |a: &[Tensor]| candle_nn::ops::leaky_relu(&a[0], slope);
         // Piecewise linear: the central difference is exact away from 0.
         check(&ours, &reference, &[x], &mut seed, 1e-2)?;
+    }
+    Ok(())
+}
+
+#[test]
+fn tanh_matches_candle() -> Result<()> {
+    let mut seed = 17;
+    for shape in [vec![3, 5, 7, 2], vec![70_001], vec![1]] {
+        let x = (rand_t(&mut seed, &shape)? * 2.5)?;
+        let ours = |a: &[Tensor]| tanh(&a[0]);
+        let reference = |a: &[Tensor]| a[0].tanh();
+        check(&ours, &reference, &[x], &mut seed, 2e-2)?;
+    }
+    Ok(())
+}
+
+#[test]
+fn mse_matches_candle() -> Result<()> {
+    let mut seed = 19;
+    for shape in [vec![4, 3, 5, 7], vec![50_003], vec![1, 1]] {
+        let a = rand_t(&mut seed, &shape)?;
+        let b = rand_t(&mut seed, &shape)?;
+        let ours = |t: &[Tensor]| mse(&t[0], &t[1]);
+        let reference = |t: &[Tensor]| (&t[0] - &t[1])?.sqr()?.mean_all();
+        check(&ours, &reference, &[a, b], &mut seed, 2e-2)?;
+    }
+    // A constant second operand (the data) gets no gradient and changes nothing.
+    let a = Var::from_tensor(&rand_t(&mut seed, &[2, 3, 4])?)?;
+    let b = rand_t(&mut seed, &[2, 3, 4])?;
+    let g = (mse(a.as_tensor(), &b)? * 3.0)?.backward()?;
+    let want = ((a.as_tensor() - &b)? * (6.0 / 24.0))?;
+    assert!(rel_err(g.get(a.as_tensor()).expect("grad"), &want)? < 1e-6);
+    assert!(g.get(&b).is_none());
+    // Shapes that differ are candle's error, not a panic.
+    assert!(mse(a.as_tensor(), &rand_t(&mut seed, &[2, 3, 5])?).is_err());
+    Ok(())
+}
+
+#[test]
+fn add_matches_candle() -> Result<()> {
+    let mut seed = 23;
+    for shape in [vec![4, 3, 5, 7], vec![90_001]] {
+        let a = rand_t(&mut seed, &shape)?;
+        let b = rand_t(&mut seed, &shape)?;
+        let ours = |t: &[Tensor]| add(&t[0], &t[1]);
+        let reference = |t: &[Tensor]| &t[0] + &t[1];
+        check(&ours, &reference, &[a, b], &mut seed, 1e-2)?;
+    }
+    // A residual: x feeds both operands, so its gradient is accumulated twice.
+    let x = Var::from_tensor(&rand_t(&mut seed, &[3, 4])?)?;
+    let y = add(x.as_tensor(), &(x.as_tensor() * 2.0)?)?;
+    let g = y.sum_all()?.backward()?;
+    let gx = g.get(x.as_tensor()).expect("grad");
+    assert!(rel_err(gx, &(gx.ones_like()? * 3.0)?)? < 1e-6);
+    Ok(())
+}
+
+#[test]
+fn batch_norm_reports_its_batch_statistics() -> Result<()> {
+    let mut seed = 29;
+    for shape in [vec![4, 3, 5, 7], vec![6, 9]] {
+        let c = shape[1];
+        let x = ((rand_t(&mut seed, &shape)? * 3.0)? + 0.7)?;
+        let g = rand_t(&mut seed, &[c])?;
+        let b = rand_t(&mut seed, &[c])?;
+        let (y, stats) = batch_norm_act_stats(&x, &g, &b, 2e-5, Some(0.2))?;
+        let stats = stats.expect("the fused op reports its statistics");
+        let n = shape[0];
+        let x3 = x.reshape((n, c, ()))?;
+        let count = x3.dim(2)? * n;
+        assert_eq!(stats.count, count);
+        let mean = x3.mean_keepdim(2)?.mean_keepdim(0)?;
+        let var = x3
+            .broadcast_sub(&mean)?
+            .sqr()?
+            .mean_keepdim(2)?
+            .mean_keepdim(0)?;
+        let want_mean = mean.flatten_all()?;
+        let want_var = var.flatten_all()?;
+        assert!(
+            rel_err(
+                &Tensor::new(stats.mean.as_slice(), &Device::Cpu)?,
+                &want_mean
+            )? < 1e-5
+        );
+        assert!(rel_err(&Tensor::new(stats.var.as_slice(), &Device::Cpu)?, &want_var)? < 1e-4);
+        // And the output is the plain fused batch norm's.
+        let plain = asor_kernels::batch_norm_act(&x, &g, &b, 2e-5, Some(0.2))?;
+        assert!(rel_err(&y, &plain)? < 1e-7);
     }
     Ok(())
 }

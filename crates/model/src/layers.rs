@@ -3,7 +3,7 @@
 //! layer norm and LSTM cells that pass gradients, and the small helpers
 //! the losses need.
 
-use asor_kernels::{Conv2d, ConvCfg, ConvTranspose2d, batch_norm_act};
+use asor_kernels::{Conv2d, ConvCfg, ConvTranspose2d, batch_norm_act_stats};
 use candle_core::{D, DType, Device, Module, Result, Tensor};
 use candle_nn::{Init, Linear, VarBuilder};
 
@@ -94,6 +94,11 @@ impl Deconv {
     pub fn fwd(&self, x: &Tensor) -> Result<Tensor> {
         self.0.forward(x)
     }
+
+    /// The transposed convolution followed by tanh (fused).
+    pub fn fwd_tanh(&self, x: &Tensor) -> Result<Tensor> {
+        self.0.forward_tanh(x)
+    }
 }
 
 /// A linear layer with Normal(0.02) weights.
@@ -150,8 +155,12 @@ impl Bn {
     pub fn fwd(&self, x: &Tensor, mode: Mode, act: Option<f64>) -> Result<Tensor> {
         match mode {
             Mode::Train => {
-                self.update_running(x)?;
-                batch_norm_act(x, &self.gamma, &self.beta, BN_EPS, act)
+                let (y, batch) = batch_norm_act_stats(x, &self.gamma, &self.beta, BN_EPS, act)?;
+                match batch {
+                    Some(b) => self.update_running_from(&b)?,
+                    None => self.update_running(x)?,
+                }
+                Ok(y)
             }
             Mode::Eval => {
                 let shape = stat_shape(x)?;
@@ -166,6 +175,25 @@ impl Bn {
                 }
             }
         }
+    }
+
+    /// The running averages moved toward the statistics the fused batch
+    /// norm computed anyway (unbiased variance, as in `update_running`).
+    fn update_running_from(&self, b: &asor_kernels::BatchStats) -> Result<()> {
+        if b.count < 2 {
+            return Ok(());
+        }
+        let dev = self.beta.device();
+        let c = b.mean.len();
+        let unbias = b.count as f32 / (b.count - 1) as f32;
+        let mean = Tensor::from_slice(&b.mean, c, dev)?;
+        let var = Tensor::from_vec(b.var.iter().map(|v| v * unbias).collect::<Vec<_>>(), c, dev)?;
+        let m = BN_MOMENTUM;
+        let new_mean = ((&self.running_mean * (1.0 - m))? + (mean * m)?)?;
+        let new_var = ((&self.running_var * (1.0 - m))? + (var * m)?)?;
+        self.running_mean.slice_set(&new_mean, 0, 0)?;
+        self.running_var.slice_set(&new_var, 0, 0)?;
+        Ok(())
     }
 
     fn update_running(&self, x: &Tensor) -> Result<()> {
@@ -281,9 +309,9 @@ impl Lstm {
     }
 }
 
-/// Mean squared error over all elements.
+/// Mean squared error over all elements (fused on the CPU).
 pub fn mse(a: &Tensor, b: &Tensor) -> Result<Tensor> {
-    (a - b)?.sqr()?.mean_all()
+    asor_kernels::mse(a, b)
 }
 
 /// Mean softmax cross-entropy of `[n, k]` logits against `u32` labels

@@ -92,7 +92,7 @@ impl Trunk {
         let h = self.dc1_.fwd_act(&h, SLOPE)?;
         let h2 = self.dc2.fwd(&h, mode)?;
         let h2_ = self.dc2_.fwd(&h2, mode)?;
-        let mut h = (&h2_ + self.dc2p.fwd(&h2_, mode)?)?;
+        let mut h = asor_kernels::add(&h2_, &self.dc2p.fwd(&h2_, mode)?)?;
         if let Some((lin, bn, side)) = &self.task_map {
             let Some(t) = task13 else {
                 candle_core::bail!("this encoder needs the task code");
@@ -178,10 +178,7 @@ impl Attention {
         let f3 = self.v2.fwd(&f)?;
         let s = self.t0_bn.fwd(&self.t0.fwd(task13)?, mode, Some(SLOPE))?;
         let s2 = self.t1.fwd(&s)?.unsqueeze(2)?.unsqueeze(3)?;
-        let m3 = self
-            .mix_bn
-            .fwd(&f3.broadcast_add(&s2)?, mode, None)?
-            .tanh()?;
+        let m3 = asor_kernels::tanh(&self.mix_bn.fwd(&f3.broadcast_add(&s2)?, mode, None)?)?;
         let logit = self.mix.fwd(&m3)?.reshape((n, a * a))?;
         let p = candle_nn::ops::sigmoid(&logit)?;
         let mask = (normalize(&(p - self.threshold)?.relu()?)? * 100.0)?.clamp(0f32, 1f32)?;
@@ -339,12 +336,12 @@ impl Generator {
         let mut h = h.reshape((n, 8 * self.width, self.side, self.side))?;
         for i in 0..2 {
             h = self.ups[i].fwd(&h, mode)?;
-            h = (&h + self.res[2 * i].fwd(&h, mode)?)?;
-            h = (&h + self.res[2 * i + 1].fwd(&h, mode)?)?;
+            h = asor_kernels::add(&h, &self.res[2 * i].fwd(&h, mode)?)?;
+            h = asor_kernels::add(&h, &self.res[2 * i + 1].fwd(&h, mode)?)?;
         }
         let h = self.ups[2].fwd(&h, mode)?;
         let h = self.g4_.fwd(&h, mode)?;
-        self.g5.fwd(&h)?.tanh()
+        self.g5.fwd_tanh(&h)
     }
 }
 
@@ -397,11 +394,11 @@ impl Discriminator {
     pub fn fwd(&self, x: &Tensor, mode: Mode) -> Result<Judged> {
         let h = self.dc1.fwd_act(x, SLOPE)?;
         let h = self.dc2.fwd(&h, mode)?;
-        let h = (&h + self.dc2_.fwd(&h, mode)?)?;
-        let h = (&h + self.dc2p.fwd(&h, mode)?)?;
+        let h = asor_kernels::add(&h, &self.dc2_.fwd(&h, mode)?)?;
+        let h = asor_kernels::add(&h, &self.dc2p.fwd(&h, mode)?)?;
         let h3 = self.dc3.fwd(&h, mode)?;
-        let h = (&h3 + self.dc3_.fwd(&h3, mode)?)?;
-        let h = (&h + self.dc3p.fwd(&h, mode)?)?;
+        let h = asor_kernels::add(&h3, &self.dc3_.fwd(&h3, mode)?)?;
+        let h = asor_kernels::add(&h, &self.dc3p.fwd(&h, mode)?)?;
         let h = self.dc4.fwd(&h, mode)?.flatten_from(1)?;
         Ok(Judged {
             shape_logits: self.dc5.fwd(&h)?,

@@ -10,6 +10,7 @@
 //! Usage: `asor-kernels-bench [--runs N] [--stock-runs N] [--threads N]
 //! [--nets vae,vae64,ea] [--ea-per-stream N] [--no-torch]`
 
+mod layers;
 mod nets;
 
 use std::io::{BufRead, BufReader, Write};
@@ -26,6 +27,7 @@ struct Args {
     nets: Vec<String>,
     ea_per_stream: usize,
     torch: bool,
+    layers: bool,
 }
 
 fn parse_args() -> std::result::Result<Args, String> {
@@ -36,6 +38,7 @@ fn parse_args() -> std::result::Result<Args, String> {
         nets: vec!["vae".into(), "vae64".into(), "ea".into()],
         ea_per_stream: 8,
         torch: true,
+        layers: false,
     };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
@@ -58,6 +61,7 @@ fn parse_args() -> std::result::Result<Args, String> {
                     .collect();
             }
             "--no-torch" => a.torch = false,
+            "--layers" => a.layers = true,
             other => return Err(format!("unknown argument {other}")),
         }
     }
@@ -184,6 +188,19 @@ fn timed(on: bool, step: &mut Step<'_>) -> Result<(f64, f64)> {
     Ok((t.elapsed().as_secs_f64(), cpu_seconds() - c))
 }
 
+/// `bench/torch_step.py`: where it was at build time, else under the
+/// current directory (a binary built in another checkout that shares the
+/// target directory).
+fn torch_script() -> String {
+    let built = concat!(env!("CARGO_MANIFEST_DIR"), "/bench/torch_step.py");
+    let here = "crates/kernels/bench/torch_step.py";
+    if std::path::Path::new(built).exists() || !std::path::Path::new(here).exists() {
+        built.to_string()
+    } else {
+        here.to_string()
+    }
+}
+
 /// The PyTorch twin as a child process that takes one step per request.
 struct Torch {
     child: Child,
@@ -197,10 +214,10 @@ impl Torch {
             println!("   PyTorch column skipped (--no-torch)");
             return None;
         }
-        let script = concat!(env!("CARGO_MANIFEST_DIR"), "/bench/torch_step.py");
+        let script = torch_script();
         let threads = a.threads.to_string();
         let spawned = Command::new("python3")
-            .arg(script)
+            .arg(&script)
             .args(["--serve", "--threads", &threads])
             .args(extra)
             .stdin(Stdio::piped())
@@ -469,6 +486,42 @@ fn main() -> std::process::ExitCode {
         std::env::var("CANDLE_NUM_THREADS").unwrap_or_default(),
         std::env::var("GLIBC_TUNABLES").unwrap_or_default()
     );
+    if a.layers {
+        for n in &a.nets {
+            let width = match n.as_str() {
+                "vae" => 32,
+                "vae64" => 64,
+                "ea" => 0,
+                _ => continue,
+            };
+            if let Err(e) = layers::run(width, a.runs) {
+                eprintln!("{n}: {e}");
+                return std::process::ExitCode::FAILURE;
+            }
+            if a.torch {
+                // The same table for PyTorch, on the same machine right after.
+                let script = torch_script();
+                let runs = a.runs.to_string();
+                let threads = a.threads.to_string();
+                let status = Command::new("python3")
+                    .arg(&script)
+                    .args([
+                        "--layers",
+                        "--net",
+                        n,
+                        "--runs",
+                        &runs,
+                        "--threads",
+                        &threads,
+                    ])
+                    .status();
+                if !matches!(status, Ok(s) if s.success()) {
+                    println!("   PyTorch layer table skipped (python3 {script} --layers failed)");
+                }
+            }
+        }
+        return std::process::ExitCode::SUCCESS;
+    }
     let mut rows = Vec::new();
     for n in &a.nets {
         let r = match n.as_str() {

@@ -87,6 +87,11 @@ impl Deconv {
         self.count(x);
         self.0.forward_act(x, slope)
     }
+    /// Transposed convolution with a fused tanh.
+    fn fwd_tanh(&self, x: &Tensor) -> Result<Tensor> {
+        self.count(x);
+        self.0.forward_tanh(x)
+    }
     fn count(&self, x: &Tensor) {
         let kk: usize = self.0.weight().dims()[1..].iter().product();
         add_flops(2.0 * (x.elem_count() * kk) as f64);
@@ -145,7 +150,7 @@ fn relu(x: &Tensor) -> Result<Tensor> {
 }
 
 fn mse(a: &Tensor, b: &Tensor) -> Result<Tensor> {
-    (a - b)?.sqr()?.mean_all()
+    asor_kernels::mse(a, b)
 }
 
 /// Mean softmax cross-entropy of `[n, k]` logits against u32 labels (written
@@ -268,7 +273,7 @@ impl Vae {
         let mut h = relu(&self.dec_fc.fwd(&z)?)?.reshape((n, 8 * self.w, 4, 4))?;
         for (i, d) in self.dec.iter().enumerate() {
             h = if i == 3 {
-                d.fwd(&h)?.tanh()?
+                d.fwd_tanh(&h)?
             } else {
                 d.fwd_act(&h, 0.0)?
             };
@@ -326,9 +331,9 @@ impl Trunk {
         let h = self.dc1_.fwd_act(&h, SLOPE)?;
         let h2 = self.dc2.fwd(&h)?;
         let h2_ = self.dc2_.fwd(&h2)?;
-        let h2pp = (&h2_ + self.dc2p.fwd(&h2_)?)?;
+        let h2pp = asor_kernels::add(&h2_, &self.dc2p.fwd(&h2_)?)?;
         let h3 = self.dc3.fwd(&h2pp)?;
-        self.dc3_.fwd(&h3)? + self.dc3p.fwd(&h3)?
+        asor_kernels::add(&self.dc3_.fwd(&h3)?, &self.dc3p.fwd(&h3)?)
     }
 }
 
@@ -385,7 +390,7 @@ impl Attention {
         let f3 = self.v2.fwd(&f)?;
         let s = self.t0_bn.fwd_act(&self.t0.fwd(task)?, SLOPE)?;
         let s2 = self.t1.fwd(&s)?.unsqueeze(2)?.unsqueeze(3)?;
-        let m3 = self.mix_bn.fwd(&f3.broadcast_add(&s2)?)?.tanh()?;
+        let m3 = asor_kernels::tanh(&self.mix_bn.fwd(&f3.broadcast_add(&s2)?)?)?;
         let logit = self.mix.fwd(&m3)?.reshape((n, a * a))?;
         let m4 = candle_nn::ops::sigmoid(&logit)?;
         let m4 = (normalize(&(m4 - 0.5)?.relu()?)? * 100.0)?.clamp(0f32, 1f32)?;
@@ -501,12 +506,12 @@ impl Generator {
         let mut h = h.reshape((n, 8 * self.w, self.a, self.a))?;
         for i in 0..2 {
             h = self.ups[i].fwd(&h)?;
-            h = (&h + self.res[2 * i].fwd(&h)?)?;
-            h = (&h + self.res[2 * i + 1].fwd(&h)?)?;
+            h = asor_kernels::add(&h, &self.res[2 * i].fwd(&h)?)?;
+            h = asor_kernels::add(&h, &self.res[2 * i + 1].fwd(&h)?)?;
         }
         let h = self.ups[2].fwd(&h)?;
         let h = self.g4_.fwd(&h)?;
-        self.g5.fwd(&h)?.tanh()
+        self.g5.fwd_tanh(&h)
     }
 }
 
@@ -543,11 +548,11 @@ impl Discriminator {
     fn fwd(&self, x: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
         let h = self.dc1.fwd_act(x, SLOPE)?;
         let h = self.dc2.fwd(&h)?;
-        let h = (&h + self.dc2_.fwd(&h)?)?;
-        let h = (&h + self.dc2p.fwd(&h)?)?;
+        let h = asor_kernels::add(&h, &self.dc2_.fwd(&h)?)?;
+        let h = asor_kernels::add(&h, &self.dc2p.fwd(&h)?)?;
         let h3 = self.dc3.fwd(&h)?;
-        let h = (&h3 + self.dc3_.fwd(&h3)?)?;
-        let h = (&h + self.dc3p.fwd(&h)?)?;
+        let h = asor_kernels::add(&h3, &self.dc3_.fwd(&h3)?)?;
+        let h = asor_kernels::add(&h, &self.dc3p.fwd(&h)?)?;
         let h = self.dc4.fwd(&h)?.flatten_from(1)?;
         Ok((self.dc5.fwd(&h)?, self.dc6.fwd(&h)?, h3))
     }

@@ -419,15 +419,20 @@ fn print_profile(steps: usize) {
 /// Process settings the benchmark runs under (for all three columns; the
 /// PyTorch child inherits them), unless the caller set them:
 ///
-/// * `CANDLE_NUM_THREADS=1`: candle's element-wise ops otherwise run on their
-///   own spinning, core-pinned thread pool, which fights rayon (gemm and these
-///   kernels) for the two cores; both candle columns get faster without it.
 /// * `GLIBC_TUNABLES` raising malloc's mmap and trim thresholds: every op
 ///   allocates its output, and glibc otherwise hands multi-MB blocks back to
 ///   the kernel and page-faults them in again on the next step (~10% of the
 ///   CPU time of a step).
 ///
-/// Both are read once at start-up, so the benchmark re-runs itself with them.
+/// It is read once at start-up, so the benchmark re-runs itself with it.
+///
+/// `CANDLE_NUM_THREADS` is left to the caller. Unset, candle's element-wise
+/// ops use a pool of all cores, as in `asor train`. (This benchmark used to
+/// force 1: candle's spinning pool fought rayon for the two cores. Since the
+/// networks' element-wise work moved into this crate's ops, what is left in
+/// candle is mostly autograd's gradient sums, and those are faster split:
+/// in 8 paired runs (5 VAE, 3 EA) ours was 1–10 % faster per step with 2
+/// than with 1 in seven, and 1 % slower in one.)
 fn reexec_with_settings() -> Option<std::process::ExitCode> {
     if std::env::var_os("ASOR_BENCH_CHILD").is_some() {
         return None;
@@ -436,9 +441,6 @@ fn reexec_with_settings() -> Option<std::process::ExitCode> {
     let mut cmd = Command::new(exe);
     cmd.args(std::env::args().skip(1))
         .env("ASOR_BENCH_CHILD", "1");
-    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
-        cmd.env("CANDLE_NUM_THREADS", "1");
-    }
     if std::env::var_os("GLIBC_TUNABLES").is_none() {
         cmd.env(
             "GLIBC_TUNABLES",

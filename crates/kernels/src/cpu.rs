@@ -637,59 +637,68 @@ pub fn conv_fwd_act(
     check(img.len(), g.image_len(), "conv image")?;
     check(w.len(), g.weight_len(), "conv weight")?;
     let plan = Plan::new(g);
-    let (k, p) = (g.k(), g.p());
-    let (isz, osz) = (g.c * g.h * g.w, g.o * p);
+    let k = g.k();
+    let (isz, osz) = (g.c * g.h * g.w, g.o * g.p());
     let mut out = zeroed(g.out_len(), 0);
     out.par_chunks_mut(plan.gs * osz)
         .zip(img.par_chunks(plan.gs * isz))
         .try_for_each(|(o, x)| {
             let sg = sub(g, x.len() / isz);
-            let np = sg.np();
-            let mut col_buf = Scratch::take(k * np);
-            let col: &[f32] = if g.is_pointwise() && sg.n == 1 {
-                x
-            } else {
-                let c = &mut col_buf.0[..k * np];
-                profile::time(0, || im2col(&sg, x, c));
-                c
-            };
-            if sg.n == 1 {
-                sgemm(
-                    g.o,
-                    p,
-                    k,
-                    o,
-                    p,
-                    false,
-                    MatRef::rows(w, k),
-                    MatRef::rows(col, p),
-                    plan.gemm_threads,
-                )?;
-                if let Some(b) = bias {
-                    profile::time(4, || add_bias(g.o, p, b, o));
-                }
-            } else {
-                let mut tmp_buf = Scratch::take(g.o * np);
-                let tmp = &mut tmp_buf.0[..g.o * np];
-                sgemm(
-                    g.o,
-                    np,
-                    k,
-                    tmp,
-                    np,
-                    false,
-                    MatRef::rows(w, k),
-                    MatRef::rows(col, np),
-                    plan.gemm_threads,
-                )?;
-                profile::time(3, || cnp_to_ncp(sg.n, g.o, p, tmp, bias, o));
-            }
+            let mut col_buf = Scratch::take(k * sg.np());
+            let col = group_col(&sg, x, &mut col_buf);
+            fwd_gemm(&sg, col, w, bias, o, plan.gemm_threads)?;
             if let Some(a) = act {
                 profile::time(5, || a.apply(o));
             }
             Ok(())
         })?;
     Ok(out)
+}
+
+/// One group's `out[n, o, p] = w · col (+ bias)` from its column matrix: a
+/// one-sample group straight into the output, a larger one through a
+/// `[o, n·p]` buffer and a layout transpose (which adds the bias).
+fn fwd_gemm(
+    sg: &Geom,
+    col: &[f32],
+    w: &[f32],
+    bias: Option<&[f32]>,
+    out: &mut [f32],
+    gemm_threads: usize,
+) -> Result<(), KernelError> {
+    let (k, p, np) = (sg.k(), sg.p(), sg.np());
+    if sg.n == 1 {
+        sgemm(
+            sg.o,
+            p,
+            k,
+            out,
+            p,
+            false,
+            MatRef::rows(w, k),
+            MatRef::rows(col, p),
+            gemm_threads,
+        )?;
+        if let Some(b) = bias {
+            profile::time(4, || add_bias(sg.o, p, b, out));
+        }
+        return Ok(());
+    }
+    let mut tmp_buf = Scratch::take(sg.o * np);
+    let tmp = &mut tmp_buf.0[..sg.o * np];
+    sgemm(
+        sg.o,
+        np,
+        k,
+        tmp,
+        np,
+        false,
+        MatRef::rows(w, k),
+        MatRef::rows(col, np),
+        gemm_threads,
+    )?;
+    profile::time(3, || cnp_to_ncp(sg.n, sg.o, p, tmp, bias, out));
+    Ok(())
 }
 
 /// `dimg[c·kh·kw, np] = wᵀ · dout_t` for one group, then col2im into `x`.
@@ -1029,34 +1038,7 @@ pub fn conv_t_bwd(
                     continue;
                 }
                 let o = &mut dxr[(gi - start) * gsz_o..(gi - start) * gsz_o + xg.len()];
-                if sg.n == 1 {
-                    sgemm(
-                        g.o,
-                        p,
-                        k,
-                        o,
-                        p,
-                        false,
-                        MatRef::rows(w, k),
-                        MatRef::rows(col, p),
-                        plan.gemm_threads,
-                    )?;
-                } else {
-                    let mut tmp_buf = Scratch::take(g.o * np);
-                    let tmp = &mut tmp_buf.0[..g.o * np];
-                    sgemm(
-                        g.o,
-                        np,
-                        k,
-                        tmp,
-                        np,
-                        false,
-                        MatRef::rows(w, k),
-                        MatRef::rows(col, np),
-                        plan.gemm_threads,
-                    )?;
-                    profile::time(3, || cnp_to_ncp(sg.n, g.o, p, tmp, None, o));
-                }
+                fwd_gemm(&sg, col, w, None, o, plan.gemm_threads)?;
             }
             Ok(())
         },

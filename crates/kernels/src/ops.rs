@@ -124,6 +124,30 @@ impl candle_core::CustomOp2 for LeakyReluBwd {
     }
 }
 
+/// `out[i] = f(a[i], b[i])` over two same-length contiguous f32 storages,
+/// threaded, collected straight into the output (no zeroing); `what` names
+/// the op in the length error.
+fn zip_map(
+    (s1, l1): (&CpuStorage, &Layout),
+    (s2, l2): (&CpuStorage, &Layout),
+    what: &'static str,
+    f: impl Fn(f32, f32) -> f32 + Sync + Send,
+) -> Result<(CpuStorage, Shape)> {
+    let (a, b) = (f32_slice(s1, l1)?, f32_slice(s2, l2)?);
+    if a.len() != b.len() {
+        return Err(candle_core::Error::wrap(KernelError::Shape(what)));
+    }
+    let mut d = Vec::with_capacity(a.len());
+    crate::cpu::profile::time(5, || {
+        a.par_iter()
+            .with_min_len(CHUNK / 4)
+            .zip(b)
+            .map(|(&x, &y)| f(x, y))
+            .collect_into_vec(&mut d)
+    });
+    Ok((CpuStorage::F32(d), l1.shape().clone()))
+}
+
 /// `grad ⊙ (1 − y²)`, tanh's backward from its output `y`; arguments (y, grad).
 pub(crate) struct TanhBwd;
 
@@ -138,17 +162,7 @@ impl candle_core::CustomOp2 for TanhBwd {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let y = f32_slice(s1, l1)?;
-        let g = f32_slice(s2, l2)?;
-        if y.len() != g.len() {
-            return Err(candle_core::Error::wrap(KernelError::Shape("tanh grad")));
-        }
-        let mut d = Vec::with_capacity(y.len());
-        y.par_iter()
-            .zip(g)
-            .map(|(&y, &g)| g * (1.0 - y * y))
-            .collect_into_vec(&mut d);
-        Ok((CpuStorage::F32(d), l1.shape().clone()))
+        zip_map((s1, l1), (s2, l2), "tanh grad", |y, g| g * (1.0 - y * y))
     }
 }
 
@@ -250,17 +264,8 @@ impl candle_core::CustomOp2 for ScaledDiff {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (a, b) = (f32_slice(s1, l1)?, f32_slice(s2, l2)?);
-        if a.len() != b.len() {
-            return Err(candle_core::Error::wrap(KernelError::Shape("mse grad")));
-        }
         let k = self.0;
-        let mut d = Vec::with_capacity(a.len());
-        a.par_iter()
-            .zip(b)
-            .map(|(&x, &y)| k * (x - y))
-            .collect_into_vec(&mut d);
-        Ok((CpuStorage::F32(d), l1.shape().clone()))
+        zip_map((s1, l1), (s2, l2), "mse grad", move |x, y| k * (x - y))
     }
 }
 
@@ -288,19 +293,7 @@ impl candle_core::CustomOp2 for Add {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (a, b) = (f32_slice(s1, l1)?, f32_slice(s2, l2)?);
-        if a.len() != b.len() {
-            return Err(candle_core::Error::wrap(KernelError::Shape("add operands")));
-        }
-        let mut d = Vec::with_capacity(a.len());
-        crate::cpu::profile::time(5, || {
-            a.par_iter()
-                .with_min_len(CHUNK / 4)
-                .zip(b)
-                .map(|(&x, &y)| x + y)
-                .collect_into_vec(&mut d)
-        });
-        Ok((CpuStorage::F32(d), l1.shape().clone()))
+        zip_map((s1, l1), (s2, l2), "add operands", |x, y| x + y)
     }
     fn bwd(
         &self,

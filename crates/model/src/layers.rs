@@ -188,6 +188,11 @@ impl Bn {
         let unbias = b.count as f32 / (b.count - 1) as f32;
         let mean = Tensor::from_slice(&b.mean, c, dev)?;
         let var = Tensor::from_vec(b.var.iter().map(|v| v * unbias).collect::<Vec<_>>(), c, dev)?;
+        self.blend_running(mean, var)
+    }
+
+    /// `running ← (1 − momentum) · running + momentum · batch`.
+    fn blend_running(&self, mean: Tensor, var: Tensor) -> Result<()> {
         let m = BN_MOMENTUM;
         let new_mean = ((&self.running_mean * (1.0 - m))? + (mean * m)?)?;
         let new_var = ((&self.running_var * (1.0 - m))? + (var * m)?)?;
@@ -211,12 +216,7 @@ impl Bn {
         }
         let mean = flat.mean(1)?;
         let var = (flat.broadcast_sub(&mean.unsqueeze(1)?)?.sqr()?.sum(1)? / (count - 1) as f64)?;
-        let m = BN_MOMENTUM;
-        let new_mean = ((&self.running_mean * (1.0 - m))? + (mean * m)?)?;
-        let new_var = ((&self.running_var * (1.0 - m))? + (var * m)?)?;
-        self.running_mean.slice_set(&new_mean, 0, 0)?;
-        self.running_var.slice_set(&new_var, 0, 0)?;
-        Ok(())
+        self.blend_running(mean, var)
     }
 }
 

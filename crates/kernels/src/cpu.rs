@@ -872,6 +872,11 @@ fn reduce_transpose_ko(k: usize, o: usize, parts: &[Scratch]) -> Vec<f32> {
     dst
 }
 
+/// Group `i` of a batch cut into groups of `size` elements (the last may be short).
+fn group(v: &[f32], size: usize, i: usize) -> &[f32] {
+    &v[i * size..((i + 1) * size).min(v.len())]
+}
+
 /// Splits `groups` into `threads()` contiguous runs (fewer if there are
 /// fewer groups): each run is one thread's share of a weight-gradient pass.
 fn runs(groups: usize) -> Vec<std::ops::Range<usize>> {
@@ -960,8 +965,8 @@ pub fn conv_bwd(
         let pieces = vec![(); runs.len()];
         let parts = weight_partials(runs, pieces, wlen, |run, (), acc| {
             for (i, gi) in run.enumerate() {
-                let x = &img[gi * gsz_i..((gi + 1) * gsz_i).min(img.len())];
-                let d = &dout[gi * gsz_o..((gi + 1) * gsz_o).min(dout.len())];
+                let x = group(img, gsz_i, gi);
+                let d = group(dout, gsz_o, gi);
                 let sg = sub(g, d.len() / osz);
                 let mut buf = Scratch::take(sg.k() * sg.np());
                 let col = group_col(&sg, x, &mut buf);
@@ -1025,8 +1030,8 @@ pub fn conv_t_bwd(
         |run, dxr, acc| {
             let start = run.start;
             for (i, gi) in run.enumerate() {
-                let di = &dimg[gi * gsz_i..((gi + 1) * gsz_i).min(dimg.len())];
-                let xg = &x[gi * gsz_o..((gi + 1) * gsz_o).min(x.len())];
+                let di = group(dimg, gsz_i, gi);
+                let xg = group(x, gsz_o, gi);
                 let sg = sub(g, xg.len() / osz);
                 let np = sg.np();
                 let mut buf = Scratch::take(k * np);

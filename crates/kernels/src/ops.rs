@@ -99,28 +99,10 @@ impl candle_core::CustomOp2 for LeakyReluBwd {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let x = f32_slice(s1, l1)?;
-        let g = f32_slice(s2, l2)?;
-        if x.len() != g.len() {
-            return Err(candle_core::Error::wrap(KernelError::Shape(
-                "leaky relu grad",
-            )));
-        }
         let a = self.0;
-        let mut d = crate::cpu::zeroed(x.len(), 0);
-        d.par_chunks_mut(CHUNK)
-            .zip(x.par_chunks(CHUNK).zip(g.par_chunks(CHUNK)))
-            .for_each(|(d, (x, g))| {
-                simd(
-                    #[inline(always)]
-                    || {
-                        for ((d, &x), &g) in d.iter_mut().zip(x).zip(g) {
-                            *d = if x > 0.0 { g } else { a * g };
-                        }
-                    },
-                )
-            });
-        Ok((CpuStorage::F32(d), l1.shape().clone()))
+        zip_map((s1, l1), (s2, l2), "leaky relu grad", move |x, g| {
+            if x > 0.0 { g } else { a * g }
+        })
     }
 }
 

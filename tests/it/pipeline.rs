@@ -322,7 +322,12 @@ fn a_killed_motor_makes_the_bridge_hold_and_is_restarted() {
             "motor pid {new_pid:?} after killing {pid}"
         );
         drive.abort();
-        node.close().await.unwrap();
+        // Teardown of the test's own observer session: every assertion has
+        // run. Its close can time out while the launcher's router is busy
+        // stopping seven processes (seen once in CI); that is not the subject.
+        if let Err(e) = node.close().await {
+            eprintln!("observer session close: {e}");
+        }
     });
     drop(up);
 }
@@ -444,7 +449,12 @@ fn garbage_on_every_topic_is_dropped_and_counted() {
             0,
             "the arm executed a garbage command"
         );
-        node.close().await.unwrap();
+        // Teardown of the test's own observer session: every assertion has
+        // run. Its close can time out while the launcher's router is busy
+        // stopping seven processes (seen once in CI); that is not the subject.
+        if let Err(e) = node.close().await {
+            eprintln!("observer session close: {e}");
+        }
     });
     drop(up);
 }

@@ -215,10 +215,139 @@ fn threads() -> usize {
 /// callers parallelise over sample groups). Compiled for the best vector ISA
 /// the CPU has (the crate itself targets baseline x86-64).
 pub fn im2col(g: &Geom, img: &[f32], col: &mut [f32]) {
+    if phase_split_applies(g) {
+        let mut phases = Scratch::take(g.n * g.c * 4 * g.p());
+        return crate::ops::simd(
+            #[inline(always)]
+            || im2col_s2_impl(g, img, col, &mut phases.0),
+        );
+    }
     crate::ops::simd(
         #[inline(always)]
         || im2col_impl(g, img, col),
     )
+}
+
+/// Whether a stride-2 convolution's output is exactly half its input
+/// (rounded up) on both axes, as for k3 s2 p1 and, on even sizes, k4 s2 p1
+/// and k2 s2 p0: then each of the image's four pixel phases (even / odd rows
+/// × even / odd columns) is a plane of the output's size, and every kernel
+/// offset reads one phase plane shifted by at most a pixel or two.
+fn phase_split_applies(g: &Geom) -> bool {
+    g.stride == 2 && g.dil == 1 && g.oh == g.h.div_ceil(2) && g.ow == g.w.div_ceil(2)
+}
+
+/// `d[oy·w + ox] = plane[(oy + sy)·w + ox + sx]` where that lies inside the
+/// `h × w` plane, else 0: one long copy of the in-range part plus zeroing of
+/// the out-of-plane rows and of the columns whose source wrapped to a
+/// neighbouring row (instead of one short copy per row).
+#[inline(always)]
+fn shifted_plane(d: &mut [f32], plane: &[f32], h: usize, w: usize, sy: isize, sx: isize) {
+    let hw = h * w;
+    let d = &mut d[..hw];
+    let (hi_, wi) = (h as isize, w as isize);
+    let ylo = (-sy).clamp(0, hi_) as usize;
+    let yhi = (hi_ - sy).clamp(0, hi_) as usize;
+    let lo = (-sx).clamp(0, wi) as usize;
+    let hi = (wi - sx).clamp(0, wi) as usize;
+    d[..ylo * w].fill(0.0);
+    d[yhi.max(ylo) * w..].fill(0.0);
+    if ylo >= yhi {
+        return;
+    }
+    let a = ylo * w;
+    let b = yhi * w;
+    let src0 = (ylo as isize + sy) * wi + sx;
+    // Copy the in-range part of [a, b) (the ends may fall outside the plane).
+    let s_lo = (-src0).max(0) as usize;
+    let s_hi = ((hw as isize - src0).min((b - a) as isize)).max(0) as usize;
+    if s_lo < s_hi {
+        let from = (src0 + s_lo as isize) as usize;
+        d[a + s_lo..a + s_hi].copy_from_slice(&plane[from..from + (s_hi - s_lo)]);
+    }
+    d[a..a + s_lo.min(b - a)].fill(0.0);
+    d[a + s_hi.max(s_lo)..b].fill(0.0);
+    if lo > 0 || hi < w {
+        for r in d[a..b].chunks_exact_mut(w) {
+            r[..lo].fill(0.0);
+            r[hi..].fill(0.0);
+        }
+    }
+}
+
+/// Splits every `h × w` plane of `img` (`[n·c]` planes) into its four pixel
+/// phases, `phases[plane][ry·2 + rx]` being the `ph × pw` plane of pixels
+/// `(2t + ry, 2u + rx)` (zero past the image's edge).
+#[inline(always)]
+fn split_phases(
+    img: &[f32],
+    planes: usize,
+    h: usize,
+    w: usize,
+    ph: usize,
+    pw: usize,
+    phases: &mut [f32],
+) {
+    let q = ph * pw;
+    for (src, dst) in img
+        .chunks_exact(h * w)
+        .zip(phases.chunks_exact_mut(4 * q))
+        .take(planes)
+    {
+        for t in 0..ph {
+            for ry in 0..2 {
+                let iy = 2 * t + ry;
+                let (p0, rest) = dst[(2 * ry) * q..].split_at_mut(q);
+                let (even, odd) = (
+                    &mut p0[t * pw..(t + 1) * pw],
+                    &mut rest[t * pw..(t + 1) * pw],
+                );
+                if iy >= h {
+                    even.fill(0.0);
+                    odd.fill(0.0);
+                    continue;
+                }
+                let row = &src[iy * w..(iy + 1) * w];
+                for ((e, o), pair) in even.iter_mut().zip(odd.iter_mut()).zip(row.chunks_exact(2)) {
+                    *e = pair[0];
+                    *o = pair[1];
+                }
+                if w % 2 == 1 {
+                    even[pw - 1] = row[w - 1];
+                    odd[pw - 1] = 0.0;
+                }
+            }
+        }
+    }
+}
+
+/// [`im2col`] of a stride-2 convolution through its phase planes (see
+/// [`phase_split_applies`]): one shifted copy of a phase plane per kernel
+/// offset and sample.
+#[inline(always)]
+fn im2col_s2_impl(g: &Geom, img: &[f32], col: &mut [f32], phases: &mut [f32]) {
+    let (np, p) = (g.np(), g.p());
+    let phases = &mut phases[..g.n * g.c * 4 * p];
+    split_phases(img, g.n * g.c, g.h, g.w, g.oh, g.ow, phases);
+    for (row, dst) in col[..g.k() * np].chunks_exact_mut(np).enumerate() {
+        let ci = row / (g.kh * g.kw);
+        let ki = (row / g.kw) % g.kh;
+        let kj = row % g.kw;
+        let ay = ki as isize - g.pad as isize;
+        let ax = kj as isize - g.pad as isize;
+        let phase = (ay.rem_euclid(2) * 2 + ax.rem_euclid(2)) as usize;
+        for n in 0..g.n {
+            let at = ((n * g.c + ci) * 4 + phase) * p;
+            shifted_plane(
+                &mut dst[n * p..(n + 1) * p],
+                &phases[at..at + p],
+                g.oh,
+                g.ow,
+                ay.div_euclid(2),
+                ax.div_euclid(2),
+            );
+        }
+    }
 }
 
 #[inline(always)]
@@ -227,49 +356,22 @@ fn im2col_impl(g: &Geom, img: &[f32], col: &mut [f32]) {
     let p = g.p();
     let hw = g.h * g.w;
     // "Same" stride-1 convolutions (k3 s1 p1, ...) keep the row length, so a
-    // kernel offset is one constant shift of the whole plane: one long copy
-    // per (row, sample) plus zeroing of the few out-of-image positions,
-    // instead of one short copy per output row.
+    // kernel offset is one constant shift of the whole plane.
     let same = g.stride == 1 && g.ow == g.w && g.oh == g.h;
     for (row, dst) in col[..g.k() * np].chunks_exact_mut(np).enumerate() {
         let ci = row / (g.kh * g.kw);
         let ki = (row / g.kw) % g.kh;
         let kj = row % g.kw;
-        let (lo, hi) = g.valid_range(kj, g.w, g.ow);
         if same {
-            let (ylo, yhi) = g.valid_range(ki, g.h, g.oh);
             let shift = (ki * g.dil) as isize - g.pad as isize;
             let xshift = (kj * g.dil) as isize - g.pad as isize;
             for n in 0..g.n {
                 let plane = &img[(n * g.c + ci) * hw..(n * g.c + ci + 1) * hw];
-                let d = &mut dst[n * p..(n + 1) * p];
-                d[..ylo * g.ow].fill(0.0);
-                d[yhi * g.ow..].fill(0.0);
-                if ylo >= yhi {
-                    continue;
-                }
-                // Output (oy, ox) reads plane[(oy + shift)·w + ox + xshift].
-                let a = ylo * g.ow;
-                let b = yhi * g.ow;
-                let src0 = (ylo as isize + shift) * g.w as isize + xshift;
-                // Copy the in-range part of [a, b) (the ends may fall outside the plane).
-                let s_lo = (-src0).max(0) as usize;
-                let s_hi = ((hw as isize - src0).min((b - a) as isize)).max(0) as usize;
-                if s_lo < s_hi {
-                    let from = (src0 + s_lo as isize) as usize;
-                    d[a + s_lo..a + s_hi].copy_from_slice(&plane[from..from + (s_hi - s_lo)]);
-                }
-                d[a..a + s_lo.min(b - a)].fill(0.0);
-                d[a + s_hi.max(s_lo)..b].fill(0.0);
-                // Columns whose source wrapped to a neighbouring row are padding.
-                for oy in ylo..yhi {
-                    let r = &mut d[oy * g.ow..(oy + 1) * g.ow];
-                    r[..lo].fill(0.0);
-                    r[hi..].fill(0.0);
-                }
+                shifted_plane(&mut dst[n * p..(n + 1) * p], plane, g.h, g.w, shift, xshift);
             }
             continue;
         }
+        let (lo, hi) = g.valid_range(kj, g.w, g.ow);
         for n in 0..g.n {
             let plane = &img[(n * g.c + ci) * hw..(n * g.c + ci + 1) * hw];
             for oy in 0..g.oh {
@@ -342,8 +444,17 @@ fn scatter_add(d: &mut [f32], src: &[f32], s: usize) {
 }
 
 /// Folds the column matrix back onto the image, summing overlaps (the adjoint
-/// of [`im2col`]). `img` is overwritten. Sequential and ISA-dispatched, like [`im2col`].
-pub fn col2im(g: &Geom, col: &[f32], img: &mut [f32]) {
+/// of [`im2col`]). `img` is overwritten; `col` is scratch: the entries that
+/// fall outside the image are zeroed on the way. Sequential and
+/// ISA-dispatched, like [`im2col`].
+pub fn col2im(g: &Geom, col: &mut [f32], img: &mut [f32]) {
+    if phase_split_applies(g) {
+        let mut tmp = Scratch::take(4 * g.p());
+        return crate::ops::simd(
+            #[inline(always)]
+            || col2im_phases_impl(g, col, img, &mut tmp.0),
+        );
+    }
     if g.stride == 2 {
         let mut tmp = Scratch::take(2 * g.h * g.w.div_ceil(2));
         return crate::ops::simd(
@@ -355,6 +466,83 @@ pub fn col2im(g: &Geom, col: &[f32], img: &mut [f32]) {
         #[inline(always)]
         || col2im_impl(g, col, img),
     )
+}
+
+/// The adjoint of [`shifted_plane`]: `plane[(oy + sy)·w + ox + sx] +=
+/// d[oy·w + ox]` where that lies inside the plane. One long add over the
+/// in-range rows, after zeroing `d`'s wrapped columns (which the long add
+/// would otherwise fold onto a neighbouring row).
+#[inline(always)]
+fn shifted_plane_add(plane: &mut [f32], d: &mut [f32], h: usize, w: usize, sy: isize, sx: isize) {
+    let hw = h * w;
+    let (hi_, wi) = (h as isize, w as isize);
+    let ylo = (-sy).clamp(0, hi_) as usize;
+    let yhi = (hi_ - sy).clamp(0, hi_) as usize;
+    if ylo >= yhi {
+        return;
+    }
+    let lo = (-sx).clamp(0, wi) as usize;
+    let hi = (wi - sx).clamp(0, wi) as usize;
+    let (a, b) = (ylo * w, yhi * w);
+    if lo > 0 || hi < w {
+        for r in d[a..b].chunks_exact_mut(w) {
+            r[..lo].fill(0.0);
+            r[hi.max(lo)..].fill(0.0);
+        }
+    }
+    let src0 = (ylo as isize + sy) * wi + sx;
+    let s_lo = (-src0).max(0) as usize;
+    let s_hi = ((hw as isize - src0).min((b - a) as isize)).max(0) as usize;
+    if s_lo < s_hi {
+        let from = (src0 + s_lo as isize) as usize;
+        let dst = &mut plane[from..from + (s_hi - s_lo)];
+        for (pv, dv) in dst.iter_mut().zip(&d[a + s_lo..a + s_hi]) {
+            *pv += *dv;
+        }
+    }
+}
+
+/// [`col2im`] of a stride-2 convolution through its phase planes (the
+/// adjoint of [`im2col_s2_impl`]): each kernel offset's block is added to
+/// its phase plane, shifted, and the four phases are interleaved back.
+#[inline(always)]
+fn col2im_phases_impl(g: &Geom, col: &mut [f32], img: &mut [f32], tmp: &mut [f32]) {
+    let (np, p) = (g.np(), g.p());
+    let (kk, pw) = (g.kh * g.kw, g.ow);
+    let tmp = &mut tmp[..4 * p];
+    for (plane_idx, plane) in img[..g.image_len()].chunks_exact_mut(g.h * g.w).enumerate() {
+        tmp.fill(0.0);
+        let (n, ci) = (plane_idx / g.c, plane_idx % g.c);
+        for ki in 0..g.kh {
+            for kj in 0..g.kw {
+                let row = ci * kk + ki * g.kw + kj;
+                let ay = ki as isize - g.pad as isize;
+                let ax = kj as isize - g.pad as isize;
+                let phase = (ay.rem_euclid(2) * 2 + ax.rem_euclid(2)) as usize;
+                let at = row * np + n * p;
+                shifted_plane_add(
+                    &mut tmp[phase * p..(phase + 1) * p],
+                    &mut col[at..at + p],
+                    g.oh,
+                    g.ow,
+                    ay.div_euclid(2),
+                    ax.div_euclid(2),
+                );
+            }
+        }
+        for (iy, dst) in plane.chunks_exact_mut(g.w).enumerate() {
+            let (t, ry) = (iy / 2, iy % 2);
+            let even = &tmp[(2 * ry) * p + t * pw..(2 * ry) * p + (t + 1) * pw];
+            let odd = &tmp[(2 * ry + 1) * p + t * pw..(2 * ry + 1) * p + (t + 1) * pw];
+            for ((pair, &e), &o) in dst.chunks_exact_mut(2).zip(even).zip(odd) {
+                pair[0] = e;
+                pair[1] = o;
+            }
+            if g.w % 2 == 1 {
+                dst[g.w - 1] = even[pw - 1];
+            }
+        }
+    }
 }
 
 /// [`col2im`] for stride 2. A strided scatter-add (`row[2t + r] += v[t]`)
@@ -414,11 +602,13 @@ fn col2im_s2_impl(g: &Geom, col: &[f32], img: &mut [f32], tmp: &mut [f32]) {
 }
 
 #[inline(always)]
-fn col2im_impl(g: &Geom, col: &[f32], img: &mut [f32]) {
+fn col2im_impl(g: &Geom, col: &mut [f32], img: &mut [f32]) {
     let np = g.np();
     let p = g.p();
     let hw = g.h * g.w;
     let kk = g.kh * g.kw;
+    // "Same" stride-1 convolutions: each kernel offset is one shifted plane.
+    let same = g.stride == 1 && g.ow == g.w && g.oh == g.h;
     for (plane_idx, plane) in img[..g.image_len()].chunks_exact_mut(hw).enumerate() {
         plane.fill(0.0);
         let n = plane_idx / g.c;
@@ -426,6 +616,18 @@ fn col2im_impl(g: &Geom, col: &[f32], img: &mut [f32]) {
         for ki in 0..g.kh {
             for kj in 0..g.kw {
                 let row = ci * kk + ki * g.kw + kj;
+                if same {
+                    let at = row * np + n * p;
+                    shifted_plane_add(
+                        plane,
+                        &mut col[at..at + p],
+                        g.h,
+                        g.w,
+                        (ki * g.dil) as isize - g.pad as isize,
+                        (kj * g.dil) as isize - g.pad as isize,
+                    );
+                    continue;
+                }
                 let (lo, hi) = g.valid_range(kj, g.w, g.ow);
                 if lo >= hi {
                     continue;
@@ -520,10 +722,15 @@ fn check(len: usize, want: usize, what: &'static str) -> Result<(), KernelError>
 /// column matrix was tens of MB, and both im2col and the GEMM then ran at
 /// memory speed); groups are spread over the threads, each GEMM runs on one
 /// thread, and a one-sample group needs no layout transposes at all.
-#[derive(Debug, Clone, Copy)]
+///
+/// The group count is a multiple of the thread count and the group sizes
+/// differ by at most one sample, so every thread gets the same work: with
+/// equal-sized groups a batch of 40 in groups of 8 left one of two threads
+/// idle for a fifth of the pass (3 groups against 2).
+#[derive(Debug, Clone)]
 struct Plan {
-    /// Samples per group.
-    gs: usize,
+    /// The groups' sample ranges, in order, covering the batch.
+    groups: Vec<std::ops::Range<usize>>,
     /// Threads for each GEMM (1 when the groups themselves are parallel).
     gemm_threads: usize,
 }
@@ -540,23 +747,55 @@ impl Plan {
         Self::sized(g, 512 * 1024, 256, 4096)
     }
 
-    /// Groups with about `floats` column-matrix elements and `lo..=hi` GEMM columns.
+    /// Groups of at most about `floats` column-matrix elements (`lo..=hi`
+    /// GEMM columns), as many as a multiple of the threads.
     fn sized(g: &Geom, floats: usize, lo: usize, hi: usize) -> Self {
+        Self::with_threads(g, floats, lo, hi, threads())
+    }
+
+    fn with_threads(g: &Geom, floats: usize, lo: usize, hi: usize, t: usize) -> Self {
+        let n = g.n.max(1);
         let cols = (floats / g.k().max(1)).clamp(lo, hi);
-        let gs = cols.div_ceil(g.p().max(1)).clamp(1, g.n.max(1));
-        let groups = g.n.div_ceil(gs);
-        let t = threads();
-        // Fewer groups than threads (batch 1): thread the GEMMs instead.
-        let gs = if groups < t && g.n >= t {
-            g.n.div_ceil(t)
-        } else {
-            gs
-        };
-        let groups = g.n.div_ceil(gs);
+        let gs = cols.div_ceil(g.p().max(1)).clamp(1, n);
+        // Fewer groups than threads (batch 1) threads the GEMMs instead.
+        let count = n.div_ceil(gs).next_multiple_of(t).min(n);
         Self {
-            gs,
-            gemm_threads: if groups < t { t } else { 1 },
+            groups: (0..count)
+                .map(|i| i * n / count..(i + 1) * n / count)
+                .collect(),
+            gemm_threads: if count < t { t } else { 1 },
         }
+    }
+
+    /// Splits `v` (`unit` elements per sample) into the groups' pieces.
+    fn pieces<'a>(&self, v: &'a [f32], unit: usize) -> Vec<&'a [f32]> {
+        self.groups
+            .iter()
+            .map(|r| &v[r.start * unit..r.end * unit])
+            .collect()
+    }
+
+    /// [`Plan::pieces`] of a mutable buffer.
+    fn pieces_mut<'a>(&self, v: &'a mut [f32], unit: usize) -> Vec<&'a mut [f32]> {
+        let mut out = Vec::with_capacity(self.groups.len());
+        let mut rest = v;
+        for r in &self.groups {
+            let (head, tail) = std::mem::take(&mut rest).split_at_mut(r.len() * unit);
+            out.push(head);
+            rest = tail;
+        }
+        out
+    }
+
+    /// Splits the groups into one contiguous run per thread (fewer if there
+    /// are fewer groups): each run is one thread's share of a
+    /// weight-gradient pass.
+    fn runs(&self) -> Vec<std::ops::Range<usize>> {
+        let groups = self.groups.len();
+        let t = threads().min(groups).max(1);
+        (0..t)
+            .map(|r| r * groups / t..(r + 1) * groups / t)
+            .collect()
     }
 }
 
@@ -640,8 +879,9 @@ pub fn conv_fwd_act(
     let k = g.k();
     let (isz, osz) = (g.c * g.h * g.w, g.o * g.p());
     let mut out = zeroed(g.out_len(), 0);
-    out.par_chunks_mut(plan.gs * osz)
-        .zip(img.par_chunks(plan.gs * isz))
+    plan.pieces_mut(&mut out, osz)
+        .into_par_iter()
+        .zip(plan.pieces(img, isz))
         .try_for_each(|(o, x)| {
             let sg = sub(g, x.len() / isz);
             let mut col_buf = Scratch::take(k * sg.np());
@@ -786,8 +1026,9 @@ fn bwd_data(
     let plan = Plan::new(g);
     let (isz, osz) = (g.c * g.h * g.w, g.o * g.p());
     let mut img = zeroed(g.image_len(), extra);
-    img.par_chunks_mut(plan.gs * isz)
-        .zip(dout.par_chunks(plan.gs * osz))
+    plan.pieces_mut(&mut img, isz)
+        .into_par_iter()
+        .zip(plan.pieces(dout, osz))
         .try_for_each(|(x, d)| {
             let sg = sub(g, d.len() / osz);
             bwd_data_group(&sg, d, w, x, plan.gemm_threads)?;
@@ -872,20 +1113,6 @@ fn reduce_transpose_ko(k: usize, o: usize, parts: &[Scratch]) -> Vec<f32> {
     dst
 }
 
-/// Group `i` of a batch cut into groups of `size` elements (the last may be short).
-fn group(v: &[f32], size: usize, i: usize) -> &[f32] {
-    &v[i * size..((i + 1) * size).min(v.len())]
-}
-
-/// Splits `groups` into `threads()` contiguous runs (fewer if there are
-/// fewer groups): each run is one thread's share of a weight-gradient pass.
-fn runs(groups: usize) -> Vec<std::ops::Range<usize>> {
-    let t = threads().min(groups).max(1);
-    (0..t)
-        .map(|r| r * groups / t..(r + 1) * groups / t)
-        .collect()
-}
-
 /// Runs `f(run, piece, acc)` for each run in parallel, each accumulating into
 /// its own pooled `[k, o]` partial weight gradient of `wlen` elements (which
 /// `f` must overwrite on its first group); returns the partials.
@@ -960,13 +1187,12 @@ pub fn conv_bwd(
         None
     };
     let dw = if need_dw {
-        let (gsz_i, gsz_o) = (plan.gs * isz, plan.gs * osz);
-        let runs = runs(g.n.div_ceil(plan.gs));
+        let (xs, ds) = (plan.pieces(img, isz), plan.pieces(dout, osz));
+        let runs = plan.runs();
         let pieces = vec![(); runs.len()];
         let parts = weight_partials(runs, pieces, wlen, |run, (), acc| {
             for (i, gi) in run.enumerate() {
-                let x = group(img, gsz_i, gi);
-                let d = group(dout, gsz_o, gi);
+                let (x, d) = (xs[gi], ds[gi]);
                 let sg = sub(g, d.len() / osz);
                 let mut buf = Scratch::take(sg.k() * sg.np());
                 let col = group_col(&sg, x, &mut buf);
@@ -1003,35 +1229,33 @@ pub fn conv_t_bwd(
     };
     let (k, p) = (g.k(), g.p());
     let (isz, osz, wlen) = (g.c * g.h * g.w, g.o * p, g.weight_len());
-    let (gsz_i, gsz_o) = (plan.gs * isz, plan.gs * osz);
-    let runs = runs(g.n.div_ceil(plan.gs));
+    let (dimgs, xs) = (plan.pieces(dimg, isz), plan.pieces(x, osz));
+    let runs = plan.runs();
     let mut dx = if need_dx {
         zeroed(g.out_len(), if need_dw { wlen } else { 0 })
     } else {
         Vec::new()
     };
-    // Each run's slice of dx (empty when dx is not wanted).
-    let mut pieces: Vec<&mut [f32]> = Vec::with_capacity(runs.len());
-    let mut rest: &mut [f32] = &mut dx;
-    for r in &runs {
-        let len = if need_dx {
-            (r.end * gsz_o).min(g.out_len()) - r.start * gsz_o
-        } else {
-            0
-        };
-        let (head, tail) = rest.split_at_mut(len);
-        pieces.push(head);
-        rest = tail;
-    }
+    // Each run's groups' slices of dx (none when dx is not wanted).
+    let mut dx_groups = if need_dx {
+        plan.pieces_mut(&mut dx, osz)
+    } else {
+        Vec::new()
+    };
+    let pieces: Vec<Vec<&mut [f32]>> = runs
+        .iter()
+        .map(|r| {
+            let take = if need_dx { r.len() } else { 0 };
+            dx_groups.drain(..take).collect()
+        })
+        .collect();
     let parts = weight_partials(
         runs,
         pieces,
         if need_dw { wlen } else { 0 },
-        |run, dxr, acc| {
-            let start = run.start;
+        |run, mut dxr, acc| {
             for (i, gi) in run.enumerate() {
-                let di = group(dimg, gsz_i, gi);
-                let xg = group(x, gsz_o, gi);
+                let (di, xg) = (dimgs[gi], xs[gi]);
                 let sg = sub(g, xg.len() / osz);
                 let np = sg.np();
                 let mut buf = Scratch::take(k * np);
@@ -1039,11 +1263,9 @@ pub fn conv_t_bwd(
                 if need_dw {
                     bwd_weight_group(&sg, col, xg, acc, i > 0, plan.gemm_threads)?;
                 }
-                if !need_dx {
-                    continue;
+                if let Some(o) = dxr.get_mut(i) {
+                    fwd_gemm(&sg, col, w, None, o, plan.gemm_threads)?;
                 }
-                let o = &mut dxr[(gi - start) * gsz_o..(gi - start) * gsz_o + xg.len()];
-                fwd_gemm(&sg, col, w, None, o, plan.gemm_threads)?;
             }
             Ok(())
         },
@@ -1054,4 +1276,74 @@ pub fn conv_t_bwd(
         None
     };
     Ok((if need_dx { Some(dx) } else { None }, dw))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn geom(n: usize, c: usize, hw: usize, k: usize, stride: usize) -> Geom {
+        let o = (hw + 2 - k) / stride + 1;
+        Geom {
+            n,
+            c,
+            h: hw,
+            w: hw,
+            o: 32,
+            kh: k,
+            kw: k,
+            oh: o,
+            ow: o,
+            stride,
+            pad: 1,
+            dil: 1,
+        }
+    }
+
+    #[test]
+    fn plans_cover_the_batch_in_balanced_groups() {
+        for n in [1, 2, 3, 5, 7, 13, 40, 56] {
+            for (c, hw, k, s) in [
+                (3, 64, 3, 2),
+                (32, 32, 3, 1),
+                (128, 8, 3, 1),
+                (128, 8, 4, 2),
+            ] {
+                for t in [1, 2, 3, 4] {
+                    let g = geom(n, c, hw, k, s);
+                    let cap = (256 * 1024 / g.k()).clamp(64, 1024).div_ceil(g.p());
+                    let plan = Plan::with_threads(&g, 256 * 1024, 64, 1024, t);
+                    let gs = &plan.groups;
+                    // Consecutive, non-empty, covering 0..n.
+                    assert_eq!(gs[0].start, 0);
+                    assert_eq!(gs.last().map(|r| r.end), Some(n));
+                    assert!(gs.windows(2).all(|w| w[0].end == w[1].start));
+                    assert!(gs.iter().all(|r| !r.is_empty() && r.len() <= cap.max(1)));
+                    // Sizes differ by at most one; a multiple of the threads
+                    // unless the batch is smaller than that.
+                    let (lo, hi) = (
+                        gs.iter().map(|r| r.len()).min().unwrap(),
+                        gs.iter().map(|r| r.len()).max().unwrap(),
+                    );
+                    assert!(hi - lo <= 1, "{n} {c} {t}: {gs:?}");
+                    assert!(gs.len().is_multiple_of(t) || gs.len() == n, "{n} {c} {t}: {gs:?}");
+                    assert_eq!(plan.gemm_threads, if gs.len() < t { t } else { 1 });
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn pieces_split_a_buffer_along_the_groups() {
+        let plan = Plan::with_threads(&geom(7, 32, 32, 3, 1), 256 * 1024, 64, 1024, 2);
+        let mut v: Vec<f32> = (0..7 * 3).map(|i| i as f32).collect();
+        let starts: Vec<f32> = plan.pieces(&v, 3).iter().map(|p| p[0]).collect();
+        let want: Vec<f32> = plan.groups.iter().map(|r| (r.start * 3) as f32).collect();
+        assert_eq!(starts, want);
+        let lens: Vec<usize> = plan.pieces_mut(&mut v, 3).iter().map(|p| p.len()).collect();
+        assert_eq!(
+            lens,
+            plan.groups.iter().map(|r| 3 * r.len()).collect::<Vec<_>>()
+        );
+    }
 }

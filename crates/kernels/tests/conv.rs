@@ -605,3 +605,48 @@ fn input_gradient_is_skipped_for_constant_inputs() -> Result<()> {
     }
     Ok(())
 }
+
+/// Batches large enough that every pass cuts them into several groups of
+/// unequal size (up to 8 groups, several per thread in the weight-gradient
+/// passes, which accumulate across a thread's groups), for a conv and a
+/// transposed conv in each of the strides the networks use.
+#[test]
+fn batches_cut_into_many_groups_match_candle() -> Result<()> {
+    let mut seed = 0x005e_ed0f_9a11_u64;
+    let mut cases = Vec::new();
+    for (transposed, k, cfg) in [
+        (false, 3, cfg(1, 1, 1, 0)),
+        (false, 4, cfg(1, 2, 1, 0)),
+        (true, 3, cfg(1, 1, 1, 0)),
+        (true, 2, cfg(0, 2, 1, 0)),
+    ] {
+        for n in [13, 7] {
+            cases.push(Case {
+                transposed,
+                n,
+                c_in: 16,
+                c_out: 8,
+                h: 32,
+                w: 30,
+                k,
+                cfg,
+                bias: n == 13,
+            });
+        }
+    }
+    for c in cases {
+        let (x, w, b) = inputs(&c, &mut seed)?;
+        let e = rel_err(
+            &ours(&c, &x, &w, b.as_ref())?,
+            &reference(&c, &x, &w, b.as_ref())?,
+        )?;
+        assert!(e < 1e-4, "{c:?}: forward rel err {e}");
+        let g_ref = grads(&c, reference, &x, &w, b.as_ref(), 91)?;
+        let g_ours = grads(&c, ours, &x, &w, b.as_ref(), 91)?;
+        for (i, (a, r)) in g_ours.iter().zip(&g_ref).enumerate() {
+            let e = rel_err(a, r)?;
+            assert!(e < 1e-4, "{c:?}: grad #{i} (x, w, b) rel err {e}");
+        }
+    }
+    Ok(())
+}

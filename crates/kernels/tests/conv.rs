@@ -88,6 +88,8 @@ fn cases() -> Vec<Case> {
         (2, 4, 3, 8, 8),
         (3, 2, 6, 11, 6),
         (1, 1, 1, 5, 5),
+        // Tall enough for the stacked (no-im2col) "same" convolution.
+        (2, 3, 4, 17, 16),
     ];
     let mut out = Vec::new();
     for (i, &(n, c_in, c_out, h, w)) in shapes.iter().enumerate() {

@@ -1090,6 +1090,25 @@ fn stacked_fwd_group(
     let mut xb = Scratch::take(kx * lg);
     let xs = &mut xb.0[..kx * lg];
     stack_images(sg, x, xs);
+    let w_ki = |ki: usize| MatRef::rows(&w3[ki * o * kx..(ki + 1) * o * kx], kx);
+    if hw >= PER_SAMPLE_MIN_P {
+        // Per sample, straight into its `[o, h·w]` block of the output.
+        for (s, os) in out.chunks_exact_mut(o * hw).enumerate() {
+            for ki in 0..k {
+                let at = ki * wd + s * (h + ph) * wd;
+                let b = MatRef {
+                    data: &xs[at..],
+                    rs: lg,
+                    cs: 1,
+                };
+                sgemm(o, hw, kx, os, hw, ki > 0, w_ki(ki), b, gemm_threads)?;
+            }
+        }
+        if let Some(b) = bias {
+            profile::time(4, || add_bias(o, hw, b, out));
+        }
+        return Ok(());
+    }
     // Output row r (of the stacked layout) reads stacked rows r..r+k.
     let nout = (n * (h + ph) - ph) * wd;
     let mut tb = Scratch::take(o * nout);
@@ -1102,7 +1121,7 @@ fn stacked_fwd_group(
             tmp,
             nout,
             ki > 0,
-            MatRef::rows(&w3[ki * o * kx..(ki + 1) * o * kx], kx),
+            w_ki(ki),
             MatRef {
                 data: &xs[ki * wd..],
                 rs: lg,
@@ -1132,6 +1151,13 @@ fn stacked_fwd_group(
     Ok(())
 }
 
+/// Output positions per sample from which a group's GEMMs run one per
+/// sample, straight between the NCHW tensor and the column matrix, instead
+/// of one GEMM over the whole group plus a layout transpose: at 16 × 16 and
+/// up a per-sample GEMM is wide enough, and the transpose was a pass over
+/// the output (or its gradient) each time.
+const PER_SAMPLE_MIN_P: usize = 256;
+
 /// One group's `out[n, o, p] = w · col (+ bias)` from its column matrix: a
 /// one-sample group straight into the output, a larger one through a
 /// `[o, n·p]` buffer and a layout transpose (which adds the bias).
@@ -1144,18 +1170,25 @@ fn fwd_gemm(
     gemm_threads: usize,
 ) -> Result<(), KernelError> {
     let (k, p, np) = (sg.k(), sg.p(), sg.np());
-    if sg.n == 1 {
-        sgemm(
-            sg.o,
-            p,
-            k,
-            out,
-            p,
-            false,
-            MatRef::rows(w, k),
-            MatRef::rows(col, p),
-            gemm_threads,
-        )?;
+    if sg.n == 1 || p >= PER_SAMPLE_MIN_P {
+        // One GEMM per sample, each into its own `[o, p]` block of the output.
+        for (s, o) in out.chunks_exact_mut(sg.o * p).enumerate() {
+            sgemm(
+                sg.o,
+                p,
+                k,
+                o,
+                p,
+                false,
+                MatRef::rows(w, k),
+                MatRef {
+                    data: &col[s * p..],
+                    rs: np,
+                    cs: 1,
+                },
+                gemm_threads,
+            )?;
+        }
         if let Some(b) = bias {
             profile::time(4, || add_bias(sg.o, p, b, out));
         }
@@ -1187,6 +1220,27 @@ fn bwd_data_group(
     gemm_threads: usize,
 ) -> Result<(), KernelError> {
     let (k, p, np) = (sg.k(), sg.p(), sg.np());
+    if sg.n > 1 && p >= PER_SAMPLE_MIN_P {
+        // One GEMM per sample, each from its own `[o, p]` block of the output
+        // gradient into its columns of the column-matrix gradient.
+        let mut col_buf = Scratch::take(k * np);
+        let dcol = &mut col_buf.0[..k * np];
+        for (s, d) in dout.chunks_exact(sg.o * p).enumerate() {
+            sgemm(
+                k,
+                p,
+                sg.o,
+                &mut dcol[s * p..],
+                np,
+                false,
+                MatRef::rows_t(w, k),
+                MatRef::rows(d, p),
+                gemm_threads,
+            )?;
+        }
+        profile::time(1, || col2im(sg, dcol, x));
+        return Ok(());
+    }
     let mut dt_buf = Scratch::take(sg.o * np);
     let dt: &[f32] = if sg.n == 1 {
         dout

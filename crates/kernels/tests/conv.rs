@@ -88,8 +88,10 @@ fn cases() -> Vec<Case> {
         (2, 4, 3, 8, 8),
         (3, 2, 6, 11, 6),
         (1, 1, 1, 5, 5),
-        // Tall enough for the stacked (no-im2col) "same" convolution.
+        // Tall enough for the stacked (no-im2col) "same" convolution, with
+        // per-sample GEMMs (17 × 16) and through a group buffer (16 × 9).
         (2, 3, 4, 17, 16),
+        (3, 2, 3, 16, 9),
     ];
     let mut out = Vec::new();
     for (i, &(n, c_in, c_out, h, w)) in shapes.iter().enumerate() {
@@ -611,13 +613,16 @@ fn input_gradient_is_skipped_for_constant_inputs() -> Result<()> {
 /// Batches large enough that every pass cuts them into several groups of
 /// unequal size (up to 8 groups, several per thread in the weight-gradient
 /// passes, which accumulate across a thread's groups), for a conv and a
-/// transposed conv in each of the strides the networks use.
+/// transposed conv in each of the strides the networks use; outputs of
+/// 16 × 16 and up, so the groups' GEMMs run one per sample.
 #[test]
 fn batches_cut_into_many_groups_match_candle() -> Result<()> {
     let mut seed = 0x005e_ed0f_9a11_u64;
     let mut cases = Vec::new();
     for (transposed, k, cfg) in [
         (false, 3, cfg(1, 1, 1, 0)),
+        // Not a stacked "same" conv (dilated): im2col with per-sample GEMMs.
+        (false, 3, cfg(2, 1, 2, 0)),
         (false, 4, cfg(1, 2, 1, 0)),
         (true, 3, cfg(1, 1, 1, 0)),
         (true, 2, cfg(0, 2, 1, 0)),

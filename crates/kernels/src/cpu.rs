@@ -237,42 +237,88 @@ fn phase_split_applies(g: &Geom) -> bool {
     g.stride == 2 && g.dil == 1 && g.oh == g.h.div_ceil(2) && g.ow == g.w.div_ceil(2)
 }
 
+/// Where a plane shifted by `(sy, sx)` overlaps itself (see [`shifted_plane`]):
+/// rows `ylo..yhi` and columns `lo..hi` of the destination are in range, and
+/// destination `[a + s_lo, a + s_hi)` (`a = ylo·w`) is one run of the source
+/// starting at `from`.
+struct Shift {
+    ylo: usize,
+    yhi: usize,
+    lo: usize,
+    hi: usize,
+    s_lo: usize,
+    s_hi: usize,
+    from: usize,
+}
+
+impl Shift {
+    #[inline(always)]
+    fn new(h: usize, w: usize, sy: isize, sx: isize) -> Self {
+        let (hi_, wi) = (h as isize, w as isize);
+        let ylo = (-sy).clamp(0, hi_) as usize;
+        let yhi = ((hi_ - sy).clamp(0, hi_) as usize).max(ylo);
+        let lo = (-sx).clamp(0, wi) as usize;
+        let hi = ((wi - sx).clamp(0, wi) as usize).max(lo);
+        let src0 = (ylo as isize + sy) * wi + sx;
+        let s_lo = ((-src0).max(0) as usize).min((yhi - ylo) * w);
+        let s_hi = ((h * w) as isize - src0)
+            .min(((yhi - ylo) * w) as isize)
+            .max(0) as usize;
+        let from = (src0 + s_lo as isize).max(0) as usize;
+        Self {
+            ylo,
+            yhi,
+            lo,
+            hi,
+            s_lo,
+            s_hi: s_hi.max(s_lo),
+            from,
+        }
+    }
+
+    /// Zeroes the wrapped columns (outside `lo..hi`) of the in-range rows of `d`.
+    #[inline(always)]
+    fn zero_wrapped(&self, d: &mut [f32], w: usize) {
+        if self.lo > 0 || self.hi < w {
+            for r in d[self.ylo * w..self.yhi * w].chunks_exact_mut(w) {
+                r[..self.lo].fill(0.0);
+                r[self.hi..].fill(0.0);
+            }
+        }
+    }
+}
+
+/// For kernel offset `(ki, kj)` of a phase-split convolution: the pixel
+/// phase it reads (`ry·2 + rx`) and its shift within that phase plane.
+#[inline(always)]
+fn phase_tap(g: &Geom, ki: usize, kj: usize) -> (usize, isize, isize) {
+    let ay = ki as isize - g.pad as isize;
+    let ax = kj as isize - g.pad as isize;
+    let phase = (ay.rem_euclid(2) * 2 + ax.rem_euclid(2)) as usize;
+    (phase, ay.div_euclid(2), ax.div_euclid(2))
+}
+
 /// `d[oy·w + ox] = plane[(oy + sy)·w + ox + sx]` where that lies inside the
 /// `h × w` plane, else 0: one long copy of the in-range part plus zeroing of
 /// the out-of-plane rows and of the columns whose source wrapped to a
 /// neighbouring row (instead of one short copy per row).
 #[inline(always)]
 fn shifted_plane(d: &mut [f32], plane: &[f32], h: usize, w: usize, sy: isize, sx: isize) {
-    let hw = h * w;
-    let d = &mut d[..hw];
-    let (hi_, wi) = (h as isize, w as isize);
-    let ylo = (-sy).clamp(0, hi_) as usize;
-    let yhi = (hi_ - sy).clamp(0, hi_) as usize;
-    let lo = (-sx).clamp(0, wi) as usize;
-    let hi = (wi - sx).clamp(0, wi) as usize;
-    d[..ylo * w].fill(0.0);
-    d[yhi.max(ylo) * w..].fill(0.0);
-    if ylo >= yhi {
+    let d = &mut d[..h * w];
+    let t = Shift::new(h, w, sy, sx);
+    let (a, b) = (t.ylo * w, t.yhi * w);
+    d[..a].fill(0.0);
+    d[b..].fill(0.0);
+    if a == b {
         return;
     }
-    let a = ylo * w;
-    let b = yhi * w;
-    let src0 = (ylo as isize + sy) * wi + sx;
-    // Copy the in-range part of [a, b) (the ends may fall outside the plane).
-    let s_lo = (-src0).max(0) as usize;
-    let s_hi = ((hw as isize - src0).min((b - a) as isize)).max(0) as usize;
-    if s_lo < s_hi {
-        let from = (src0 + s_lo as isize) as usize;
-        d[a + s_lo..a + s_hi].copy_from_slice(&plane[from..from + (s_hi - s_lo)]);
+    if t.s_lo < t.s_hi {
+        let run = t.s_hi - t.s_lo;
+        d[a + t.s_lo..a + t.s_hi].copy_from_slice(&plane[t.from..t.from + run]);
     }
-    d[a..a + s_lo.min(b - a)].fill(0.0);
-    d[a + s_hi.max(s_lo)..b].fill(0.0);
-    if lo > 0 || hi < w {
-        for r in d[a..b].chunks_exact_mut(w) {
-            r[..lo].fill(0.0);
-            r[hi..].fill(0.0);
-        }
-    }
+    d[a..a + t.s_lo].fill(0.0);
+    d[a + t.s_hi..b].fill(0.0);
+    t.zero_wrapped(d, w);
 }
 
 /// Splits every `h × w` plane of `img` (`[n·c]` planes) into its four pixel
@@ -333,19 +379,11 @@ fn im2col_s2_impl(g: &Geom, img: &[f32], col: &mut [f32], phases: &mut [f32]) {
         let ci = row / (g.kh * g.kw);
         let ki = (row / g.kw) % g.kh;
         let kj = row % g.kw;
-        let ay = ki as isize - g.pad as isize;
-        let ax = kj as isize - g.pad as isize;
-        let phase = (ay.rem_euclid(2) * 2 + ax.rem_euclid(2)) as usize;
+        let (phase, sy, sx) = phase_tap(g, ki, kj);
         for n in 0..g.n {
             let at = ((n * g.c + ci) * 4 + phase) * p;
-            shifted_plane(
-                &mut dst[n * p..(n + 1) * p],
-                &phases[at..at + p],
-                g.oh,
-                g.ow,
-                ay.div_euclid(2),
-                ax.div_euclid(2),
-            );
+            let d = &mut dst[n * p..(n + 1) * p];
+            shifted_plane(d, &phases[at..at + p], g.oh, g.ow, sy, sx);
         }
     }
 }
@@ -474,29 +512,15 @@ pub fn col2im(g: &Geom, col: &mut [f32], img: &mut [f32]) {
 /// would otherwise fold onto a neighbouring row).
 #[inline(always)]
 fn shifted_plane_add(plane: &mut [f32], d: &mut [f32], h: usize, w: usize, sy: isize, sx: isize) {
-    let hw = h * w;
-    let (hi_, wi) = (h as isize, w as isize);
-    let ylo = (-sy).clamp(0, hi_) as usize;
-    let yhi = (hi_ - sy).clamp(0, hi_) as usize;
-    if ylo >= yhi {
+    let t = Shift::new(h, w, sy, sx);
+    if t.ylo == t.yhi {
         return;
     }
-    let lo = (-sx).clamp(0, wi) as usize;
-    let hi = (wi - sx).clamp(0, wi) as usize;
-    let (a, b) = (ylo * w, yhi * w);
-    if lo > 0 || hi < w {
-        for r in d[a..b].chunks_exact_mut(w) {
-            r[..lo].fill(0.0);
-            r[hi.max(lo)..].fill(0.0);
-        }
-    }
-    let src0 = (ylo as isize + sy) * wi + sx;
-    let s_lo = (-src0).max(0) as usize;
-    let s_hi = ((hw as isize - src0).min((b - a) as isize)).max(0) as usize;
-    if s_lo < s_hi {
-        let from = (src0 + s_lo as isize) as usize;
-        let dst = &mut plane[from..from + (s_hi - s_lo)];
-        for (pv, dv) in dst.iter_mut().zip(&d[a + s_lo..a + s_hi]) {
+    t.zero_wrapped(d, w);
+    if t.s_lo < t.s_hi {
+        let a = t.ylo * w;
+        let dst = &mut plane[t.from..t.from + (t.s_hi - t.s_lo)];
+        for (pv, dv) in dst.iter_mut().zip(&d[a + t.s_lo..a + t.s_hi]) {
             *pv += *dv;
         }
     }
@@ -516,18 +540,10 @@ fn col2im_phases_impl(g: &Geom, col: &mut [f32], img: &mut [f32], tmp: &mut [f32
         for ki in 0..g.kh {
             for kj in 0..g.kw {
                 let row = ci * kk + ki * g.kw + kj;
-                let ay = ki as isize - g.pad as isize;
-                let ax = kj as isize - g.pad as isize;
-                let phase = (ay.rem_euclid(2) * 2 + ax.rem_euclid(2)) as usize;
+                let (phase, sy, sx) = phase_tap(g, ki, kj);
                 let at = row * np + n * p;
-                shifted_plane_add(
-                    &mut tmp[phase * p..(phase + 1) * p],
-                    &mut col[at..at + p],
-                    g.oh,
-                    g.ow,
-                    ay.div_euclid(2),
-                    ax.div_euclid(2),
-                );
+                let plane = &mut tmp[phase * p..(phase + 1) * p];
+                shifted_plane_add(plane, &mut col[at..at + p], g.oh, g.ow, sy, sx);
             }
         }
         for (iy, dst) in plane.chunks_exact_mut(g.w).enumerate() {
@@ -650,10 +666,23 @@ fn col2im_impl(g: &Geom, col: &mut [f32], img: &mut [f32]) {
 
 /// `[n, c, p]` → `[c, n·p]`.
 pub fn ncp_to_cnp(n: usize, c: usize, p: usize, src: &[f32], dst: &mut [f32]) {
+    ncp_to_rows(n, c, p, (n * p, p), src, dst)
+}
+
+/// `[n, c, p]` into channel rows: plane `(b, ci)` goes to
+/// `dst[ci·row + b·step ..][..p]` (`step ≥ p`; what lies between is not touched).
+fn ncp_to_rows(
+    n: usize,
+    c: usize,
+    p: usize,
+    (row, step): (usize, usize),
+    src: &[f32],
+    dst: &mut [f32],
+) {
     for ci in 0..c {
         for b in 0..n {
-            dst[(ci * n + b) * p..(ci * n + b + 1) * p]
-                .copy_from_slice(&src[(b * c + ci) * p..(b * c + ci + 1) * p]);
+            let at = ci * row + b * step;
+            dst[at..at + p].copy_from_slice(&src[(b * c + ci) * p..(b * c + ci + 1) * p]);
         }
     }
 }
@@ -667,9 +696,23 @@ pub fn cnp_to_ncp(
     bias: Option<&[f32]>,
     dst: &mut [f32],
 ) {
+    rows_to_ncp(n, c, p, (n * p, p), src, bias, dst)
+}
+
+/// The inverse of [`ncp_to_rows`], adding `bias[c]` when given.
+fn rows_to_ncp(
+    n: usize,
+    c: usize,
+    p: usize,
+    (row, step): (usize, usize),
+    src: &[f32],
+    bias: Option<&[f32]>,
+    dst: &mut [f32],
+) {
     for b in 0..n {
         for ci in 0..c {
-            let s = &src[(ci * n + b) * p..(ci * n + b + 1) * p];
+            let at = ci * row + b * step;
+            let s = &src[at..at + p];
             let d = &mut dst[(b * c + ci) * p..(b * c + ci + 1) * p];
             match bias {
                 Some(bias) => {
@@ -1026,13 +1069,12 @@ fn stacked_bwd_weight_group(
     let mut db = Scratch::take(o * nout);
     let ds = &mut db.0[..o * nout];
     profile::time(3, || {
-        for (oc, row) in ds.chunks_exact_mut(nout).enumerate() {
-            for s in 0..n {
+        ncp_to_rows(n, o, hw, (nout, (h + ph) * wd), dout, ds);
+        // The junk rows between images.
+        for row in ds.chunks_exact_mut(nout) {
+            for s in 1..n {
                 let at = s * (h + ph) * wd;
-                row[at..at + hw].copy_from_slice(&dout[(s * o + oc) * hw..(s * o + oc + 1) * hw]);
-                if s + 1 < n {
-                    row[at + hw..at + hw + ph * wd].fill(0.0);
-                }
+                row[at - ph * wd..at].fill(0.0);
             }
         }
     });
@@ -1130,24 +1172,8 @@ fn stacked_fwd_group(
             gemm_threads,
         )?;
     }
-    profile::time(3, || {
-        for s in 0..n {
-            for oc in 0..o {
-                let at = oc * nout + s * (h + ph) * wd;
-                let src = &tmp[at..at + hw];
-                let d = &mut out[(s * o + oc) * hw..(s * o + oc + 1) * hw];
-                match bias {
-                    Some(b) => {
-                        let bv = b[oc];
-                        for (y, &v) in d.iter_mut().zip(src) {
-                            *y = v + bv;
-                        }
-                    }
-                    None => d.copy_from_slice(src),
-                }
-            }
-        }
-    });
+    let layout = (nout, (h + ph) * wd);
+    profile::time(3, || rows_to_ncp(n, o, hw, layout, tmp, bias, out));
     Ok(())
 }
 
@@ -1220,11 +1246,25 @@ fn bwd_data_group(
     gemm_threads: usize,
 ) -> Result<(), KernelError> {
     let (k, p, np) = (sg.k(), sg.p(), sg.np());
-    if sg.n > 1 && p >= PER_SAMPLE_MIN_P {
+    if sg.is_pointwise() && sg.n == 1 {
+        // The image gradient is the column-matrix gradient itself.
+        return sgemm(
+            sg.c,
+            p,
+            sg.o,
+            x,
+            p,
+            false,
+            MatRef::rows_t(w, k),
+            MatRef::rows(dout, p),
+            gemm_threads,
+        );
+    }
+    let mut col_buf = Scratch::take(k * np);
+    let dcol = &mut col_buf.0[..k * np];
+    if sg.n == 1 || p >= PER_SAMPLE_MIN_P {
         // One GEMM per sample, each from its own `[o, p]` block of the output
         // gradient into its columns of the column-matrix gradient.
-        let mut col_buf = Scratch::take(k * np);
-        let dcol = &mut col_buf.0[..k * np];
         for (s, d) in dout.chunks_exact(sg.o * p).enumerate() {
             sgemm(
                 k,
@@ -1238,44 +1278,22 @@ fn bwd_data_group(
                 gemm_threads,
             )?;
         }
-        profile::time(1, || col2im(sg, dcol, x));
-        return Ok(());
-    }
-    let mut dt_buf = Scratch::take(sg.o * np);
-    let dt: &[f32] = if sg.n == 1 {
-        dout
     } else {
-        let d = &mut dt_buf.0[..sg.o * np];
-        profile::time(3, || ncp_to_cnp(sg.n, sg.o, p, dout, d));
-        d
-    };
-    if sg.is_pointwise() && sg.n == 1 {
-        // The image gradient is the column-matrix gradient itself.
-        return sgemm(
-            sg.c,
-            p,
+        let mut dt_buf = Scratch::take(sg.o * np);
+        let dt = &mut dt_buf.0[..sg.o * np];
+        profile::time(3, || ncp_to_cnp(sg.n, sg.o, p, dout, dt));
+        sgemm(
+            k,
+            np,
             sg.o,
-            x,
-            p,
+            dcol,
+            np,
             false,
             MatRef::rows_t(w, k),
-            MatRef::rows(dt, p),
+            MatRef::rows(dt, np),
             gemm_threads,
-        );
+        )?;
     }
-    let mut col_buf = Scratch::take(k * np);
-    let dcol = &mut col_buf.0[..k * np];
-    sgemm(
-        k,
-        np,
-        sg.o,
-        dcol,
-        np,
-        false,
-        MatRef::rows_t(w, k),
-        MatRef::rows(dt, np),
-        gemm_threads,
-    )?;
     profile::time(1, || col2im(sg, dcol, x));
     Ok(())
 }

@@ -119,15 +119,34 @@ fn every_method_trains_then_evaluates_end_to_end() {
     assert!(ev.join("comparison.png").is_file());
 }
 
+/// The attention warm-up and ramp, the straight-through mask, the cut
+/// masked-frame gradient and the authors' motor fine-tuning settings.
+const SCHEDULE: &[&str] = &[
+    "--att-warmup",
+    "1",
+    "--att-ramp",
+    "2",
+    "--mask-grad",
+    "straight-through",
+    "--cut-rec-att",
+    "--motor-batch",
+    "4",
+    "--motor-target-noise",
+    "0.05",
+];
+
 #[test]
 fn a_resumed_run_equals_an_uninterrupted_one() {
     let root = scratch("learn-resume");
     let straight = root.join("straight");
-    ok(&train("asor-ea", &straight, "4", "3", &[]), "straight");
+    ok(&train("asor-ea", &straight, "4", "3", SCHEDULE), "straight");
     let split = root.join("split");
-    ok(&train("asor-ea", &split, "2", "0", &[]), "first half");
-    // The first half saved after its 2 steps; continue to 4 and fine-tune.
-    ok(&train("asor-ea", &split, "4", "3", &["--resume"]), "resume");
+    ok(&train("asor-ea", &split, "2", "0", SCHEDULE), "first half");
+    // The first half saved after its 2 steps (inside the ramp); continue
+    // to 4 and fine-tune.
+    let mut resume = SCHEDULE.to_vec();
+    resume.push("--resume");
+    ok(&train("asor-ea", &split, "4", "3", &resume), "resume");
     let a = std::fs::read(straight.join("checkpoint/model.safetensors")).unwrap();
     let b = std::fs::read(split.join("checkpoint/model.safetensors")).unwrap();
     assert!(
@@ -139,6 +158,113 @@ fn a_resumed_run_equals_an_uninterrupted_one() {
     let a = std::fs::read(straight.join("checkpoint/optimizer-net.safetensors")).unwrap();
     let b = std::fs::read(split.join("checkpoint/optimizer-net.safetensors")).unwrap();
     assert!(a == b, "optimizer state differs after resume");
+}
+
+#[test]
+fn a_second_motor_fine_tuning_starts_from_the_joint_motor_network() {
+    let root = scratch("learn-refinetune");
+    let direct = root.join("direct");
+    ok(
+        &train("asor-ea", &direct, "2", "3", &["--motor-batch", "4"]),
+        "direct",
+    );
+    let again = root.join("again");
+    ok(
+        &train("asor-ea", &again, "2", "3", &["--motor-batch", "2"]),
+        "first fine-tuning",
+    );
+    // Only the motor settings change: the joint steps are not rerun and the
+    // fine-tuning starts from the motor network they left.
+    let first = std::fs::read(again.join("checkpoint/model.safetensors")).unwrap();
+    ok(
+        &train(
+            "asor-ea",
+            &again,
+            "2",
+            "3",
+            &["--motor-batch", "4", "--resume"],
+        ),
+        "second fine-tuning",
+    );
+    let a = std::fs::read(direct.join("checkpoint/model.safetensors")).unwrap();
+    let b = std::fs::read(again.join("checkpoint/model.safetensors")).unwrap();
+    assert!(first != b, "the second fine-tuning changed nothing");
+    assert!(a == b, "a second fine-tuning differs from a direct one");
+    // Other settings still refuse a resume.
+    let o = train("asor-ea", &again, "2", "3", &["--lr", "1e-3", "--resume"]);
+    assert!(
+        !o.status.success(),
+        "a resume with another --lr was accepted"
+    );
+}
+
+#[test]
+fn diagnose_measures_a_checkpoint_on_held_out_scenes() {
+    let root = scratch("learn-diagnose");
+    let run_dir = root.join("asor-ea");
+    ok(&train("asor-ea", &run_dir, "2", "2", &[]), "train");
+    let out = root.join("diag");
+    let o = run(
+        asor(&[
+            "diagnose",
+            "--checkpoint",
+            run_dir.to_str().unwrap(),
+            "--data",
+            data().to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--rc-scenes",
+            "6",
+            "--scenes-per-task",
+            "1",
+            "--demos-per-task",
+            "1",
+        ]),
+        T,
+    );
+    ok(&o, "diagnose");
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        text.contains("invariance") && text.contains("motor NLL"),
+        "{text}"
+    );
+    let d: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("asor-ea/diagnose.json")).unwrap()).unwrap();
+    let share = |v: &serde_json::Value| {
+        let x = v.as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&x), "{v}");
+    };
+    for k in [
+        "shape_accuracy",
+        "colour_accuracy",
+        "target_inside",
+        "distractors_outside",
+        "open_share",
+    ] {
+        share(&d["attention_rc"][k]);
+        share(&d["attention_eval"][k]);
+    }
+    assert_eq!(d["attention_rc"]["frames"], 6);
+    let inv = &d["invariance"];
+    assert!(inv["pairs"].as_u64().unwrap() >= 10, "{inv}");
+    for k in ["between_frames", "pasted", "rendered", "pasted_ratio"] {
+        let x = inv[k].as_f64().unwrap();
+        assert!(x.is_finite() && x >= 0.0, "{k}: {x}");
+    }
+    // Rendered clutter moves the latent of a real network at least a little.
+    assert!(inv["rendered"].as_f64().unwrap() > 0.0, "{inv}");
+    let m = &d["motor"];
+    assert!(
+        m["steps"].as_u64().unwrap() > 0 && m["nll"].as_f64().unwrap().is_finite(),
+        "{m}"
+    );
+    assert!(
+        std::fs::metadata(out.join("asor-ea/diagnose.rrd"))
+            .unwrap()
+            .len()
+            > 1000
+    );
+    assert!(out.join("diagnose.md").is_file());
 }
 
 #[test]

@@ -357,7 +357,7 @@ pub(crate) fn episode_scene(meta: &EpisodeMeta) -> (SceneSpec, MaskSource) {
     let n = meta.clutter.min(7) as u8;
     // `for_task` draws the clutter count with one `below` call whatever the
     // range, so a fixed count reproduces a scene recorded with any range.
-    let clutter = Clutter { min: n, max: n };
+    let clutter = Clutter::exactly(n);
     if let Ok(spec) = SceneSpec::for_task(meta.task, clutter, meta.seed)
         && objects_match(&spec, &meta.objects)
     {

@@ -3,6 +3,7 @@
 //! pasted-versus-rendered gap ASOR relies on; launching the distributed
 //! pipeline (`launch`).
 
+pub mod diagnose;
 pub mod evaluate;
 pub mod expert_check;
 pub mod frames;
@@ -95,6 +96,33 @@ enum Command {
         #[arg(long, default_value_t = 4)]
         rows: usize,
     },
+    /// Measure offline, on held-out simulated scenes, what ASOR should
+    /// change: attention accuracy and mask coverage, latent invariance to
+    /// pasted and rendered clutter, the motor network's NLL.
+    Diagnose {
+        /// Run or checkpoint directories, comma separated.
+        #[arg(long)]
+        checkpoint: String,
+        /// Data directory (its cutouts/ serve the pasted clutter).
+        #[arg(long)]
+        data: PathBuf,
+        /// Output directory: one subdirectory per checkpoint with
+        /// diagnose.json and diagnose.rrd, and diagnose.md for all.
+        #[arg(long)]
+        out: PathBuf,
+        /// Held-out seed of every scene.
+        #[arg(long, default_value_t = 9001)]
+        seed: u64,
+        /// O_RC scenes for the attention figures.
+        #[arg(long, default_value_t = 200)]
+        rc_scenes: usize,
+        /// Evaluation scenes per task for the invariance figures.
+        #[arg(long, default_value_t = 6)]
+        scenes_per_task: usize,
+        /// Held-out demonstrations per task for the motor NLL.
+        #[arg(long, default_value_t = 3)]
+        demos_per_task: usize,
+    },
     /// Launch the pipeline of a profile: router, services in order, supervision.
     Up(launch::UpArgs),
     /// Ask the running launcher of a robot to stop, and wait until it has.
@@ -147,9 +175,33 @@ struct TrainArgs {
     /// Steps between logged pictures.
     #[arg(long, default_value_t = 100)]
     image_every: u64,
-    /// Continue the run in --out exactly where its checkpoint left off.
+    /// Continue the run in --out exactly where its checkpoint left off
+    /// (alone, or with a larger --steps / --motor-steps).
     #[arg(long)]
     resume: bool,
+    /// Steps at the start with the attention L1 and similarity terms off.
+    #[arg(long, default_value_t = 0)]
+    att_warmup: u64,
+    /// Steps over which those terms then ramp to full weight.
+    #[arg(long, default_value_t = 0)]
+    att_ramp: u64,
+    /// Gradient through the attention mask: exact (the authors') or
+    /// straight-through (sigmoid's gradient in every cell).
+    #[arg(long, default_value = "exact")]
+    mask_grad: String,
+    /// Keep the masked-frame reconstruction out of the attention network's
+    /// gradient (the authors' unchain_backward).
+    #[arg(long)]
+    cut_rec_att: bool,
+    /// Sequences per motor fine-tuning batch.
+    #[arg(long, default_value_t = 16)]
+    motor_batch: usize,
+    /// Augmented copies of each demonstration in the motor fine-tuning (ASOR methods).
+    #[arg(long, default_value_t = 2)]
+    motor_copies: usize,
+    /// Target noise σ of the motor fine-tuning (the authors' 0.05; 0 for none).
+    #[arg(long, default_value_t = 0.0)]
+    motor_target_noise: f64,
 }
 
 /// `asor eval`.
@@ -230,6 +282,14 @@ enum SimCommand {
         /// Keep episodes in which the expert failed (default: retry with another seed).
         #[arg(long)]
         keep_failures: bool,
+        /// Disturb the executed command (demos, DART): offsets of this
+        /// standard deviation in metres swell and fade over about a second
+        /// while the rows keep the expert's command; 0 for none.
+        #[arg(long, default_value_t = 0.0)]
+        perturb: f32,
+        /// Chance per control step that a disturbance starts (with --perturb).
+        #[arg(long, default_value_t = 0.04)]
+        perturb_rate: f32,
     },
     /// Write a Rerun recording (`.rrd`) of a recorded dataset.
     View {
@@ -402,6 +462,40 @@ pub fn run(args: impl IntoIterator<Item = OsString>) -> Result<()> {
             println!("wrote {}", out.display());
             Ok(())
         }
+        Command::Diagnose {
+            checkpoint,
+            data,
+            out,
+            seed,
+            rc_scenes,
+            scenes_per_task,
+            demos_per_task,
+        } => {
+            let plan = diagnose::DiagnosePlan {
+                seed,
+                rc_scenes,
+                scenes_per_task,
+                demos_per_task,
+                ..diagnose::DiagnosePlan::default()
+            };
+            let mut text = String::new();
+            for (i, dir) in checkpoint
+                .split(',')
+                .map(|p| PathBuf::from(p.trim()))
+                .enumerate()
+            {
+                let ck = evaluate::resolve_checkpoint(&dir)?;
+                let name = dir
+                    .file_name()
+                    .map_or_else(|| format!("ck{i}"), |n| n.to_string_lossy().into_owned());
+                let d = diagnose::diagnose(&ck, &data, &out.join(&name), &plan)?;
+                print!("{}", d.table());
+                text.push_str(&d.table());
+            }
+            std::fs::write(out.join("diagnose.md"), format!("```\n{text}```\n"))
+                .with_context(|| format!("writing {}", out.join("diagnose.md").display()))?;
+            Ok(())
+        }
         Command::Up(a) => launch::up_cmd(a),
         Command::Down(a) => launch::down_cmd(a),
         Command::Status(a) => launch::status_cmd(a),
@@ -428,14 +522,34 @@ fn train_cmd(a: TrainArgs) -> Result<()> {
             if let Some(s) = a.motor_steps {
                 p.motor_steps = s;
             }
+            p.att_warmup = a.att_warmup;
+            p.att_ramp = a.att_ramp;
+            p.mask_grad = match a.mask_grad.as_str() {
+                "exact" => asor_model::MaskGrad::Exact,
+                "straight-through" => asor_model::MaskGrad::StraightThrough,
+                other => bail!("--mask-grad {other:?}: expected exact or straight-through"),
+            };
+            p.cut_rec_att = a.cut_rec_att;
+            p.motor_batch = a.motor_batch.max(1);
+            p.motor_copies = a.motor_copies;
+            p.motor_target_noise = a.motor_target_noise;
+            Some(p)
+        }
+        // A resume without --data keeps the run's settings; only the step
+        // budgets may change.
+        None if a.resume && (a.steps.is_some() || a.motor_steps.is_some()) => {
+            let mut p = train::stored_plan(&a.out)?;
+            if let Some(s) = a.steps {
+                p.steps = s;
+            }
+            if let Some(s) = a.motor_steps {
+                p.motor_steps = s;
+            }
             Some(p)
         }
         None if a.resume => None,
         None => bail!("--data is required for a new run"),
     };
-    if a.resume && plan.is_none() && (a.steps.is_some() || a.motor_steps.is_some()) {
-        bail!("--resume with new --steps also needs the run's --data and settings");
-    }
     let pb = bar("train");
     let t = Instant::now();
     let ck = train::train(&a.out, plan, a.resume, &cl, &mut |done, total, msg| {
@@ -504,6 +618,8 @@ fn sim(command: SimCommand) -> Result<()> {
             out,
             rrd,
             keep_failures,
+            perturb,
+            perturb_rate,
         } => {
             let tasks = parse_tasks(&tasks)?;
             let clutter = parse_clutter(&clutter)?;
@@ -521,6 +637,7 @@ fn sim(command: SimCommand) -> Result<()> {
                         size,
                         seed,
                         keep_failures,
+                        perturb: (perturb > 0.0).then_some((perturb, perturb_rate)),
                         command_line: command_line(),
                     };
                     with_bar("episodes", |p| record::record_demos(&out, &plan, p))?
@@ -673,6 +790,7 @@ fn quickstart(out: &Path, size: u32, episodes: usize) -> Result<()> {
             size,
             seed: 1,
             keep_failures: false,
+            perturb: None,
             command_line: cl.clone(),
         };
         let s = with_bar(name, |p| record::record_demos(&out.join(name), &plan, p))?;

@@ -9,7 +9,7 @@ use asor_data::{
     Step, StillLabel, StillsWriter,
 };
 use asor_proto::TaskSpec;
-use asor_world::expert::{Expert, run_episode};
+use asor_world::expert::{Expert, Perturbation, run_episode_with};
 use asor_world::objects::ObjectKind;
 use asor_world::scene::Placement;
 use asor_world::view::OBJECT_ID0;
@@ -34,6 +34,9 @@ pub struct DemoPlan {
     pub seed: u64,
     /// Keep episodes in which the expert failed (default: retry with a new seed).
     pub keep_failures: bool,
+    /// Disturbances of the executed command, (σ metres, chance per step):
+    /// see [`Perturbation`].
+    pub perturb: Option<(f32, f32)>,
     /// The command line, for the manifest.
     pub command_line: String,
 }
@@ -131,16 +134,20 @@ pub fn record_demos(out: &Path, plan: &DemoPlan, progress: Progress<'_>) -> Resu
                 let mut ep = writer.begin_episode(meta)?;
                 let mut k = 0u64;
                 let mut err = None;
-                let outcome = run_episode(&mut sim, &mut expert, |sim, act| {
-                    if err.is_some() {
-                        return;
-                    }
-                    let frame = frames::rgb(&sim.render(plan.size));
-                    if let Err(e) = ep.push(&frame, step_row(k, task, &act.pulses, act.open)) {
-                        err = Some(e);
-                    }
-                    k += 1;
-                });
+                let mut perturb = plan
+                    .perturb
+                    .map(|(sigma, rate)| Perturbation::new(sigma, rate, seed));
+                let outcome =
+                    run_episode_with(&mut sim, &mut expert, perturb.as_mut(), |sim, act| {
+                        if err.is_some() {
+                            return;
+                        }
+                        let frame = frames::rgb(&sim.render(plan.size));
+                        if let Err(e) = ep.push(&frame, step_row(k, task, &act.pulses, act.open)) {
+                            err = Some(e);
+                        }
+                        k += 1;
+                    });
                 if let Some(e) = err {
                     return Err(e.into());
                 }
@@ -149,6 +156,7 @@ pub fn record_demos(out: &Path, plan: &DemoPlan, progress: Progress<'_>) -> Resu
                     "outcome": { "lift_m": outcome.lift, "dx_m": outcome.dx, "held": outcome.held, "on_table": outcome.on_table, "sim_seconds": outcome.time },
                     "scene": serde_json::to_value(&spec).unwrap_or_default(),
                     "attempt": attempt,
+                    "perturb": plan.perturb.map(|(sigma, rate)| serde_json::json!({ "sigma_m": sigma, "rate": rate })),
                 });
                 if outcome.success || plan.keep_failures {
                     let meta = ep.finish()?;

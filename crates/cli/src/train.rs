@@ -18,8 +18,8 @@ use anyhow::{Context, Result, bail};
 use asor_augment::{Batch, LiveClutter, Preprocess, Sampler, SamplerConfig, Sources};
 use asor_kernels::{AdamW, AdamWState};
 use asor_model::{
-    AsorModel, DIS_PREFIX, Method, Mode, ModelConfig, Stream, TrainBatch, checkpoint, class_labels,
-    streams_for, task_tensors,
+    AsorModel, DIS_PREFIX, LossOptions, MaskGrad, Method, Mode, ModelConfig, Stream, TrainBatch,
+    checkpoint, class_labels, streams_for, task_tensors,
 };
 use asor_world::Rng;
 use candle_core::{DType, Device, Tensor, Var};
@@ -60,6 +60,50 @@ pub struct TrainPlan {
     pub motor_lr: f64,
     /// Augmented copies per demonstration for the motor fine-tuning (ASOR methods).
     pub motor_copies: usize,
+    /// Steps at the start in which the attention L1 and similarity terms
+    /// are off (classification and reconstruction shape the mask first).
+    #[serde(default)]
+    pub att_warmup: u64,
+    /// Steps over which those terms then ramp linearly to full weight.
+    #[serde(default)]
+    pub att_ramp: u64,
+    /// The gradient through the attention mask.
+    #[serde(default)]
+    pub mask_grad: MaskGrad,
+    /// Keep the masked-frame reconstruction out of the attention gradient
+    /// (the authors' `unchain_backward`).
+    #[serde(default)]
+    pub cut_rec_att: bool,
+    /// Sequences per motor fine-tuning batch (the authors' 100).
+    #[serde(default = "default_motor_batch")]
+    pub motor_batch: usize,
+    /// The authors' target noise in the motor fine-tuning: each target
+    /// joint moves by `N(0, std_task · |N(0, σ)|)` with σ this value
+    /// (their 0.05) and `std_task` the joint's spread over the task's demos.
+    #[serde(default)]
+    pub motor_target_noise: f64,
+}
+
+fn default_motor_batch() -> usize {
+    16
+}
+
+impl TrainPlan {
+    /// The loss options of joint step `k` (the attention warm-up ramp).
+    pub fn loss_options(&self, k: u64) -> LossOptions {
+        let mask_terms = if k < self.att_warmup {
+            0.0
+        } else if self.att_ramp == 0 {
+            1.0
+        } else {
+            ((k - self.att_warmup + 1) as f64 / self.att_ramp as f64).min(1.0)
+        };
+        LossOptions {
+            mask_terms,
+            mask_grad: self.mask_grad,
+            cut_rec_att: self.cut_rec_att,
+        }
+    }
 }
 
 /// What the checkpoint's `trainer.json` holds.
@@ -75,6 +119,9 @@ struct TrainerState {
 const TRAINER_FILE: &str = "trainer.json";
 const OPT_NET_FILE: &str = "optimizer-net.safetensors";
 const OPT_DIS_FILE: &str = "optimizer-dis.safetensors";
+/// The motor network as the joint training left it, before its
+/// fine-tuning: a fine-tuning with other settings starts from it again.
+const MOTOR_JOINT_FILE: &str = "motor-joint.safetensors";
 /// The checkpoint directory inside a run directory.
 pub const CHECKPOINT_DIR: &str = "checkpoint";
 
@@ -167,8 +214,9 @@ fn seed_weights(vm: &VarMap, seed: u64) -> Result<()> {
     Ok(())
 }
 
-/// The trainable variables, sorted by name: (everything but D, D).
-fn split_vars(vm: &VarMap) -> (Vec<Var>, Vec<Var>) {
+/// The trainable variables with their names, sorted by name: (everything
+/// but D, D).
+fn split_vars(vm: &VarMap) -> (Vec<(String, Var)>, Vec<Var>) {
     let data = vm.data().lock().expect("varmap lock");
     let mut names: Vec<&String> = data.keys().filter(|k| !k.contains("running_")).collect();
     names.sort();
@@ -178,7 +226,7 @@ fn split_vars(vm: &VarMap) -> (Vec<Var>, Vec<Var>) {
         if k.starts_with(DIS_PREFIX) {
             dis.push(data[k].clone());
         } else {
-            net.push(data[k].clone());
+            net.push((k.clone(), data[k].clone()));
         }
     }
     (net, dis)
@@ -239,6 +287,50 @@ fn read_state(path: &Path) -> Result<AdamWState> {
     Ok(AdamWState { step, moments })
 }
 
+/// The plan stored in the checkpoint of the run in `out`.
+pub fn stored_plan(out: &Path) -> Result<TrainPlan> {
+    checkpoint::recover(&out.join(CHECKPOINT_DIR))?;
+    let path = out.join(CHECKPOINT_DIR).join(TRAINER_FILE);
+    let text = fs::read_to_string(&path)
+        .with_context(|| format!("--resume: no checkpoint at {}", path.display()))?;
+    let st: TrainerState =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    Ok(st.plan)
+}
+
+const MOTOR_PREFIX: &str = "mdn.";
+
+/// The variables under `prefix` as safetensors bytes.
+fn prefix_bytes(vm: &VarMap, prefix: &str) -> Result<Vec<u8>> {
+    let map: HashMap<String, Tensor> = {
+        let data = vm.data().lock().expect("varmap lock");
+        data.iter()
+            .filter(|(k, _)| k.starts_with(prefix))
+            .map(|(k, v)| Ok((k.clone(), v.as_tensor().copy()?)))
+            .collect::<candle_core::Result<_>>()?
+    };
+    let tmp = std::env::temp_dir().join(format!("asor-vars-{}.safetensors", std::process::id()));
+    candle_core::safetensors::save(&map, &tmp)?;
+    let bytes = fs::read(&tmp)?;
+    let _ = fs::remove_file(&tmp);
+    Ok(bytes)
+}
+
+/// Sets the variables under `prefix` from a safetensors file.
+fn set_prefix(vm: &VarMap, path: &Path, prefix: &str) -> Result<()> {
+    let map = candle_core::safetensors::load(path, &Device::Cpu)
+        .with_context(|| format!("reading {}", path.display()))?;
+    let data = vm.data().lock().expect("varmap lock");
+    for (k, var) in data.iter().filter(|(k, _)| k.starts_with(prefix)) {
+        let t = map
+            .get(k)
+            .with_context(|| format!("{} lacks {k}", path.display()))?;
+        var.set(t)
+            .with_context(|| format!("{}: {k}", path.display()))?;
+    }
+    Ok(())
+}
+
 /// Trains a run in `out` (a new run, or `resume` an existing one).
 pub fn train(
     out: &Path,
@@ -250,21 +342,43 @@ pub fn train(
     let dev = Device::Cpu;
     let ck = out.join(CHECKPOINT_DIR);
     let (mut state, from) = if resume {
+        if checkpoint::recover(&ck)? {
+            tracing::warn!(
+                "{}: put back the previous checkpoint (a save had stopped mid-swap)",
+                ck.display()
+            );
+        }
         let path = ck.join(TRAINER_FILE);
         let text = fs::read_to_string(&path)
             .with_context(|| format!("--resume: no checkpoint at {}", path.display()))?;
         let mut st: TrainerState =
             serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
         if let Some(p) = plan {
-            // Only the step budgets may grow on a resume.
+            // Only the step budgets and the motor fine-tuning (which runs
+            // after the joint steps, from the frozen vision) may change.
             let mut same = p.clone();
             same.steps = st.plan.steps;
             same.motor_steps = st.plan.motor_steps;
+            same.motor_lr = st.plan.motor_lr;
+            same.motor_batch = st.plan.motor_batch;
+            same.motor_copies = st.plan.motor_copies;
+            same.motor_target_noise = st.plan.motor_target_noise;
             if same != st.plan {
                 bail!(
-                    "--resume: the run in {} was started with other settings; only --steps and --motor-steps may change",
+                    "--resume: the run in {} was started with other settings; only --steps and the --motor-* settings may change",
                     out.display()
                 );
+            }
+            let motor_same = p.motor_lr == st.plan.motor_lr
+                && p.motor_batch == st.plan.motor_batch
+                && p.motor_copies == st.plan.motor_copies
+                && p.motor_target_noise == st.plan.motor_target_noise;
+            if !motor_same {
+                st.motor_done = false;
+                st.plan.motor_lr = p.motor_lr;
+                st.plan.motor_batch = p.motor_batch;
+                st.plan.motor_copies = p.motor_copies;
+                st.plan.motor_target_noise = p.motor_target_noise;
             }
             if p.steps < st.step {
                 bail!(
@@ -335,7 +449,11 @@ pub fn train(
 
     let (varmap, model) = init_model(&cfg, plan.seed, from.as_deref(), &dev)?;
     let (net_vars, dis_vars) = split_vars(&varmap);
-    let mut opt_net = optimizer(net_vars, plan.lr, plan.weight_decay)?;
+    let mut opt_net = optimizer(
+        net_vars.iter().map(|(_, v)| v.clone()).collect(),
+        plan.lr,
+        plan.weight_decay,
+    )?;
     let mut opt_dis = optimizer(dis_vars, plan.dis_lr, plan.weight_decay)?;
     if let Some(dir) = &from {
         opt_net.import_state(read_state(&dir.join(OPT_NET_FILE))?)?;
@@ -357,18 +475,23 @@ pub fn train(
         .context("opening metrics.csv")?;
     let t0 = Instant::now();
     let wall_before = state.wall_seconds;
-    let save = |state: &TrainerState, opt_net: &AdamW, opt_dis: &AdamW| -> Result<()> {
+    // Joint steps already done when this invocation started with none to do.
+    let joint_done_before = from.is_some() && state.step >= plan.steps;
+    let save = |state: &TrainerState,
+                opt_net: &AdamW,
+                opt_dis: &AdamW,
+                motor_joint: Option<&[u8]>|
+     -> Result<()> {
         let json = serde_json::to_vec_pretty(state)?;
-        checkpoint::save(
-            &ck,
-            &cfg,
-            &varmap,
-            &[
-                (TRAINER_FILE, json),
-                (OPT_NET_FILE, state_bytes(&opt_net.export_state()?)?),
-                (OPT_DIS_FILE, state_bytes(&opt_dis.export_state()?)?),
-            ],
-        )?;
+        let mut files = vec![
+            (TRAINER_FILE, json),
+            (OPT_NET_FILE, state_bytes(&opt_net.export_state()?)?),
+            (OPT_DIS_FILE, state_bytes(&opt_dis.export_state()?)?),
+        ];
+        if let Some(m) = motor_joint {
+            files.push((MOTOR_JOINT_FILE, m.to_vec()));
+        }
+        checkpoint::save(&ck, &cfg, &varmap, &files)?;
         Ok(())
     };
     let total = plan.steps + plan.motor_steps;
@@ -378,12 +501,12 @@ pub fn train(
             .batch(k)
             .with_context(|| format!("building batch {k}"))?;
         let tb = to_tensors(&batch, &cfg, plan.seqs, plan.seed, k, &dev)?;
-        let losses = model.losses(&tb)?;
+        let losses = model.losses(&tb, &plan.loss_options(k))?;
         let scalars = losses.scalars()?;
         if let Some((name, v)) = scalars.iter().find(|(_, v)| !v.is_finite()) {
             bail!("step {k}: loss {name} is {v}; stopping (the last checkpoint is intact)");
         }
-        opt_net.step(&losses.net.backward()?)?;
+        opt_net.step(&losses.net_grads(&net_vars)?)?;
         opt_dis.step(&losses.dis.backward()?)?;
         state.step += 1;
         if k % plan.log_every == 0 || state.step == plan.steps {
@@ -406,18 +529,29 @@ pub fn train(
         }
         state.wall_seconds = wall_before + t0.elapsed().as_secs_f64();
         if state.step % plan.checkpoint_every == 0 || state.step == plan.steps {
-            save(&state, &opt_net, &opt_dis)?;
+            save(&state, &opt_net, &opt_dis, None)?;
         }
         let net = scalars[0].1;
         progress(state.step, total, &format!("loss {net:.3}"));
     }
     if !state.motor_done && plan.motor_steps > 0 {
+        // Fine-tune from the motor network the joint steps left: the stored
+        // one when no joint step ran now, else the current one.
+        let stored = ck.join(MOTOR_JOINT_FILE);
+        let motor_joint = if joint_done_before && stored.is_file() {
+            let bytes =
+                fs::read(&stored).with_context(|| format!("reading {}", stored.display()))?;
+            set_prefix(&varmap, &stored, MOTOR_PREFIX)?;
+            bytes
+        } else {
+            prefix_bytes(&varmap, MOTOR_PREFIX)?
+        };
         finetune_motor(&model, &varmap, &sampler, &plan, &rec, &mut |d, m| {
             progress(plan.steps + d, total, m)
         })?;
         state.motor_done = true;
         state.wall_seconds = wall_before + t0.elapsed().as_secs_f64();
-        save(&state, &opt_net, &opt_dis)?;
+        save(&state, &opt_net, &opt_dis, Some(&motor_joint))?;
     }
     rec.flush_blocking()
         .context("flushing the training recording")?;
@@ -573,7 +707,8 @@ fn finetune_motor(
     };
     let mut opt = optimizer(motor_vars, plan.motor_lr, plan.weight_decay)?;
     let mut rng = Rng::derive(plan.seed ^ 0x006d_6f74_6f72, 0);
-    let b = 16.min(index.len());
+    let spread = joint_spread(&seqs);
+    let b = plan.motor_batch.max(1).min(index.len());
     for it in 0..plan.motor_steps {
         let picks: Vec<(usize, usize)> = (0..b).map(|_| index[rng.below(index.len())]).collect();
         let lens: Vec<usize> = picks
@@ -598,7 +733,15 @@ fn finetune_motor(
                 let r = r.min(s.z.len() - 1);
                 let rn = rn.min(s.z.len() - 1);
                 z.extend(&s.z[r]);
-                y.extend(s.joints[rn]);
+                let mut target = s.joints[rn];
+                if plan.motor_target_noise > 0.0 {
+                    let sd = &spread[&task_key(s.task)];
+                    for (t, sd) in target.iter_mut().zip(sd) {
+                        let eps = (rng.normal() * plan.motor_target_noise as f32).abs();
+                        *t += rng.normal() * sd * eps;
+                    }
+                }
+                y.extend(target);
                 mask.push(if live { 1f32 } else { 0.0 });
             }
             let zt = Tensor::from_vec(z, (b, cfg.dz), &dev)?;
@@ -624,6 +767,38 @@ fn finetune_motor(
     Ok(())
 }
 
+fn task_key(t: asor_proto::TaskSpec) -> [usize; 3] {
+    [t.action as usize, t.shape.index(), t.colour.index()]
+}
+
+/// Each task's per-joint standard deviation over its demonstrations' rows
+/// (the authors' `joints_std`, the scale of their target noise).
+fn joint_spread(seqs: &[MotorSeq]) -> HashMap<[usize; 3], [f32; 7]> {
+    let mut acc: HashMap<[usize; 3], (f64, [f64; 7], [f64; 7])> = HashMap::new();
+    for s in seqs {
+        let e = acc
+            .entry(task_key(s.task))
+            .or_insert((0.0, [0.0; 7], [0.0; 7]));
+        for row in &s.joints {
+            e.0 += 1.0;
+            for j in 0..7 {
+                e.1[j] += f64::from(row[j]);
+                e.2[j] += f64::from(row[j]) * f64::from(row[j]);
+            }
+        }
+    }
+    acc.into_iter()
+        .map(|(k, (n, sum, sq))| {
+            let mut sd = [0f32; 7];
+            for j in 0..7 {
+                let m = sum[j] / n.max(1.0);
+                sd[j] = (sq[j] / n.max(1.0) - m * m).max(0.0).sqrt() as f32;
+            }
+            (k, sd)
+        })
+        .collect()
+}
+
 /// The default plan for a method and preset.
 pub fn default_plan(method: Method, preset: &str, data: &Path) -> Result<TrainPlan> {
     let model = ModelConfig::preset(preset, method)?;
@@ -642,5 +817,11 @@ pub fn default_plan(method: Method, preset: &str, data: &Path) -> Result<TrainPl
         motor_steps: 1500,
         motor_lr: 1e-3,
         motor_copies: 2,
+        att_warmup: 0,
+        att_ramp: 0,
+        mask_grad: MaskGrad::Exact,
+        cut_rec_att: false,
+        motor_batch: default_motor_batch(),
+        motor_target_noise: 0.0,
     })
 }

@@ -348,7 +348,7 @@ fn nan_rows_are_all_rejected_and_the_arm_never_moves() {
 fn the_chart_has_the_requested_size_and_is_drawn() {
     let cfg = EvalConfig {
         tasks: vec![TASKS[0]],
-        clutter: vec![Clutter::NONE, Clutter { min: 1, max: 1 }],
+        clutter: vec![Clutter::NONE, Clutter::exactly(1)],
         ..config(2, 0.5, 1)
     };
     let mut r = evaluate(&cfg, || Ok(HoldHome), &no_progress).unwrap();
@@ -431,7 +431,7 @@ fn errors_and_bad_configs_are_reported() {
 fn trial_seeds_are_distinct() {
     let mut seen = std::collections::HashSet::new();
     for task in TaskSpec::PAPER {
-        for clutter in [Clutter::NONE, Clutter::PAPER, Clutter { min: 3, max: 3 }] {
+        for clutter in [Clutter::NONE, Clutter::PAPER, Clutter::exactly(3)] {
             for trial in 0..50 {
                 assert!(seen.insert(trial_seed(1, &task, clutter, trial)));
             }

@@ -59,6 +59,26 @@ pub fn save(
     Ok(())
 }
 
+/// Puts back the previous checkpoint if a [`save`] stopped in its swap,
+/// after moving the old directory aside and before moving the new one in:
+/// true when it did.
+pub fn recover(dir: &Path) -> Result<bool, ModelError> {
+    if dir.exists() {
+        return Ok(false);
+    }
+    let parent = dir.parent().unwrap_or_else(|| Path::new("."));
+    let name = dir
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "checkpoint".into());
+    let old = parent.join(format!(".{name}.old"));
+    if old.join(CONFIG_FILE).is_file() {
+        fs::rename(&old, dir).map_err(|e| ModelError::io(dir, e))?;
+        return Ok(true);
+    }
+    Ok(false)
+}
+
 fn write_synced(path: &Path, bytes: &[u8]) -> Result<(), ModelError> {
     fs::write(path, bytes).map_err(|e| ModelError::io(path, e))?;
     sync_file(path)

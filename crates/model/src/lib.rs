@@ -26,7 +26,11 @@ use asor_proto::TaskSpec;
 
 pub use config::{Method, ModelConfig};
 pub use layers::Mode;
-pub use model::{AsorModel, DIS_PREFIX, Losses, Stream, TrainBatch, Vision, streams_for, weights};
+pub use model::{
+    ATT_PREFIX, AsorModel, DIS_PREFIX, LossOptions, Losses, Stream, TrainBatch, Vision,
+    streams_for, weights,
+};
+pub use nets::MaskGrad;
 pub use runner::{AttentionStep, Runner, StepOutput, TaskCode, VisionStep};
 
 /// Errors of the model library.

@@ -2,13 +2,16 @@
 //! (`seed-code.md` §3 weights, the paper's terms), and the vision pass used
 //! at run time.
 
-use candle_core::{DType, Device, IndexOp, Result, Tensor};
+use candle_core::backprop::GradStore;
+use candle_core::{DType, Device, IndexOp, Result, Tensor, Var};
 use candle_nn::VarBuilder;
+use serde::{Deserialize, Serialize};
 
 use crate::config::ModelConfig;
 use crate::layers::{Mode, cross_entropy, mse, resize};
 use crate::nets::{
-    Attention, AttentionOut, Discriminator, Encoded, Encoder, Generator, Motor, MotorState,
+    Attention, AttentionOut, Discriminator, Encoded, Encoder, Generator, MaskGrad, Motor,
+    MotorState,
 };
 
 /// The five image streams of ASOR (paper §3; `seed-code.md` §4).
@@ -87,8 +90,14 @@ pub struct TrainBatch {
 /// The scalar losses of one step (detached values for logging are read
 /// with [`Losses::scalars`]).
 pub struct Losses {
-    /// Everything the attention, encoder, generator and motor networks minimise.
+    /// Everything the attention, encoder, generator and motor networks minimise
+    /// (but `rec_att_cut`, when the options cut it).
     pub net: Tensor,
+    /// The weighted masked-frame reconstruction term when
+    /// [`LossOptions::cut_rec_att`] holds: it trains the encoder and the
+    /// generator but not the attention network (the authors'
+    /// `unchain_backward`); [`Losses::net_grads`] backpropagates it apart.
+    pub rec_att_cut: Option<Tensor>,
     /// The discriminator's loss `L_D`.
     pub dis: Tensor,
     /// Named terms (unweighted), for logging.
@@ -96,10 +105,42 @@ pub struct Losses {
 }
 
 impl Losses {
+    /// The gradients of everything the networks but D minimise, for
+    /// `vars` (name, variable): `net`, plus `rec_att_cut` for every variable
+    /// outside the attention network (names under `att.`).
+    pub fn net_grads(&self, vars: &[(String, Var)]) -> Result<GradStore> {
+        let mut grads = self.net.backward()?;
+        let Some(cut) = &self.rec_att_cut else {
+            return Ok(grads);
+        };
+        let extra = cut.backward()?;
+        for (name, var) in vars {
+            if name.starts_with(ATT_PREFIX) {
+                continue;
+            }
+            let Some(g2) = extra.get(var.as_tensor()) else {
+                continue;
+            };
+            let sum = match grads.get(var.as_tensor()) {
+                Some(g) => (g + g2)?,
+                None => g2.clone(),
+            };
+            grads.insert(var.as_tensor(), sum);
+        }
+        Ok(grads)
+    }
+
     /// `(name, value)` of the totals and every term.
     pub fn scalars(&self) -> Result<Vec<(&'static str, f32)>> {
         let mut v = vec![
-            ("total/net", self.net.to_scalar::<f32>()?),
+            (
+                "total/net",
+                self.net.to_scalar::<f32>()?
+                    + match &self.rec_att_cut {
+                        Some(t) => t.to_scalar::<f32>()?,
+                        None => 0.0,
+                    },
+            ),
             ("total/dis", self.dis.to_scalar::<f32>()?),
         ];
         for (k, t) in &self.terms {
@@ -134,6 +175,33 @@ pub mod weights {
     pub const MOTOR: f64 = 0.2;
 }
 
+/// Training-time choices of the losses (not part of the network: a
+/// checkpoint runs the same whatever trained it).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct LossOptions {
+    /// Factor on the attention L1 and similarity terms, in [0, 1]: the
+    /// trainer's warm-up ramps it from 0 (classification and reconstruction
+    /// only) to 1.
+    pub mask_terms: f64,
+    /// The gradient through the attention mask.
+    pub mask_grad: MaskGrad,
+    /// Keep the masked-frame reconstruction term out of the attention
+    /// network's gradient, as the authors' `unchain_backward` does.
+    pub cut_rec_att: bool,
+}
+
+impl Default for LossOptions {
+    /// The losses as first implemented: every term at full weight, the exact
+    /// mask gradient, the masked-frame term training every network.
+    fn default() -> LossOptions {
+        LossOptions {
+            mask_terms: 1.0,
+            mask_grad: MaskGrad::Exact,
+            cut_rec_att: false,
+        }
+    }
+}
+
 /// The networks of one method.
 pub struct AsorModel {
     cfg: ModelConfig,
@@ -164,6 +232,8 @@ pub struct Vision {
 
 /// Prefix of the discriminator's variables (its own optimiser).
 pub const DIS_PREFIX: &str = "dis.";
+/// Prefix of the attention network's variables.
+pub const ATT_PREFIX: &str = "att.";
 
 impl AsorModel {
     /// Builds the networks for `cfg` from `vb`: a `VarMap` for training, a
@@ -211,10 +281,20 @@ impl AsorModel {
         task13: &Tensor,
         mode: Mode,
     ) -> Result<Option<(AttentionOut, Tensor)>> {
+        self.attend_with(x, task13, mode, MaskGrad::Exact)
+    }
+
+    fn attend_with(
+        &self,
+        x: &Tensor,
+        task13: &Tensor,
+        mode: Mode,
+        grad: MaskGrad,
+    ) -> Result<Option<(AttentionOut, Tensor)>> {
         let Some(att) = &self.attention else {
             return Ok(None);
         };
-        let out = att.fwd(x, task13, mode)?;
+        let out = att.fwd_with(x, task13, mode, grad)?;
         let (n, _, s, _) = x.dims4()?;
         let a = self.cfg.att_side();
         let up = resize(&out.mask.reshape((n, a, a))?, s, s)?.unsqueeze(1)?;
@@ -243,7 +323,18 @@ impl AsorModel {
         noise: &Tensor,
         mode: Mode,
     ) -> Result<Vision> {
-        let (attention, masked) = match self.attend(x, task13, mode)? {
+        self.vision_with(x, task13, noise, mode, MaskGrad::Exact)
+    }
+
+    fn vision_with(
+        &self,
+        x: &Tensor,
+        task13: &Tensor,
+        noise: &Tensor,
+        mode: Mode,
+        grad: MaskGrad,
+    ) -> Result<Vision> {
+        let (attention, masked) = match self.attend_with(x, task13, mode, grad)? {
             Some((a, m)) => (Some(a), Some(m)),
             None => (None, None),
         };
@@ -283,7 +374,7 @@ impl AsorModel {
     /// The losses of one training step. The discriminator's loss uses
     /// detached fakes, so `net.backward()` and `dis.backward()` train
     /// disjoint parameter sets when each optimiser holds its own.
-    pub fn losses(&self, b: &TrainBatch) -> Result<Losses> {
+    pub fn losses(&self, b: &TrainBatch, opts: &LossOptions) -> Result<Losses> {
         let Some(dis) = &self.discriminator else {
             candle_core::bail!("training needs the discriminator");
         };
@@ -296,7 +387,7 @@ impl AsorModel {
         let x_all = Tensor::cat(&b.images.iter().map(|(_, t)| t).collect::<Vec<_>>(), 0)?;
         let rep = |t: &Tensor| Tensor::cat(&vec![t; ns], 0);
         let task13 = rep(&b.task13)?;
-        let v = self.vision(&x_all, &task13, &b.noise, Mode::Train)?;
+        let v = self.vision_with(&x_all, &task13, &b.noise, Mode::Train, opts.mask_grad)?;
         let part = |t: &Tensor, i: usize| t.narrow(0, i * n, n);
         let rec = v.generated.narrow(1, 0, 3)?;
         let mut terms: Vec<(&'static str, Tensor)> = Vec::new();
@@ -375,6 +466,7 @@ impl AsorModel {
         terms.push(("gd", gd));
         terms.push(("motor", motor));
 
+        let mut rec_att_cut = None;
         if let (Some(att), Some(masked)) = (&v.attention, &v.masked) {
             let a2 = cfg.att_side() * cfg.att_side();
             let l1 = (att.mask.sum_all()? / (ns * n * a2) as f64)?;
@@ -387,8 +479,14 @@ impl AsorModel {
                 ra.push(mse(&part(&rec_att_full, i)?, &part(masked, i)?.detach())?);
             }
             let rec_att = mean_of(&ra)?;
-            net = (((net + (&l1 * weights::ATT_L1)?)? + (&cls * weights::ATT_CLASS)?)?
-                + (&rec_att * weights::REC_ATT)?)?;
+            let weighted = (&rec_att * weights::REC_ATT)?;
+            net = ((net + (&l1 * (weights::ATT_L1 * opts.mask_terms))?)?
+                + (&cls * weights::ATT_CLASS)?)?;
+            if opts.cut_rec_att {
+                rec_att_cut = Some(weighted);
+            } else {
+                net = (net + weighted)?;
+            }
             let mut sim = Vec::new();
             for (clean, clutter) in [(Stream::D, Stream::Da), (Stream::Ea, Stream::Eac)] {
                 if let (Some(i), Some(j)) = (idx(clean), idx(clutter)) {
@@ -397,7 +495,7 @@ impl AsorModel {
             }
             if !sim.is_empty() {
                 let att_sim = sum_of(&sim)?;
-                net = (net + (&att_sim * weights::ATT_SIMILARITY)?)?;
+                net = (net + (&att_sim * (weights::ATT_SIMILARITY * opts.mask_terms))?)?;
                 terms.push(("att_similarity", att_sim));
             }
             terms.push(("att_l1", l1));
@@ -437,6 +535,7 @@ impl AsorModel {
         terms.push(("d_real", real));
         Ok(Losses {
             net,
+            rec_att_cut,
             dis: dis_loss,
             terms,
         })

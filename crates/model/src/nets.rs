@@ -5,6 +5,7 @@
 
 use candle_core::{D, Result, Tensor};
 use candle_nn::VarBuilder;
+use serde::{Deserialize, Serialize};
 
 use crate::config::ModelConfig;
 use crate::layers::{Bn, Conv, Deconv, Lin, Ln, Lstm, LstmState, Mode, SLOPE, normalize, softplus};
@@ -117,6 +118,20 @@ pub struct AttentionOut {
     pub colour_logits: Tensor,
 }
 
+/// How the gradient passes through the attention mask in training.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum MaskGrad {
+    /// The exact gradient of `clip(100 · normalize(relu(sigmoid − t)), 0, 1)`
+    /// (the authors'): zero in every closed or clipped cell.
+    #[default]
+    Exact,
+    /// Straight-through: the forward mask as above, the backward as if the
+    /// mask were `sigmoid(logit)`, so every cell gets the gradient of the
+    /// classification, reconstruction and L1 terms.
+    StraightThrough,
+}
+
 /// The attention network (`reduction_att.Encoder_text_tower`): image trunk,
 /// task features added at the size/8 feature map, `relu(sigmoid − t)`
 /// normalised and clipped, shape and colour classifiers on the
@@ -171,6 +186,18 @@ impl Attention {
     /// Attention map and classifier logits for images `[n, 3, s, s]` and
     /// task codes `[n, 13]`.
     pub fn fwd(&self, x: &Tensor, task13: &Tensor, mode: Mode) -> Result<AttentionOut> {
+        self.fwd_with(x, task13, mode, MaskGrad::Exact)
+    }
+
+    /// [`Attention::fwd`] with a choice of the mask's gradient (training
+    /// only: the forward values are the same either way).
+    pub fn fwd_with(
+        &self,
+        x: &Tensor,
+        task13: &Tensor,
+        mode: Mode,
+        grad: MaskGrad,
+    ) -> Result<AttentionOut> {
         let h4 = self.dc4.fwd(&self.trunk.fwd(x, None, mode)?, mode)?;
         let (n, c4, a, _) = h4.dims4()?;
         let f = self.v0_bn.fwd(&self.v0.fwd(&h4)?, mode, Some(SLOPE))?;
@@ -181,7 +208,14 @@ impl Attention {
         let m3 = asor_kernels::tanh(&self.mix_bn.fwd(&f3.broadcast_add(&s2)?, mode, None)?)?;
         let logit = self.mix.fwd(&m3)?.reshape((n, a * a))?;
         let p = candle_nn::ops::sigmoid(&logit)?;
-        let mask = (normalize(&(p - self.threshold)?.relu()?)? * 100.0)?.clamp(0f32, 1f32)?;
+        let hard =
+            (normalize(&(p.clone() - self.threshold)?.relu()?)? * 100.0)?.clamp(0f32, 1f32)?;
+        let mask = match grad {
+            MaskGrad::Exact => hard,
+            // Forward: the near-binary mask; backward: sigmoid's gradient
+            // everywhere, so a closed (or clipped) cell can still open.
+            MaskGrad::StraightThrough => (hard.detach() + (&p - p.detach())?)?,
+        };
         let feat = h4
             .reshape((n, c4, a * a))?
             .matmul(&mask.unsqueeze(2)?)?

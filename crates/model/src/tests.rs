@@ -133,7 +133,7 @@ fn every_method_builds_with_the_right_shapes() {
         }
         let g: Vec<f32> = v.generated.flatten_all().unwrap().to_vec1().unwrap();
         assert!(g.iter().all(|v| v.is_finite() && v.abs() <= 1.0));
-        let l = model.losses(&b).unwrap();
+        let l = model.losses(&b, &LossOptions::default()).unwrap();
         for (k, val) in l.scalars().unwrap() {
             assert!(val.is_finite(), "{m}: {k} = {val}");
         }
@@ -149,7 +149,9 @@ fn gradients_reach_every_trainable_variable() {
         let mut cfg = ModelConfig::tiny(m);
         cfg.size = 64;
         let (vm, model) = checkpoint::trainable(&cfg, None, &dev).unwrap();
-        let l = model.losses(&batch(&cfg, 2, 3)).unwrap();
+        let l = model
+            .losses(&batch(&cfg, 2, 3), &LossOptions::default())
+            .unwrap();
         let g_net = l.net.backward().unwrap();
         let g_dis = l.dis.backward().unwrap();
         for (name, var) in trainable_vars(&vm, false) {
@@ -178,6 +180,120 @@ fn gradients_reach_every_trainable_variable() {
             }
         }
     }
+}
+
+fn grad_of(g: &candle_core::backprop::GradStore, v: &Var) -> Option<Vec<f32>> {
+    g.get(v.as_tensor())
+        .map(|t| t.flatten_all().unwrap().to_vec1().unwrap())
+}
+
+#[test]
+fn the_straight_through_mask_is_the_same_forward_and_reaches_every_attention_weight() {
+    let dev = Device::Cpu;
+    // 16 attention cells: with the exact gradient the mask often sits
+    // entirely in its flat region; straight-through still passes a gradient.
+    let cfg = ModelConfig::tiny(Method::AsorEa);
+    let (vm, model) = checkpoint::trainable(&cfg, None, &dev).unwrap();
+    seed_weights(&vm, 3);
+    let b = batch(&cfg, 2, 4);
+    let st = LossOptions {
+        mask_grad: MaskGrad::StraightThrough,
+        ..LossOptions::default()
+    };
+    let exact = model.losses(&b, &LossOptions::default()).unwrap();
+    let through = model.losses(&b, &st).unwrap();
+    let (e, t) = (exact.scalars().unwrap(), through.scalars().unwrap());
+    for ((k, a), (_, c)) in e.iter().zip(&t) {
+        assert!((a - c).abs() <= 1e-5 * a.abs().max(1.0), "{k}: {a} vs {c}");
+    }
+    let g = through.net.backward().unwrap();
+    for (name, var) in trainable_vars(&vm, false) {
+        if !name.starts_with(ATT_PREFIX) {
+            continue;
+        }
+        let v = grad_of(&g, &var).unwrap_or_else(|| panic!("no gradient for {name}"));
+        let norm: f32 = v.iter().map(|x| x * x).sum();
+        assert!(norm.is_finite() && norm > 0.0, "{name}: {norm}");
+    }
+}
+
+#[test]
+fn the_mask_terms_factor_scales_only_the_l1_and_similarity_terms() {
+    let dev = Device::Cpu;
+    let cfg = ModelConfig::tiny(Method::AsorEa);
+    let (vm, model) = checkpoint::trainable(&cfg, None, &dev).unwrap();
+    seed_weights(&vm, 5);
+    let b = batch(&cfg, 2, 6);
+    let at = |f: f64| {
+        let o = LossOptions {
+            mask_terms: f,
+            ..LossOptions::default()
+        };
+        model.losses(&b, &o).unwrap().scalars().unwrap()
+    };
+    let (full, off) = (at(1.0), at(0.0));
+    let get = |s: &[(&str, f32)], k: &str| s.iter().find(|(n, _)| *n == k).unwrap().1 as f64;
+    let want = weights::ATT_L1 * get(&full, "att_l1")
+        + weights::ATT_SIMILARITY * get(&full, "att_similarity");
+    let got = get(&full, "total/net") - get(&off, "total/net");
+    assert!(
+        (got - want).abs() <= 1e-4 * want.abs().max(1.0),
+        "{got} vs {want}"
+    );
+}
+
+#[test]
+fn cutting_the_masked_frame_term_keeps_it_out_of_the_attention_gradient_only() {
+    let dev = Device::Cpu;
+    let mut cfg = ModelConfig::tiny(Method::AsorEa);
+    cfg.size = 64;
+    let (vm, model) = checkpoint::trainable(&cfg, None, &dev).unwrap();
+    seed_weights(&vm, 9);
+    let b = batch(&cfg, 2, 8);
+    let st = LossOptions {
+        mask_grad: MaskGrad::StraightThrough,
+        ..LossOptions::default()
+    };
+    let cut = LossOptions {
+        cut_rec_att: true,
+        ..st
+    };
+    let vars = trainable_vars(&vm, false);
+    let whole = model.losses(&b, &st).unwrap();
+    let g_whole = whole.net.backward().unwrap();
+    let parted = model.losses(&b, &cut).unwrap();
+    assert!(parted.rec_att_cut.is_some());
+    let g_cut = parted.net_grads(&vars).unwrap();
+    let g_without = parted.net.backward().unwrap();
+    let mut att_differs = false;
+    // One tolerance for the whole network: a bias in front of a batch norm
+    // has a true gradient of zero and a computed one of rounding noise.
+    let scale = vars
+        .iter()
+        .filter_map(|(_, v)| grad_of(&g_whole, v))
+        .flatten()
+        .fold(0f32, |m, x| m.max(x.abs()));
+    let same = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| (x - y).abs() <= 1e-4 * scale);
+    for (name, var) in &vars {
+        let (w, c) = (grad_of(&g_whole, var), grad_of(&g_cut, var));
+        if name.starts_with(ATT_PREFIX) {
+            // The attention network sees the losses without the masked-frame term.
+            let wo = grad_of(&g_without, var).unwrap();
+            assert!(
+                same(&c.clone().unwrap(), &wo),
+                "{name}: not the cut gradient"
+            );
+            att_differs |= !same(&w.unwrap(), &wo);
+        } else if name.starts_with("enc.") || name.starts_with("gen.") {
+            // Everything else gets the whole sum.
+            let (c, w) = (c.unwrap(), w.unwrap());
+            assert!(same(&c, &w), "{name}: gradient changed");
+        }
+    }
+    assert!(
+        att_differs,
+        "the masked-frame term never reached the attention network"
+    );
 }
 
 /// Redraws every weight from a fixed seed (candle's CPU generator cannot be
@@ -237,12 +353,12 @@ fn overfitting_a_handful_of_frames_lowers_the_loss() {
         }
         (get("rec"), get("motor"))
     };
-    let first = score(&model.losses(&b).unwrap());
+    let first = score(&model.losses(&b, &LossOptions::default()).unwrap());
     for _ in 0..50 {
-        let l = model.losses(&b).unwrap();
+        let l = model.losses(&b, &LossOptions::default()).unwrap();
         opt.step(&l.net.backward().unwrap()).unwrap();
     }
-    let last = score(&model.losses(&b).unwrap());
+    let last = score(&model.losses(&b, &LossOptions::default()).unwrap());
     assert!(
         last.0 < 0.7 * first.0,
         "reconstruction loss {} -> {}",
@@ -267,7 +383,7 @@ fn checkpoint_round_trip_gives_identical_outputs() {
         let (vm, model) = checkpoint::trainable(&cfg, None, &dev).unwrap();
         // Move the running statistics away from their initial values.
         let b = batch(&cfg, 2, 11);
-        model.losses(&b).unwrap();
+        model.losses(&b, &LossOptions::default()).unwrap();
         let ck = dir.join(m.name());
         checkpoint::save(&ck, &cfg, &vm, &[]).unwrap();
         assert_eq!(checkpoint::read_config(&ck).unwrap(), cfg);
@@ -357,4 +473,26 @@ fn mdn_nll_matches_a_hand_computed_gaussian() {
     let nll: f32 = mix.nll(&y).unwrap().to_scalar().unwrap();
     let want = 1.0 + 3.5 * (2.0 * std::f32::consts::PI).ln();
     assert!((nll - want).abs() < 1e-5, "{nll} vs {want}");
+}
+
+#[test]
+fn a_checkpoint_caught_mid_swap_is_put_back() {
+    let dev = Device::Cpu;
+    let dir = std::env::temp_dir().join(format!("asor-model-recover-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let cfg = ModelConfig::tiny(Method::NoAttention);
+    let (vm, _model) = checkpoint::trainable(&cfg, None, &dev).unwrap();
+    let ck = dir.join("checkpoint");
+    checkpoint::save(&ck, &cfg, &vm, &[("note.txt", b"first".to_vec())]).unwrap();
+    assert!(!checkpoint::recover(&ck).unwrap(), "nothing to recover");
+    // A save that stopped after moving the old directory aside.
+    std::fs::rename(&ck, dir.join(".checkpoint.old")).unwrap();
+    std::fs::create_dir_all(dir.join(".checkpoint.partial")).unwrap();
+    assert!(checkpoint::recover(&ck).unwrap());
+    assert_eq!(std::fs::read(ck.join("note.txt")).unwrap(), b"first");
+    assert_eq!(checkpoint::read_config(&ck).unwrap(), cfg);
+    // The next save goes through as usual.
+    checkpoint::save(&ck, &cfg, &vm, &[("note.txt", b"second".to_vec())]).unwrap();
+    assert_eq!(std::fs::read(ck.join("note.txt")).unwrap(), b"second");
+    let _ = std::fs::remove_dir_all(&dir);
 }

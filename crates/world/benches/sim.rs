@@ -30,7 +30,7 @@ fn rate(trials: usize, n: usize, mut f: impl FnMut()) -> f64 {
 }
 
 fn scene() -> SceneSpec {
-    SceneSpec::for_task(TaskSpec::PAPER[0], Clutter { min: 3, max: 3 }, 11).expect("scene")
+    SceneSpec::for_task(TaskSpec::PAPER[0], Clutter::exactly(3), 11).expect("scene")
 }
 
 fn main() {

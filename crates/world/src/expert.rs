@@ -106,6 +106,22 @@ pub fn grasp_point(p: &Placement) -> [f32; 3] {
     grasp_at(p, p.kind.half_extents()[2]).0
 }
 
+/// The grasp point and the closing line's yaw (the fingers close along it)
+/// for an object at its initial placement.
+pub fn grasp_line(p: &Placement) -> ([f32; 3], f32) {
+    grasp_at(p, p.kind.half_extents()[2])
+}
+
+/// How far from the grasp point, along the closing line, the open
+/// fingers' outer faces reach (half the widest gap plus a finger).
+pub const FINGER_REACH: f32 = crate::arm::MAX_GAP / 2.0 + 0.008;
+/// Half the width of a finger, across the closing line.
+pub const FINGER_HALF_WIDTH: f32 = 0.012;
+/// How far left of a pushed object's edge the fingers come down.
+pub const PUSH_APPROACH: f32 = 0.035 + 0.012;
+/// How far right the expert pushes an object at most.
+pub const PUSH_TRAVEL: f32 = 0.18;
+
 fn push_height(p: &Placement) -> f32 {
     let h = 2.0 * p.kind.half_extents()[2];
     (h * 0.42).clamp(0.009, 0.025)
@@ -455,6 +471,17 @@ impl Expert {
 pub fn run_episode(
     sim: &mut Sim,
     expert: &mut Expert,
+    observe: impl FnMut(&mut Sim, &Act),
+) -> crate::sim::Outcome {
+    run_episode_with(sim, expert, None, observe)
+}
+
+/// [`run_episode`], with the executed command disturbed by `perturb`
+/// (the recorded [`Act`] stays the expert's own).
+pub fn run_episode_with(
+    sim: &mut Sim,
+    expert: &mut Expert,
+    mut perturb: Option<&mut Perturbation>,
     mut observe: impl FnMut(&mut Sim, &Act),
 ) -> crate::sim::Outcome {
     loop {
@@ -463,8 +490,160 @@ pub fn run_episode(
         if act.done || sim.timed_out() {
             break;
         }
-        sim.command(&act.pulses);
+        let sent = match perturb.as_deref_mut() {
+            Some(p) => p.apply(&act.pulses),
+            None => act.pulses,
+        };
+        sim.command(&sent);
         sim.step();
     }
     sim.outcome()
+}
+
+/// Disturbances of the executed command while the expert demonstrates
+/// (DART, Laskey et al. 2017): now and then the arm is sent the expert's
+/// tool pose plus an offset that swells and fades over about a second,
+/// while the recorded row stays the expert's command. The demonstrations
+/// then hold states off the expert's path with the command that corrects
+/// them, and a grasp disturbed into a miss shows the expert's retry.
+#[derive(Debug, Clone)]
+pub struct Perturbation {
+    rng: Rng,
+    sigma: f32,
+    rate: f32,
+    burst: Option<([f32; 3], u32, u32)>,
+}
+
+impl Perturbation {
+    /// Offsets of standard deviation `sigma_m` metres (horizontal; half
+    /// that, upward only, vertically), a burst starting with probability
+    /// `rate` per control step.
+    pub fn new(sigma_m: f32, rate: f32, seed: u64) -> Perturbation {
+        Perturbation {
+            rng: Rng::derive(seed, 0x6461_7274),
+            sigma: sigma_m.max(0.0),
+            rate: rate.clamp(0.0, 1.0),
+            burst: None,
+        }
+    }
+
+    /// The offset of this step, advancing the burst.
+    pub fn offset(&mut self) -> [f32; 3] {
+        if self.burst.is_none() && self.sigma > 0.0 && self.rng.chance(self.rate) {
+            let peak = [
+                self.rng.normal() * self.sigma,
+                self.rng.normal() * self.sigma,
+                self.rng.normal().abs() * self.sigma * 0.5,
+            ];
+            let len = self.rng.range(6.0, 15.0) as u32;
+            self.burst = Some((peak, 0, len));
+        }
+        let Some((peak, i, len)) = self.burst else {
+            return [0.0; 3];
+        };
+        let w = (PI * (i + 1) as f32 / (len + 1) as f32).sin();
+        self.burst = (i + 1 < len).then_some((peak, i + 1, len));
+        [peak[0] * w, peak[1] * w, peak[2] * w]
+    }
+
+    /// The pulses to send for the expert's `pulses`: the same joints with
+    /// the tool moved by this step's offset, or the expert's own where the
+    /// offset pose is out of reach.
+    pub fn apply(&mut self, pulses: &Pulses) -> Pulses {
+        let d = self.offset();
+        if d == [0.0; 3] {
+            return *pulses;
+        }
+        let j = pulses.to_joints();
+        let t = j.forward().tool;
+        let pose = ToolPose {
+            position: [t[0] + d[0], t[1] + d[1], t[2] + d[2]],
+            pitch: j.gripper_pitch(),
+            roll: j.wrist_rotate,
+        };
+        match Joints::inverse(&pose, j.grip) {
+            Ok(moved) => moved.to_pulses(),
+            Err(_) => *pulses,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scene::{Clutter, SceneSpec};
+    use crate::sim::SimConfig;
+
+    #[test]
+    fn a_perturbation_swells_and_fades_and_is_off_at_zero_sigma() {
+        let mut off = Perturbation::new(0.0, 1.0, 1);
+        let p = Joints::home().to_pulses();
+        for _ in 0..50 {
+            assert_eq!(off.offset(), [0.0; 3]);
+            assert_eq!(off.apply(&p), p);
+        }
+        let mut on = Perturbation::new(0.01, 0.05, 2);
+        let (mut bursts, mut quiet, mut prev_zero) = (0, 0, true);
+        for _ in 0..2000 {
+            let d = on.offset();
+            let zero = d == [0.0; 3];
+            if prev_zero && !zero {
+                bursts += 1;
+            }
+            quiet += usize::from(zero);
+            prev_zero = zero;
+            // Vertical offsets only lift the tool; nothing is far beyond 5 σ.
+            assert!(d[2] >= 0.0 && d.iter().all(|v| v.abs() < 0.05), "{d:?}");
+        }
+        assert!(
+            bursts > 20 && quiet > 500,
+            "{bursts} bursts, {quiet} quiet steps"
+        );
+    }
+
+    #[test]
+    fn the_expert_succeeds_in_near_clutter() {
+        // The near condition keeps only the expert's swept path clear; the
+        // expert must still do the task (1 000 episodes: 99.6 %).
+        let near: Clutter = "near:2-3".parse().unwrap();
+        let mut wins = 0;
+        let mut total = 0;
+        for task in TaskSpec::PAPER {
+            for seed in 0..3 {
+                let spec = SceneSpec::for_task(task, near, 500 + seed).unwrap();
+                let mut sim = Sim::new(&spec, SimConfig::default());
+                let mut expert = Expert::new(task, 500 + seed);
+                wins += usize::from(run_episode(&mut sim, &mut expert, |_, _| {}).success);
+                total += 1;
+            }
+        }
+        assert!(wins * 100 >= total * 95, "{wins} of {total}");
+    }
+
+    #[test]
+    fn a_disturbed_expert_still_succeeds_and_its_rows_are_its_own() {
+        let mut wins = 0;
+        let mut moved = 0;
+        let tasks = [TaskSpec::PAPER[0], TaskSpec::PAPER[3], TaskSpec::PAPER[8]];
+        for (i, task) in tasks.into_iter().enumerate() {
+            let seed = 40 + i as u64;
+            let spec = SceneSpec::for_task(task, Clutter::NONE, seed).unwrap();
+            let mut sim = Sim::new(&spec, SimConfig::default());
+            let mut expert = Expert::new(task, seed);
+            let mut perturb = Perturbation::new(0.01, 0.08, seed);
+            let mut last: Option<Pulses> = None;
+            let out = run_episode_with(&mut sim, &mut expert, Some(&mut perturb), |sim, act| {
+                // The arm was sent something other than the recorded row.
+                if let Some(p) = last {
+                    let sent = sim.target().to_pulses();
+                    let far = sent.0.iter().zip(p.0).any(|(a, b)| a.abs_diff(b) > 5);
+                    moved += usize::from(far);
+                }
+                last = Some(act.pulses);
+            });
+            wins += usize::from(out.success);
+        }
+        assert!(moved > 0, "no command was disturbed");
+        assert!(wins >= 2, "the disturbed expert won {wins} of 3");
+    }
 }

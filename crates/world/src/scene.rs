@@ -11,24 +11,53 @@ use serde::{Deserialize, Serialize};
 use std::fmt;
 use std::str::FromStr;
 
-/// How many distractors stand beside the target.
+/// How many distractors stand beside the target, and how close.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Clutter {
     /// Fewest distractors.
     pub min: u8,
     /// Most distractors.
     pub max: u8,
+    /// Distractors may stand close to the target: only the expert's swept
+    /// grasp or push path plus [`NEAR_CLEARANCE`] is kept free (written
+    /// `near:N-M`). Otherwise they keep well away, as a demonstrator would
+    /// set a scene up.
+    #[serde(default)]
+    pub near: bool,
 }
+
+/// Clearance between a near distractor and the expert's swept path (m).
+pub const NEAR_CLEARANCE: f32 = 0.02;
 
 impl Clutter {
     /// Only the target.
-    pub const NONE: Clutter = Clutter { min: 0, max: 0 };
+    pub const NONE: Clutter = Clutter {
+        min: 0,
+        max: 0,
+        near: false,
+    };
     /// The paper's cluttered condition: 2–3 other objects.
-    pub const PAPER: Clutter = Clutter { min: 2, max: 3 };
+    pub const PAPER: Clutter = Clutter {
+        min: 2,
+        max: 3,
+        near: false,
+    };
+
+    /// Exactly `n` distractors, kept well away.
+    pub const fn exactly(n: u8) -> Clutter {
+        Clutter {
+            min: n,
+            max: n,
+            near: false,
+        }
+    }
 }
 
 impl fmt::Display for Clutter {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        if self.near && self.max > 0 {
+            write!(f, "near:")?;
+        }
         match (self.min, self.max) {
             (0, 0) => write!(f, "none"),
             (a, b) if a == b => write!(f, "{a}"),
@@ -39,14 +68,18 @@ impl fmt::Display for Clutter {
 
 /// A clutter level that did not parse.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("bad clutter {0:?}: expected none, N or N-M with 0 <= N <= M <= 7")]
+#[error("bad clutter {0:?}: expected none, N, N-M or near:N-M with 0 <= N <= M <= 7")]
 pub struct ParseClutterError(String);
 
 impl FromStr for Clutter {
     type Err = ParseClutterError;
     fn from_str(s: &str) -> Result<Clutter, ParseClutterError> {
         let err = || ParseClutterError(s.to_owned());
-        let (min, max) = match s.trim() {
+        let (near, rest) = match s.trim().strip_prefix("near:") {
+            Some(r) => (true, r),
+            None => (false, s),
+        };
+        let (min, max) = match rest.trim() {
             "none" | "0" => (0, 0),
             t => match t.split_once('-') {
                 Some((a, b)) => (
@@ -59,10 +92,10 @@ impl FromStr for Clutter {
                 }
             },
         };
-        if min > max || max > 7 {
+        if min > max || max > 7 || (near && max == 0) {
             return Err(err());
         }
-        Ok(Clutter { min, max })
+        Ok(Clutter { min, max, near })
     }
 }
 
@@ -115,6 +148,49 @@ pub const REGION_Y: [f32; 2] = [0.10, 0.38];
 fn overlaps(a: &Placement, b: &Placement, margin: f32) -> bool {
     let d = (a.x - b.x).hypot(a.y - b.y);
     d < a.kind.footprint_radius() + b.kind.footprint_radius() + margin
+}
+
+/// Keep-out test for near clutter: would a distractor at `p` stand within
+/// [`NEAR_CLEARANCE`] of what the expert sweeps? For a pick-up that is the
+/// open gripper coming straight down over the grasp point (its fingers span
+/// [`expert::FINGER_REACH`] either side) and the target itself; for a push,
+/// the band the pushed target sweeps to its goal and the fingers' approach
+/// from its left.
+pub fn near_path_of(target: &Placement, task: &TaskSpec, p: &Placement) -> bool {
+    let r = p.kind.footprint_radius();
+    let rt = target.kind.footprint_radius();
+    let c = NEAR_CLEARANCE;
+    match task.action {
+        asor_proto::Action::PickUp => {
+            let (g, yaw) = expert::grasp_line(target);
+            let (dx, dy) = (
+                yaw.cos() * expert::FINGER_REACH,
+                yaw.sin() * expert::FINGER_REACH,
+            );
+            let fingers =
+                segment_distance([p.x, p.y], [g[0] - dx, g[1] - dy], [g[0] + dx, g[1] + dy]);
+            fingers < r + expert::FINGER_HALF_WIDTH + c
+                || (p.x - target.x).hypot(p.y - target.y) < r + rt + c
+        }
+        asor_proto::Action::Push => {
+            let x0 = target.x - rt - expert::PUSH_APPROACH - c;
+            let x1 = target.x + rt + expert::PUSH_TRAVEL + c;
+            let half_w = rt + c;
+            p.x + r > x0 && p.x - r < x1 && (p.y - target.y).abs() < half_w + r
+        }
+    }
+}
+
+/// Distance from point `p` to the segment `a`–`b` in the table plane.
+fn segment_distance(p: [f32; 2], a: [f32; 2], b: [f32; 2]) -> f32 {
+    let (ux, uy) = (b[0] - a[0], b[1] - a[1]);
+    let len2 = ux * ux + uy * uy;
+    let t = if len2 > 0.0 {
+        (((p[0] - a[0]) * ux + (p[1] - a[1]) * uy) / len2).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
+    (p[0] - a[0] - t * ux).hypot(p[1] - a[1] - t * uy)
 }
 
 /// Keep-out test: would a distractor at `p` get in the expert's way?
@@ -207,7 +283,11 @@ impl SceneSpec {
             for &k in others.iter().take(n) {
                 let placed = (0..500).map(|_| random_placement(&mut rng, k)).find(|p| {
                     !objects.iter().any(|o| overlaps(o, p, 0.015))
-                        && !in_workspace_of(&target, &task, p)
+                        && if clutter.near {
+                            !near_path_of(&target, &task, p)
+                        } else {
+                            !in_workspace_of(&target, &task, p)
+                        }
                 });
                 match placed {
                     Some(p) => objects.push(p),
@@ -305,10 +385,52 @@ mod tests {
     fn clutter_parses() {
         assert_eq!("none".parse::<Clutter>().unwrap(), Clutter::NONE);
         assert_eq!("2-3".parse::<Clutter>().unwrap(), Clutter::PAPER);
-        assert_eq!("2".parse::<Clutter>().unwrap(), Clutter { min: 2, max: 2 });
+        assert_eq!("2".parse::<Clutter>().unwrap(), Clutter::exactly(2));
         assert!("3-2".parse::<Clutter>().is_err());
         assert!("lots".parse::<Clutter>().is_err());
+        assert!("near:none".parse::<Clutter>().is_err());
         assert_eq!(Clutter::PAPER.to_string(), "2-3");
+        let near: Clutter = "near:2-3".parse().unwrap();
+        assert_eq!(
+            near,
+            Clutter {
+                near: true,
+                ..Clutter::PAPER
+            }
+        );
+        assert_eq!(near.to_string(), "near:2-3");
+        assert_eq!(near.to_string().parse::<Clutter>().unwrap(), near);
+    }
+
+    #[test]
+    fn near_clutter_keeps_the_path_clear_and_stands_closer_than_wide_clutter() {
+        let near: Clutter = "near:2-3".parse().unwrap();
+        let mut closer = 0;
+        let mut total = 0;
+        for task in TaskSpec::PAPER {
+            for seed in 0..30 {
+                let a = SceneSpec::for_task(task, near, seed).unwrap();
+                assert!((3..=4).contains(&a.objects.len()), "{task} seed {seed}");
+                let target = a.objects[0];
+                for (i, o) in a.objects.iter().enumerate().skip(1) {
+                    assert!(
+                        !near_path_of(&target, &task, o),
+                        "{task} seed {seed}: {o:?}"
+                    );
+                    for other in &a.objects[..i] {
+                        assert!(!overlaps(other, o, 0.015), "{task} seed {seed}");
+                    }
+                    closer += usize::from(in_workspace_of(&target, &task, o));
+                    total += 1;
+                }
+            }
+        }
+        // Near clutter really is near: many distractors stand where the
+        // demonstrator's set-up rule would not have put them.
+        assert!(
+            closer * 5 > total,
+            "{closer} of {total} inside the wide keep-out"
+        );
     }
 
     #[test]

@@ -768,7 +768,7 @@ fn a_renderer_recomputes_what_it_caches_when_any_input_changes() {
 fn bench_scene_hash(size: u32, n: usize) -> u64 {
     let spec = crate::SceneSpec::for_task(
         asor_proto::TaskSpec::PAPER[0],
-        crate::Clutter { min: 3, max: 3 },
+        crate::Clutter::exactly(3),
         11,
     )
     .expect("scene");

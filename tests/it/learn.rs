@@ -141,9 +141,9 @@ fn a_resumed_run_equals_an_uninterrupted_one() {
     let straight = root.join("straight");
     ok(&train("asor-ea", &straight, "4", "3", SCHEDULE), "straight");
     let split = root.join("split");
-    ok(&train("asor-ea", &split, "2", "0", SCHEDULE), "first half");
-    // The first half saved after its 2 steps (inside the ramp); continue
-    // to 4 and fine-tune.
+    ok(&train("asor-ea", &split, "2", "3", SCHEDULE), "first half");
+    // The first half saved after its 2 steps (inside the ramp) and a motor
+    // fine-tuning; continue to 4 from the joint motor network and fine-tune.
     let mut resume = SCHEDULE.to_vec();
     resume.push("--resume");
     ok(&train("asor-ea", &split, "4", "3", &resume), "resume");

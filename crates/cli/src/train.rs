@@ -458,6 +458,12 @@ pub fn train(
     if let Some(dir) = &from {
         opt_net.import_state(read_state(&dir.join(OPT_NET_FILE))?)?;
         opt_dis.import_state(read_state(&dir.join(OPT_DIS_FILE))?)?;
+        // More joint steps after a fine-tuning: they continue from the
+        // motor network the joint steps left, as an uninterrupted run would.
+        let stored = dir.join(MOTOR_JOINT_FILE);
+        if state.step < plan.steps && stored.is_file() {
+            set_prefix(&varmap, &stored, MOTOR_PREFIX)?;
+        }
     }
     let rrd_name = if state.step == 0 {
         "train.rrd".to_string()

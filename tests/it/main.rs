@@ -9,3 +9,4 @@ mod learn;
 mod pipeline;
 mod premise;
 mod rrd;
+mod twohost;

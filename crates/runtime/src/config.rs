@@ -56,6 +56,12 @@ pub struct RuntimeConfig {
     /// Turn multicast scouting on (it is off unless a config file turns it on).
     #[arg(long)]
     pub multicast_scouting: bool,
+    /// Gossip scouting on or off; `None` leaves Zenoh's default (on) or the
+    /// file's. Not a flag: the launcher turns it off on a router whose
+    /// services are clients, so no peer is told another host's loopback
+    /// addresses.
+    #[arg(skip)]
+    pub gossip: Option<bool>,
 }
 
 impl RuntimeConfig {
@@ -68,6 +74,7 @@ impl RuntimeConfig {
             listen: Vec::new(),
             connect: Vec::new(),
             multicast_scouting: false,
+            gossip: None,
         }
     }
 
@@ -124,6 +131,9 @@ impl RuntimeConfig {
                 "scouting/multicast/enabled",
                 self.multicast_scouting.to_string(),
             )?;
+        }
+        if let Some(g) = self.gossip {
+            set("scouting/gossip/enabled", g.to_string())?;
         }
         Ok(c)
     }

@@ -5,7 +5,9 @@
 //! names none), starts the profile's services one after the other (each once
 //! the previous one's liveliness token is seen), restarts those that exit
 //! with a back-off, and stops them in reverse order on Ctrl-C / SIGTERM, on
-//! `asor down`, or when `--episodes` are done. The decisions are pure
+//! `asor down`, or when `--episodes` are done. A hosted router may also
+//! listen for, and dial, other hosts' routers (`router_listen`,
+//! `router_connect`); its services are then its clients. The decisions are pure
 //! ([`supervisor`], [`driver`]); this module does the I/O.
 
 mod children;
@@ -44,6 +46,16 @@ pub struct UpArgs {
     /// Host the router on this endpoint instead of the profile's.
     #[arg(long)]
     pub router: Option<String>,
+    /// Let the hosted router also listen here, for other hosts' routers
+    /// (replaces the profile's `router_listen`; comma-separated or repeated;
+    /// `none` for none). E.g. tcp/192.168.1.10:7447 on the robot host.
+    #[arg(long, value_delimiter = ',', value_name = "ENDPOINT")]
+    pub router_listen: Option<Vec<String>>,
+    /// Let the hosted router dial these routers of other hosts, and redial
+    /// them after a cut (replaces the profile's `router_connect`; `none` for
+    /// none). E.g. tcp/192.168.1.10:7447 on the compute host.
+    #[arg(long, value_delimiter = ',', value_name = "ENDPOINT")]
+    pub router_connect: Option<Vec<String>>,
     /// Where the services' Rerun logs go.
     #[arg(long, value_enum, default_value = "save")]
     pub rerun: VizTarget,
@@ -179,6 +191,8 @@ pub fn demo_cmd(a: DemoArgs) -> Result<()> {
         profile: a.profile,
         run_dir: a.run_dir.clone(),
         router: None,
+        router_listen: None,
+        router_connect: None,
         rerun: VizTarget::Save,
         image_every: 1,
         set: Vec::new(),
@@ -252,6 +266,15 @@ pub fn prepare_profile(args: &UpArgs) -> Result<Profile> {
         profile::check_endpoint(r).map_err(|e| anyhow::anyhow!("--router: {e}"))?;
         p.router = Some(r.clone());
     }
+    let none_is_empty = |v: &Option<Vec<String>>| {
+        v.as_ref()
+            .map(|l| l.iter().filter(|e| e.as_str() != "none").cloned().collect())
+    };
+    p.set_links(
+        none_is_empty(&args.router_listen),
+        none_is_empty(&args.router_connect),
+    )
+    .map_err(anyhow::Error::msg)?;
     p.apply_overrides(&args.set).map_err(anyhow::Error::msg)?;
     let passed = [
         ("clutter", args.clutter.clone()),
@@ -302,8 +325,17 @@ pub async fn up(args: UpArgs, mut shutdown: Shutdown) -> Result<Option<PathBuf>>
     let bus = match &profile.router {
         Some(ep) => RuntimeConfig {
             mode: Some(Mode::Router),
-            listen: vec![ep.clone()],
-            connect: vec!["none".into()],
+            listen: std::iter::once(ep.clone())
+                .chain(profile.router_listen.iter().cloned())
+                .collect(),
+            connect: if profile.router_connect.is_empty() {
+                vec!["none".into()]
+            } else {
+                profile.router_connect.clone()
+            },
+            // Clients need no gossip; off, no peer that joins (`asor status`)
+            // is told the other host's loopback addresses.
+            gossip: (profile.service_mode == profile::ServiceMode::Client).then_some(false),
             ..RuntimeConfig::loopback(profile.robot.as_str())
         },
         None => RuntimeConfig {
@@ -313,15 +345,21 @@ pub async fn up(args: UpArgs, mut shutdown: Shutdown) -> Result<Option<PathBuf>>
     };
     let node = Arc::new(Node::open(&bus, "launcher").await.with_context(
         || match &profile.router {
-            Some(ep) => {
+            Some(ep) if profile.router_listen.is_empty() => {
                 format!("hosting the router on {ep} (is another launcher or zenohd running?)")
             }
+            Some(ep) => format!(
+                "hosting the router on {ep} and {} (is another launcher or zenohd running, and is each address this host's?)",
+                profile.router_listen.join(", ")
+            ),
             None => "joining the bus".to_owned(),
         },
     )?);
     match &profile.router {
         Some(ep) => println!(
-            "router on {ep}; profile {}; run dir {}",
+            "router on {ep}{}{}; profile {}; run dir {}",
+            links("listening also on", &profile.router_listen),
+            links("dialling", &profile.router_connect),
             profile.name,
             run_dir.display()
         ),
@@ -331,10 +369,20 @@ pub async fn up(args: UpArgs, mut shutdown: Shutdown) -> Result<Option<PathBuf>>
             run_dir.display()
         ),
     }
+    let connect = profile.router.as_deref().map(profile::dial_endpoint);
+    let zenoh_config = match (&connect, profile.service_mode) {
+        (Some(router), profile::ServiceMode::Client) => {
+            let path = run_dir.join("zenoh-client.json5");
+            std::fs::write(&path, profile::client_zenoh_config(router))
+                .with_context(|| format!("writing {}", path.display()))?;
+            Some(path)
+        }
+        _ => profile.zenoh_config.clone(),
+    };
     let common = CommonFlags {
         robot: profile.robot.to_string(),
-        connect: profile.router.as_deref().map(profile::dial_endpoint),
-        zenoh_config: profile.zenoh_config.clone(),
+        connect,
+        zenoh_config,
         run_dir: run_dir.clone(),
         recording_id: recording_id.clone(),
         rerun: rerun.clone(),
@@ -418,6 +466,14 @@ pub async fn up(args: UpArgs, mut shutdown: Shutdown) -> Result<Option<PathBuf>>
     };
     println!("stopped ({:?})", outcome.why);
     Ok(rrd)
+}
+
+fn links(what: &str, eps: &[String]) -> String {
+    if eps.is_empty() {
+        String::new()
+    } else {
+        format!(", {what} {}", eps.join(", "))
+    }
 }
 
 struct Outcome {

@@ -8,6 +8,9 @@
 //!   name: "single-host",
 //!   robot: "al5d",                    // optional, default al5d
 //!   router: "tcp/127.0.0.1:7447",     // hosted by the launcher; null: an external router
+//!   router_listen: [],                // more endpoints the hosted router listens on (other hosts dial them)
+//!   router_connect: [],               // routers of other hosts the hosted router dials (and redials)
+//!   service_mode: "peer",             // "peer" (one host) or "client" (of the local router only)
 //!   zenoh_config: null,               // optional Zenoh JSON5 file for the children
 //!   services: [                       // started in this order, stopped in reverse
 //!     { name: "sim", bin: "asor-sim", args: ["--clock", "lockstep"], ready_timeout_s: 20, restart: true },
@@ -19,6 +22,12 @@
 //! a path (it holds a `/`; relative to the current directory). A pipeline
 //! binary joins the bus under a fixed service name, and the launcher waits
 //! for that name's liveliness token, so `name` must be it.
+//!
+//! Several hosts: each runs a launcher whose router listens on loopback for
+//! its own services (`service_mode: "client"`: they talk to that router
+//! only) and links to the other hosts' routers (`router_listen` on one side,
+//! `router_connect` on the other). Peers would gossip their loopback
+//! addresses to the other host, so a linked router needs client services.
 
 use asor_proto::keys::Name;
 use serde::Deserialize;
@@ -93,8 +102,27 @@ struct ProfileFile {
     #[serde(default)]
     router: Option<String>,
     #[serde(default)]
+    router_listen: Vec<String>,
+    #[serde(default)]
+    router_connect: Vec<String>,
+    #[serde(default)]
+    service_mode: ServiceMode,
+    #[serde(default)]
     zenoh_config: Option<PathBuf>,
     services: Vec<ServiceFile>,
+}
+
+/// How the services of a profile join the hosted router.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ServiceMode {
+    /// Peers of the router that find this host's other peers by gossip and
+    /// talk to them directly (one host).
+    #[default]
+    Peer,
+    /// Clients of the router: every message goes through it (a host of
+    /// several, whose router links to the others').
+    Client,
 }
 
 #[derive(Debug, Deserialize)]
@@ -159,8 +187,15 @@ pub struct Profile {
     pub name: String,
     /// The robot every service serves.
     pub robot: Name,
-    /// The endpoint the launcher hosts a router on, or `None` for an external one.
+    /// The endpoint the launcher hosts a router on (and its services dial),
+    /// or `None` for an external one.
     pub router: Option<String>,
+    /// More endpoints the hosted router listens on, for other hosts' routers.
+    pub router_listen: Vec<String>,
+    /// Other hosts' routers the hosted router dials, and redials when a link drops.
+    pub router_connect: Vec<String>,
+    /// Peers or clients of the hosted router.
+    pub service_mode: ServiceMode,
     /// A Zenoh JSON5 file passed to every child (`--zenoh-config`).
     pub zenoh_config: Option<PathBuf>,
     /// Services in start order.
@@ -185,7 +220,71 @@ pub fn check_endpoint(ep: &str) -> Result<(), String> {
     Ok(())
 }
 
+/// Checks how a hosted router links to other hosts: only a hosted router
+/// has links or a service mode, and a linked router's services are clients.
+pub fn check_links(
+    router: Option<&str>,
+    listen: &[String],
+    connect: &[String],
+    mode: ServiceMode,
+) -> Result<(), String> {
+    let linked = !listen.is_empty() || !connect.is_empty();
+    if router.is_none() {
+        if linked {
+            return Err(
+                "`router_listen` / `router_connect` need a hosted router (`router` is null)".into(),
+            );
+        }
+        if mode == ServiceMode::Client {
+            return Err(
+                "`service_mode: \"client\"` needs a hosted router (`router` is null; the zenoh_config file sets the mode)"
+                    .into(),
+            );
+        }
+    }
+    if linked && mode != ServiceMode::Client {
+        return Err(
+            "a router linked to other hosts (`router_listen` / `router_connect`) needs `service_mode: \"client\"`: peers would gossip their loopback addresses to the other host"
+                .into(),
+        );
+    }
+    if let Some(r) = router
+        && (listen.iter().any(|l| l == r) || connect.iter().any(|c| c == r))
+    {
+        return Err(format!(
+            "{r} is the router's own endpoint: it cannot be in `router_listen` / `router_connect` too"
+        ));
+    }
+    Ok(())
+}
+
 impl Profile {
+    /// Replaces the router's links (`asor up --router-listen / --router-connect`)
+    /// and checks the result.
+    pub fn set_links(
+        &mut self,
+        listen: Option<Vec<String>>,
+        connect: Option<Vec<String>>,
+    ) -> Result<(), String> {
+        for (flag, eps) in [("--router-listen", &listen), ("--router-connect", &connect)] {
+            for ep in eps.iter().flatten() {
+                check_endpoint(ep).map_err(|e| format!("{flag}: {e}"))?;
+            }
+        }
+        if let Some(l) = listen {
+            self.router_listen = l;
+        }
+        if let Some(c) = connect {
+            self.router_connect = c;
+        }
+        check_links(
+            self.router.as_deref(),
+            &self.router_listen,
+            &self.router_connect,
+            self.service_mode,
+        )
+    }
+
     /// Reads and validates a profile file.
     pub fn load(path: &Path) -> Result<Profile, ProfileError> {
         let text = std::fs::read_to_string(path).map_err(|source| ProfileError::Read {
@@ -212,6 +311,26 @@ impl Profile {
             Name::new(&f.robot).map_err(|e| invalid(format!("robot {:?}: {e}", f.robot)))?;
         if let Some(ep) = &f.router {
             check_endpoint(ep).map_err(|e| invalid(format!("router: {e}")))?;
+        }
+        for (field, eps) in [
+            ("router_listen", &f.router_listen),
+            ("router_connect", &f.router_connect),
+        ] {
+            for ep in eps {
+                check_endpoint(ep).map_err(|e| invalid(format!("{field}: {e}")))?;
+            }
+        }
+        check_links(
+            f.router.as_deref(),
+            &f.router_listen,
+            &f.router_connect,
+            f.service_mode,
+        )
+        .map_err(invalid)?;
+        if f.service_mode == ServiceMode::Client && f.zenoh_config.is_some() {
+            return Err(invalid(
+                "`service_mode: \"client\"` writes the services' Zenoh file itself: drop `zenoh_config`".into(),
+            ));
         }
         if f.router.is_none() && f.zenoh_config.is_none() {
             return Err(invalid(
@@ -271,6 +390,9 @@ impl Profile {
             name: f.name,
             robot,
             router: f.router,
+            router_listen: f.router_listen,
+            router_connect: f.router_connect,
+            service_mode: f.service_mode,
             zenoh_config: f.zenoh_config,
             services,
         })
@@ -367,6 +489,17 @@ pub fn child_args(common: &CommonFlags, service: &ServiceSpec) -> Vec<String> {
     ]);
     a.extend(service.args.iter().cloned());
     a
+}
+
+/// The Zenoh file of the services of a `service_mode: "client"` profile,
+/// which the launcher writes into the run directory: a client of `router`
+/// only (it listens on nothing and gossips nothing). A file rather than
+/// `--mode client`, because the augmentor's own `--mode` shadows that flag.
+pub fn client_zenoh_config(router: &str) -> String {
+    format!(
+        "// Written by `asor up` (service_mode: \"client\"): every service is a client of this host's router.\n\
+         {{ mode: \"client\", connect: {{ endpoints: [{router:?}] }}, scouting: {{ multicast: {{ enabled: false }} }} }}\n"
+    )
 }
 
 /// The endpoint a child dials for a router listening on `listen`: a router
@@ -523,5 +656,78 @@ mod tests {
         );
         assert_eq!(dial_endpoint("tcp/0.0.0.0:7447"), "tcp/127.0.0.1:7447");
         assert_eq!(dial_endpoint("tcp/10.0.0.2:7447"), "tcp/10.0.0.2:7447");
+        let z = client_zenoh_config("tcp/127.0.0.1:7450");
+        let cfg: serde_json::Value = json5::from_str(&z).unwrap();
+        assert_eq!(cfg["mode"], "client");
+        assert_eq!(cfg["connect"]["endpoints"][0], "tcp/127.0.0.1:7450");
+        assert_eq!(cfg["scouting"]["multicast"]["enabled"], false);
+    }
+
+    const LINKED: &str = r#"{
+      name: "t",
+      router: "tcp/127.0.0.1:7447",
+      router_connect: ["tcp/10.0.0.1:7447"],
+      service_mode: "client",
+      services: [{ name: "motor", bin: "asor-motor" }],
+    }"#;
+
+    #[test]
+    fn parses_router_links_and_client_services() {
+        let p = Profile::parse(LINKED, "p").unwrap();
+        assert_eq!(p.router_connect, ["tcp/10.0.0.1:7447"]);
+        assert!(p.router_listen.is_empty());
+        assert_eq!(p.service_mode, ServiceMode::Client);
+        let single = Profile::parse(GOOD, "p").unwrap();
+        assert_eq!(single.service_mode, ServiceMode::Peer);
+        assert!(single.router_listen.is_empty() && single.router_connect.is_empty());
+        let mut q = p.clone();
+        q.set_links(Some(vec!["tcp/10.0.0.2:7447".into()]), Some(vec![]))
+            .unwrap();
+        assert_eq!(q.router_listen, ["tcp/10.0.0.2:7447"]);
+        assert!(q.router_connect.is_empty());
+        let mut q = p.clone();
+        let e = q
+            .set_links(None, Some(vec!["udp/10.0.0.1:7447".into()]))
+            .unwrap_err();
+        assert!(
+            e.contains("--router-connect") && e.contains("tcp/HOST:PORT"),
+            "{e}"
+        );
+        let mut single = single;
+        let e = single
+            .set_links(Some(vec!["tcp/10.0.0.2:7447".into()]), None)
+            .unwrap_err();
+        assert!(e.contains("service_mode"), "{e}");
+    }
+
+    #[test]
+    fn refuses_bad_router_links() {
+        let e = err(&LINKED.replace("service_mode: \"client\",", ""));
+        assert!(e.contains("needs `service_mode: \"client\"`"), "{e}");
+        let e = err(&LINKED.replace("tcp/10.0.0.1:7447", "tcp/10.0.0.1"));
+        assert!(
+            e.contains("router_connect") && e.contains("no :PORT"),
+            "{e}"
+        );
+        let e = err(&LINKED
+            .replace("router_connect", "router_listen")
+            .replace("10.0.0.1", "127.0.0.1"));
+        assert!(e.contains("own endpoint"), "{e}");
+        let e = err(&LINKED.replace(
+            "router: \"tcp/127.0.0.1:7447\",",
+            "router: null, zenoh_config: \"z.json5\",",
+        ));
+        assert!(e.contains("need a hosted router"), "{e}");
+        let e = err(&LINKED
+            .replace(
+                "router: \"tcp/127.0.0.1:7447\",",
+                "router: null, zenoh_config: \"z.json5\",",
+            )
+            .replace("router_connect: [\"tcp/10.0.0.1:7447\"],", ""));
+        assert!(e.contains("needs a hosted router"), "{e}");
+        let e = err(&LINKED.replace("services:", "zenoh_config: \"z.json5\", services:"));
+        assert!(e.contains("drop `zenoh_config`"), "{e}");
+        let e = err(&LINKED.replace("\"client\"", "\"router\""));
+        assert!(e.contains("router"), "{e}");
     }
 }

@@ -6,7 +6,9 @@ use std::fs;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
-use asor_eval::{EvalConfig, EvalReport, comparison_chart_png, comparison_markdown, evaluate};
+use asor_eval::{
+    EvalConfig, EvalReport, comparison_chart_png, comparison_markdown, evaluate_batched,
+};
 use asor_proto::TaskSpec;
 use asor_world::Clutter;
 
@@ -80,7 +82,7 @@ pub fn run(
         };
         let viz = plan.record > 0;
         let done_before = i * plan.tasks.len() * plan.clutter.len() * plan.trials;
-        let report = evaluate(&cfg, || ModelPolicy::load(ck, viz), &|d, _| {
+        let report = evaluate_batched(&cfg, || ModelPolicy::load(ck, viz), &|d, _| {
             progress(done_before + d, total)
         })?;
         report.write_all(&sub)?;

@@ -1,24 +1,91 @@
-//! A trained checkpoint as an [`asor_eval::Policy`]: the frame goes
+//! A trained checkpoint as an [`asor_eval::BatchPolicy`]: the frames go
 //! through the same preprocessing as training (`asor_augment::Preprocess`),
-//! then the [`asor_model::Runner`].
+//! then the three stages of [`asor_model::Runner`] (attention → encoder →
+//! motor), for [`LANES`] (or a few more) independent episodes at once in
+//! forward passes of [`rows_for`] frames (3 for the `cpu` configuration).
+//!
+//! ## Why every forward pass has the same number of rows
+//! A trial's result must not depend on which other trials share its pass.
+//! Batch norm runs on its running statistics, so each row's maths is its
+//! own, but the float rounding of a row is not: the GEMMs under the linear
+//! and convolution layers pick their kernel and the blocking of their
+//! reduction from the matrix shapes (`gemm` takes a matrix-vector path for
+//! one row, a dot-product kernel while `rows × outputs ≤ 256`, a depth
+//! block of 512 while both sides are ≤ 64 and a cache-derived one beyond;
+//! `asor-kernels` cuts a batch into sample groups by its size). A batch of
+//! 1 and a batch of 16 differ in the last bits (about 1e-7 in the command
+//! rows), and a last bit can change a trial. So the shape never changes:
+//! the frames of one call are packed in order into passes of exactly
+//! `rows_for(config)` rows, the last one filled up with zero rows. A row's bits then
+//! depend on its own frame, task and state only, not on its place in the
+//! pass or on its neighbours (the tests below check it), so a trial run
+//! alone gives the same result as beside fifteen others, and the report
+//! does not depend on `--threads` or on the order trials finish in. The
+//! kernels' sample groups also follow their thread count, so the harness
+//! runs every policy on a one-thread rayon pool (`asor_eval::as_worker`):
+//! the core count does not enter either. (The GEMM blocking still follows
+//! the cache sizes, as for any batch size.)
+//!
+//! The generator (the reconstruction) only runs when pictures are asked
+//! for: the command does not depend on it.
 
 use std::path::Path;
 
-use asor_augment::Preprocess;
-use asor_eval::{EvalError, Observation, Policy, PolicyAction, PolicyViz};
-use asor_model::{Runner, checkpoint};
+use asor_augment::{Preprocess, chw_to_rgb};
+use asor_eval::{BatchPolicy, EvalError, Observation, PolicyAction, PolicyViz};
+use asor_model::layers::LstmState;
+use asor_model::nets::MotorState;
+use asor_model::{AsorModel, Mode, checkpoint};
 use asor_proto::TaskSpec;
-use candle_core::Device;
+use candle_core::{DType, Device, Tensor};
 use image::{GrayImage, RgbImage};
 
-use crate::train::chw_to_rgb;
+/// The most rows of a forward pass.
+pub const MAX_ROWS: usize = 8;
 
-/// A checkpoint run one frame at a time.
+/// Episodes a [`ModelPolicy`] runs at once, at least (rounded up to whole passes).
+pub const LANES: usize = 16;
+
+/// candle runs an element-wise op over this many elements or more on its
+/// shared spinning thread pool (`PAR_ELEMWISE_MIN` in candle-core 0.11):
+/// with two evaluation workers on two cores that pool thread is shared
+/// and waited for by both, which cost three times the CPU time (measured).
+const CANDLE_PARALLEL_ELEMENTS: usize = 64 * 1024;
+
+/// Rows of every forward pass of a model: as many as keep its largest
+/// activation (the input or the first feature map) under candle's parallel
+/// threshold, at most [`MAX_ROWS`], at least 1. It depends on the
+/// configuration only, never on the evaluation: changing it changes the
+/// float rounding of every trial (see the module docs).
+pub fn rows_for(cfg: &asor_model::ModelConfig) -> usize {
+    let per_row = (3 * cfg.size * cfg.size).max(cfg.width * (cfg.size / 2).pow(2));
+    ((CANDLE_PARALLEL_ELEMENTS - 1) / per_row.max(1)).clamp(1, MAX_ROWS)
+}
+
+/// Length of the task code the motor network reads (action, shape, colour).
+const TASK17: usize = 17;
+
+/// One lane's episode: its task and its motor state (three LSTM layers'
+/// `h` and `c`, `hidden` values each).
+#[derive(Debug, Clone)]
+struct Lane {
+    task: TaskSpec,
+    h: [Vec<f32>; 3],
+    c: [Vec<f32>; 3],
+}
+
+/// A checkpoint run over up to [`LANES`] episodes at once.
 pub struct ModelPolicy {
-    runner: Runner,
+    model: AsorModel,
     pre: Preprocess,
     name: String,
     viz: bool,
+    rows: usize,
+    lanes: Vec<Option<Lane>>,
+}
+
+fn policy_err(e: impl std::fmt::Display) -> EvalError {
+    EvalError::Policy(e.to_string())
 }
 
 impl ModelPolicy {
@@ -27,18 +94,174 @@ impl ModelPolicy {
     pub fn load(dir: &Path, viz: bool) -> Result<ModelPolicy, EvalError> {
         let model = checkpoint::load(dir, &Device::Cpu)
             .map_err(|e| EvalError::Policy(format!("loading {}: {e}", dir.display())))?;
+        Ok(ModelPolicy::new(model, viz))
+    }
+
+    /// Wraps a loaded model.
+    pub fn new(model: AsorModel, viz: bool) -> ModelPolicy {
         let size = model.config().size as u32;
         let name = model.config().method.to_string();
-        Ok(ModelPolicy {
-            runner: Runner::new(model),
+        let rows = rows_for(model.config());
+        ModelPolicy {
+            model,
             pre: Preprocess { size },
             name,
             viz,
-        })
+            rows,
+            lanes: vec![None; LANES.div_ceil(rows) * rows],
+        }
+    }
+
+    /// The commands (and pictures) for `steps` (lane, frame): the steps in
+    /// order, `rows` at a time, the last pass filled up with zero rows.
+    fn forward(
+        &mut self,
+        steps: &[(usize, &RgbImage)],
+    ) -> Result<Vec<PolicyAction>, candle_core::Error> {
+        let mut out = Vec::with_capacity(steps.len());
+        for chunk in steps.chunks(self.rows) {
+            out.extend(self.pass(chunk)?);
+        }
+        Ok(out)
+    }
+
+    /// One forward pass of exactly `rows` rows: `steps[i]` in row `i`.
+    fn pass(
+        &mut self,
+        steps: &[(usize, &RgbImage)],
+    ) -> Result<Vec<PolicyAction>, candle_core::Error> {
+        let cfg = self.model.config().clone();
+        let (s, dz, hd) = (cfg.size, cfg.dz, cfg.hidden);
+        let dev = self.model.device().clone();
+        let plane = 3 * s * s;
+        let rows_n = self.rows;
+        let mut x = vec![0f32; rows_n * plane];
+        let mut t17 = vec![0f32; rows_n * TASK17];
+        let mut state: [(Vec<f32>, Vec<f32>); 3] =
+            std::array::from_fn(|_| (vec![0f32; rows_n * hd], vec![0f32; rows_n * hd]));
+        if steps.len() > rows_n {
+            candle_core::bail!("{} rows in a pass of {rows_n}", steps.len());
+        }
+        for (r, &(l, frame)) in steps.iter().enumerate() {
+            let Some(Some(lane)) = self.lanes.get(l) else {
+                candle_core::bail!("lane {l} has no episode (reset_lane first)");
+            };
+            self.pre
+                .chw_into(frame, (0, 0), &mut x[r * plane..(r + 1) * plane]);
+            t17[r * TASK17..(r + 1) * TASK17].copy_from_slice(&lane.task.one_hot());
+            for (layer, (h, c)) in state.iter_mut().enumerate() {
+                h[r * hd..(r + 1) * hd].copy_from_slice(&lane.h[layer]);
+                c[r * hd..(r + 1) * hd].copy_from_slice(&lane.c[layer]);
+            }
+        }
+        let t17 = Tensor::from_vec(t17, (rows_n, TASK17), &dev)?;
+        let t13 = t17.narrow(1, TASK17 - 13, 13)?.contiguous()?;
+        let x = Tensor::from_vec(x, (rows_n, 3, s, s), &dev)?;
+        let att = self.model.attend(&x, &t13, Mode::Eval)?;
+        let input = att.as_ref().map_or(&x, |(_, masked)| masked);
+        let zeros = Tensor::zeros((rows_n, dz), DType::F32, &dev)?;
+        let e = self.model.encode(input, &t13, &zeros, Mode::Eval)?;
+        let mut layers = Vec::with_capacity(state.len());
+        for (h, c) in &state {
+            layers.push((
+                Tensor::from_slice(h, (rows_n, hd), &dev)?,
+                Tensor::from_slice(c, (rows_n, hd), &dev)?,
+            ));
+        }
+        let layers: [LstmState; 3] = layers
+            .try_into()
+            .map_err(|_| candle_core::Error::Msg("three motor layers".into()))?;
+        let mut ms = MotorState(layers);
+        let rows: Vec<Vec<f32>> = self.model.motor_step(&t17, &e.mean, &mut ms)?.to_vec2()?;
+        let mut new_state = Vec::with_capacity(ms.0.len());
+        for (h, c) in &ms.0 {
+            new_state.push((h.to_vec2::<f32>()?, c.to_vec2::<f32>()?));
+        }
+        let pictures = if self.viz {
+            Some(Pictures::of(
+                &self.model,
+                &e.z,
+                att.as_ref().map(|(a, m)| (&a.mask, m)),
+            )?)
+        } else {
+            None
+        };
+        let mut out = Vec::with_capacity(steps.len());
+        for (r, &(l, _)) in steps.iter().enumerate() {
+            let mut row = [0f32; 7];
+            if rows[r].len() != row.len() {
+                candle_core::bail!("the motor network gave {} values", rows[r].len());
+            }
+            row.copy_from_slice(&rows[r]);
+            if let Some(Some(lane)) = self.lanes.get_mut(l) {
+                for (layer, (h, c)) in new_state.iter().enumerate() {
+                    lane.h[layer].clone_from(&h[r]);
+                    lane.c[layer].clone_from(&c[r]);
+                }
+            }
+            let viz = match &pictures {
+                Some(p) => p.row(r, s, cfg.att_side()),
+                None => PolicyViz::default(),
+            };
+            out.push(PolicyAction { row, viz });
+        }
+        Ok(out)
     }
 }
 
-impl Policy for ModelPolicy {
+/// The pictures of one pass for the recordings, row-major per row.
+struct Pictures {
+    reconstruction: Vec<Vec<f32>>,
+    attention: Option<(Vec<Vec<f32>>, Vec<Vec<f32>>)>,
+}
+
+impl Pictures {
+    /// The generator's reconstruction of `z`, and the attention map and
+    /// masked frame when the method has them.
+    fn of(
+        model: &AsorModel,
+        z: &Tensor,
+        att: Option<(&Tensor, &Tensor)>,
+    ) -> Result<Pictures, candle_core::Error> {
+        let reconstruction = model
+            .generator
+            .fwd(z, Mode::Eval)?
+            .narrow(1, 0, 3)?
+            .flatten_from(1)?
+            .to_vec2()?;
+        let attention = match att {
+            Some((map, masked)) => Some((map.to_vec2()?, masked.flatten_from(1)?.to_vec2()?)),
+            None => None,
+        };
+        Ok(Pictures {
+            reconstruction,
+            attention,
+        })
+    }
+
+    /// Row `r`'s pictures at frame size `s`, attention map side `a`.
+    fn row(&self, r: usize, s: usize, a: usize) -> PolicyViz {
+        let side = s as u32;
+        let mut viz = PolicyViz {
+            reconstruction: RgbImage::from_raw(side, side, chw_to_rgb(&self.reconstruction[r], s)),
+            ..PolicyViz::default()
+        };
+        if let Some((map, masked)) = &self.attention {
+            viz.masked = RgbImage::from_raw(side, side, chw_to_rgb(&masked[r], s));
+            viz.attention = GrayImage::from_raw(
+                a as u32,
+                a as u32,
+                map[r]
+                    .iter()
+                    .map(|v| (v.clamp(0.0, 1.0) * 255.0) as u8)
+                    .collect(),
+            );
+        }
+        viz
+    }
+}
+
+impl BatchPolicy for ModelPolicy {
     fn name(&self) -> String {
         self.name.clone()
     }
@@ -48,42 +271,490 @@ impl Policy for ModelPolicy {
     }
 
     fn period_steps(&self) -> u32 {
-        self.runner.model().config().step_size as u32
+        self.model.config().step_size as u32
     }
 
-    fn reset(&mut self, task: TaskSpec, _trial_seed: u64) -> Result<(), EvalError> {
-        self.runner
-            .reset(task)
-            .map_err(|e| EvalError::Policy(e.to_string()))
+    fn lanes(&self) -> usize {
+        self.lanes.len()
     }
 
-    fn act(&mut self, obs: &Observation) -> Result<PolicyAction, EvalError> {
-        let x = self.pre.chw(obs.frame, (0, 0));
-        let out = self
-            .runner
-            .step(&x)
-            .map_err(|e| EvalError::Policy(e.to_string()))?;
-        let mut viz = PolicyViz::default();
-        if self.viz {
-            let s = self.pre.size as usize;
-            let cfg = self.runner.model().config();
-            viz.reconstruction =
-                RgbImage::from_raw(s as u32, s as u32, chw_to_rgb(&out.reconstruction, s));
-            viz.masked = out
-                .masked
-                .as_ref()
-                .and_then(|m| RgbImage::from_raw(s as u32, s as u32, chw_to_rgb(m, s)));
-            viz.attention = out.attention.as_ref().and_then(|a| {
-                let side = cfg.att_side() as u32;
-                GrayImage::from_raw(
-                    side,
-                    side,
-                    a.iter()
-                        .map(|v| (v.clamp(0.0, 1.0) * 255.0) as u8)
-                        .collect(),
-                )
-            });
+    fn reset_lane(
+        &mut self,
+        lane: usize,
+        task: TaskSpec,
+        _trial_seed: u64,
+    ) -> Result<(), EvalError> {
+        let hd = self.model.config().hidden;
+        let slot = self
+            .lanes
+            .get_mut(lane)
+            .ok_or_else(|| EvalError::Policy(format!("no lane {lane}")))?;
+        *slot = Some(Lane {
+            task,
+            h: std::array::from_fn(|_| vec![0.0; hd]),
+            c: std::array::from_fn(|_| vec![0.0; hd]),
+        });
+        Ok(())
+    }
+
+    fn act_lanes(
+        &mut self,
+        steps: &[(usize, Observation<'_>)],
+    ) -> Result<Vec<PolicyAction>, EvalError> {
+        let mut seen = vec![false; self.lanes.len()];
+        for &(l, _) in steps {
+            if l >= seen.len() || std::mem::replace(&mut seen[l], true) {
+                return Err(EvalError::Policy(format!("lane {l} twice or out of range")));
+            }
         }
-        Ok(PolicyAction { row: out.row, viz })
+        let frames: Vec<(usize, &RgbImage)> = steps.iter().map(|(l, o)| (*l, o.frame)).collect();
+        self.forward(&frames).map_err(policy_err)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use asor_eval::{EvalConfig, TrialResult, evaluate_batched};
+    use asor_model::{Method, ModelConfig, Runner};
+    use asor_world::{Clutter, Joints, Rng};
+    use std::path::PathBuf;
+
+    /// A [`ModelPolicy`] that runs one trial at a time: the same forward
+    /// pass (`rows_for` rows), but never two trials in it.
+    struct OneAtATime(ModelPolicy);
+
+    impl BatchPolicy for OneAtATime {
+        fn name(&self) -> String {
+            self.0.name()
+        }
+        fn input_size(&self) -> u32 {
+            self.0.input_size()
+        }
+        fn period_steps(&self) -> u32 {
+            self.0.period_steps()
+        }
+        fn lanes(&self) -> usize {
+            1
+        }
+        fn reset_lane(&mut self, lane: usize, task: TaskSpec, seed: u64) -> Result<(), EvalError> {
+            self.0.reset_lane(lane, task, seed)
+        }
+        fn act_lanes(
+            &mut self,
+            steps: &[(usize, Observation<'_>)],
+        ) -> Result<Vec<PolicyAction>, EvalError> {
+            self.0.act_lanes(steps)
+        }
+    }
+
+    /// A tiny model with every parameter drawn from `seed` (candle's own
+    /// generator cannot be seeded): fan-in scaled weights so that the
+    /// activations stay of order one, batch-norm statistics near (0, 1),
+    /// and a motor head that commands the home pose plus a few per cent,
+    /// so that the arm moves and the trials differ.
+    fn tiny_model(method: Method, seed: u64) -> AsorModel {
+        let cfg = ModelConfig::tiny(method);
+        let (vm, model) = checkpoint::trainable(&cfg, None, &Device::Cpu).unwrap();
+        let home = Joints::home().to_pulses().to_dataset_row(1.0);
+        let data = vm.data().lock().unwrap();
+        let mut names: Vec<&String> = data.keys().collect();
+        names.sort();
+        let mut rng = Rng::new(seed);
+        for name in names {
+            let var = &data[name];
+            let dims = var.dims().to_vec();
+            let fan_in: usize = dims.iter().skip(1).product::<usize>().max(1);
+            let n = var.elem_count();
+            let v: Vec<f32> = if name.ends_with("running_var") {
+                (0..n).map(|_| rng.range(0.5, 1.5)).collect()
+            } else if name.ends_with("gamma") {
+                (0..n).map(|_| rng.range(0.8, 1.2)).collect()
+            } else if name.contains("mu_") && name.ends_with("bias") {
+                let k = n / home.len();
+                (0..n)
+                    .map(|i| home[i / k] + rng.range(-0.01, 0.01))
+                    .collect()
+            } else if dims.len() >= 2 {
+                let gain = if name.contains("mu_") { 0.05 } else { 1.5 };
+                let a = gain * (3.0 / fan_in as f32).sqrt();
+                (0..n).map(|_| rng.range(-a, a)).collect()
+            } else {
+                (0..n).map(|_| rng.range(-0.1, 0.1)).collect()
+            };
+            var.set(&Tensor::from_vec(v, var.shape(), var.device()).unwrap())
+                .unwrap();
+        }
+        drop(data);
+        model
+    }
+
+    fn cfg(tasks: Vec<TaskSpec>, trials: usize, max_seconds: f32, threads: usize) -> EvalConfig {
+        EvalConfig {
+            tasks,
+            clutter: vec![Clutter::NONE, Clutter::PAPER],
+            trials,
+            seed: 3,
+            max_seconds,
+            threads,
+            rrd_dir: None,
+            rrd_trials: 0,
+        }
+    }
+
+    fn no_progress(_: usize, _: usize) {}
+
+    /// The frames of a few simulated scenes, as the policy would see them.
+    fn frames(size: u32, n: usize) -> Vec<RgbImage> {
+        (0..n)
+            .map(|i| {
+                let task = TaskSpec::PAPER[i % TaskSpec::PAPER.len()];
+                let (spec, _) =
+                    asor_eval::scene_for_trial(task, Clutter::PAPER, 100 + i as u64).unwrap();
+                let mut sim = asor_world::Sim::new(&spec, asor_world::SimConfig::default());
+                let f = sim.render(size);
+                RgbImage::from_raw(f.width, f.height, f.rgb).unwrap()
+            })
+            .collect()
+    }
+
+    /// A lane's commands are the same bits alone and in a full batch, in any
+    /// lane, over several steps (the LSTM state carried along).
+    fn rows_do_not_depend_on_the_batch(make: &dyn Fn() -> AsorModel) {
+        let alone_policy = ModelPolicy::new(make(), false);
+        let size = alone_policy.input_size();
+        let pics = frames(size, 24);
+        let task = TaskSpec::PAPER[2];
+        let mut alone = alone_policy;
+        let mut full = ModelPolicy::new(make(), false);
+        let mut runner = Runner::new(make());
+        runner.reset(task).unwrap();
+        let pre = Preprocess { size };
+        let n = full.lanes.len();
+        let probe = full.rows + 1;
+        alone.reset_lane(0, task, 1).unwrap();
+        for l in 0..n {
+            let t = if l == probe {
+                task
+            } else {
+                TaskSpec::PAPER[l % TaskSpec::PAPER.len()]
+            };
+            full.reset_lane(l, t, 1).unwrap();
+        }
+        let mut worst = 0f32;
+        for step in 0..4 {
+            let me = &pics[(probe + step) % pics.len()];
+            let a = alone.forward(&[(0, me)]).unwrap();
+            let steps: Vec<(usize, &RgbImage)> = (0..n)
+                .map(|l| {
+                    (
+                        l,
+                        if l == probe {
+                            me
+                        } else {
+                            &pics[(l + 3 * step) % pics.len()]
+                        },
+                    )
+                })
+                .collect();
+            let b = full.forward(&steps).unwrap();
+            assert_eq!(
+                a[0].row.map(f32::to_bits),
+                b[probe].row.map(f32::to_bits),
+                "step {step}: {:?} vs {:?}",
+                a[0].row,
+                b[probe].row
+            );
+            // The same network as the one-frame Runner, up to float rounding.
+            let r = runner.step(&pre.chw(me, (0, 0))).unwrap();
+            for (x, y) in r.row.iter().zip(a[0].row) {
+                worst = worst.max((x - y).abs());
+            }
+        }
+        assert!(worst < 1e-3, "batched vs Runner: {worst}");
+        eprintln!("batched vs Runner (batch 1): largest difference {worst:e}");
+    }
+
+    #[test]
+    fn tiny_rows_do_not_depend_on_the_batch() {
+        // The `cpu` models' first feature map is 16 x 32 x 32 per frame: three
+        // rows stay under candle's parallel threshold.
+        assert_eq!(rows_for(&ModelConfig::cpu(Method::AsorEa)), 3);
+        assert_eq!(rows_for(&ModelConfig::tiny(Method::AsorEa)), MAX_ROWS);
+        for method in [Method::AsorEa, Method::NoAttention, Method::AsorIa] {
+            asor_eval::as_worker(|| rows_do_not_depend_on_the_batch(&|| tiny_model(method, 9)))
+                .unwrap();
+        }
+    }
+
+    fn shipped(name: &str) -> PathBuf {
+        PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+            .join("../../models")
+            .join(name)
+    }
+
+    #[test]
+    fn shipped_cpu_rows_do_not_depend_on_the_batch() {
+        for name in ["asor-ea-cpu", "no-attention-cpu"] {
+            let dir = shipped(name);
+            asor_eval::as_worker(|| {
+                rows_do_not_depend_on_the_batch(&|| checkpoint::load(&dir, &Device::Cpu).unwrap())
+            })
+            .unwrap();
+        }
+    }
+
+    fn same_trials(a: &[TrialResult], b: &[TrialResult]) {
+        assert_eq!(a.len(), b.len());
+        for (x, y) in a.iter().zip(b) {
+            assert_eq!(x, y);
+            assert_eq!(x.seconds.to_bits(), y.seconds.to_bits());
+            assert_eq!(x.tool_travel_m.to_bits(), y.tool_travel_m.to_bits());
+        }
+    }
+
+    #[test]
+    fn batched_trials_are_the_trials_run_one_at_a_time() {
+        let make = || tiny_model(Method::AsorEa, 5);
+        let c = cfg(TaskSpec::PAPER[..4].to_vec(), 5, 12.0, 1);
+        let one = evaluate_batched(
+            &c,
+            || Ok(OneAtATime(ModelPolicy::new(make(), false))),
+            &no_progress,
+        )
+        .unwrap();
+        let many = evaluate_batched(
+            &EvalConfig {
+                threads: 2,
+                ..c.clone()
+            },
+            || Ok(ModelPolicy::new(make(), false)),
+            &no_progress,
+        )
+        .unwrap();
+        same_trials(&one.trials, &many.trials);
+        // The arm moved, differently from trial to trial.
+        let travel: Vec<f32> = one.trials.iter().map(|t| t.tool_travel_m).collect();
+        assert!(travel.iter().all(|&t| t > 0.0), "{travel:?}");
+        assert!(travel.iter().any(|&t| t != travel[0]), "{travel:?}");
+    }
+
+    #[test]
+    fn shipped_checkpoint_batched_is_one_at_a_time() {
+        let dir = shipped("asor-ea-cpu");
+        let c = cfg(vec![TaskSpec::PAPER[0], TaskSpec::PAPER[8]], 3, 20.0, 1);
+        let load = || ModelPolicy::load(&dir, false);
+        let one = evaluate_batched(&c, || load().map(OneAtATime), &no_progress).unwrap();
+        let many = evaluate_batched(
+            &EvalConfig {
+                threads: 2,
+                ..c.clone()
+            },
+            load,
+            &no_progress,
+        )
+        .unwrap();
+        same_trials(&one.trials, &many.trials);
+        eprintln!("{}", one.markdown());
+    }
+}
+
+/// Where the time of a trial goes, measured on the shipped checkpoints:
+/// `cargo test --release --workspace --locked --lib -- --ignored --nocapture profile_trial_costs`.
+#[cfg(test)]
+mod profile {
+    use super::*;
+    use asor_model::{Runner, TaskCode};
+    use asor_world::{Clutter, Pulses, Sim, SimConfig};
+    use std::path::PathBuf;
+    use std::time::{Duration, Instant};
+
+    #[derive(Default)]
+    struct Clock(Duration, usize);
+
+    impl Clock {
+        fn time<T>(&mut self, f: impl FnOnce() -> T) -> T {
+            let t = Instant::now();
+            let r = f();
+            self.0 += t.elapsed();
+            self.1 += 1;
+            r
+        }
+        fn ms(&self) -> f64 {
+            self.0.as_secs_f64() * 1e3
+        }
+    }
+
+    #[test]
+    #[ignore = "a measurement, not a check"]
+    fn profile_trial_costs() {
+        for name in ["asor-ea-cpu", "no-attention-cpu"] {
+            let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+                .join("../../models")
+                .join(name);
+            let model = checkpoint::load(&dir, &Device::Cpu).unwrap();
+            let size = model.config().size as u32;
+            let period = model.config().step_size as u32;
+            let pre = Preprocess { size };
+            let mut runner = Runner::new(checkpoint::load(&dir, &Device::Cpu).unwrap());
+            let (mut physics, mut render, mut prep) =
+                (Clock::default(), Clock::default(), Clock::default());
+            let (mut att, mut vis, mut gen_less, mut motor) = (
+                Clock::default(),
+                Clock::default(),
+                Clock::default(),
+                Clock::default(),
+            );
+            let mut frames = Vec::new();
+            let total = Instant::now();
+            for (i, task) in TaskSpec::PAPER.iter().take(4).enumerate() {
+                for clutter in [Clutter::NONE, Clutter::PAPER] {
+                    let (spec, _) =
+                        asor_eval::scene_for_trial(*task, clutter, 7 + i as u64).unwrap();
+                    let mut sim = Sim::new(&spec, SimConfig::default());
+                    runner.reset(*task).unwrap();
+                    let code = TaskCode::new(*task, &Device::Cpu).unwrap();
+                    let mut state = model.motor_state().unwrap();
+                    for k in 0..300u32 {
+                        if k % period == 0 {
+                            let f = render.time(|| sim.render(size));
+                            let img = RgbImage::from_raw(f.width, f.height, f.rgb).unwrap();
+                            let x = prep.time(|| pre.chw(&img, (0, 0)));
+                            // The one-frame path, stage by stage.
+                            let a = att.time(|| model.attention_step(&x, &code).unwrap());
+                            let input = a.as_ref().map_or(&x[..], |a| &a.masked[..]);
+                            let v = vis.time(|| model.vision_step(input, &code).unwrap());
+                            gen_less.time(|| {
+                                let t = Tensor::from_slice(
+                                    input,
+                                    (1, 3, size as usize, size as usize),
+                                    &Device::Cpu,
+                                )
+                                .unwrap();
+                                let (t13, _) =
+                                    asor_model::task_tensors(&[*task], &Device::Cpu).unwrap();
+                                let z =
+                                    Tensor::zeros((1, model.config().dz), DType::F32, &Device::Cpu)
+                                        .unwrap();
+                                model
+                                    .encode(&t, &t13, &z, Mode::Eval)
+                                    .unwrap()
+                                    .mean
+                                    .flatten_all()
+                                    .unwrap()
+                                    .to_vec1::<f32>()
+                                    .unwrap()
+                            });
+                            let row =
+                                motor.time(|| model.motor_row(&v.mean, &code, &mut state).unwrap());
+                            if let Some(p) = Pulses::from_dataset_row(&row) {
+                                sim.command(&p);
+                            }
+                            frames.push(img);
+                        }
+                        physics.time(|| sim.step());
+                    }
+                }
+            }
+            let wall = total.elapsed().as_secs_f64() * 1e3;
+            let steps = physics.1;
+            eprintln!(
+                "{name}: {} trials x 300 control steps, {} policy steps, {wall:.0} ms",
+                8, render.1
+            );
+            for (what, c) in [
+                ("physics (Sim::step, per control step)", &physics),
+                ("render (Sim::render, per policy step)", &render),
+                ("preprocess (Preprocess::chw)", &prep),
+                ("attention_step", &att),
+                ("vision_step (encoder + generator)", &vis),
+                ("encoder alone", &gen_less),
+                ("motor_row", &motor),
+            ] {
+                eprintln!(
+                    "  {what:42} {:8.1} ms total {:8.3} ms each ({:4.1} %)",
+                    c.ms(),
+                    c.ms() / c.1.max(1) as f64,
+                    100.0 * c.ms() / wall
+                );
+            }
+            let _ = steps;
+            // The batched passes: LANES frames, ROWS at a time.
+            let mut batched =
+                ModelPolicy::new(checkpoint::load(&dir, &Device::Cpu).unwrap(), false);
+            let n = batched.lanes.len();
+            for l in 0..n {
+                batched
+                    .reset_lane(l, TaskSpec::PAPER[l % TaskSpec::PAPER.len()], 1)
+                    .unwrap();
+            }
+            let mut fw = Clock::default();
+            for chunk in frames.chunks(n).filter(|c| c.len() == n) {
+                let steps: Vec<(usize, &RgbImage)> = chunk.iter().enumerate().collect();
+                fw.time(|| batched.forward(&steps).unwrap());
+            }
+            eprintln!(
+                "  batched forward of {n} frames in passes of {} (preprocess, attention, encoder, motor): {:.2} ms a call, {:.3} ms a row",
+                batched.rows,
+                fw.ms() / fw.1.max(1) as f64,
+                fw.ms() / (fw.1.max(1) * n) as f64
+            );
+        }
+    }
+}
+
+#[cfg(test)]
+mod batch_cost {
+    use super::*;
+    use std::time::Instant;
+
+    #[test]
+    #[ignore = "a measurement, not a check"]
+    fn batch_cost() {
+        let dir =
+            std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../models/asor-ea-cpu");
+        let model = checkpoint::load(&dir, &Device::Cpu).unwrap();
+        let cfg = model.config().clone();
+        let s = cfg.size;
+        for n in [1usize, 2, 4, 8, 16, 32] {
+            let x = Tensor::ones((n, 3, s, s), DType::F32, &Device::Cpu).unwrap();
+            let tasks: Vec<TaskSpec> = (0..n).map(|i| TaskSpec::PAPER[i % 10]).collect();
+            let (t13, t17) = asor_model::task_tensors(&tasks, &Device::Cpu).unwrap();
+            let z = Tensor::zeros((n, cfg.dz), DType::F32, &Device::Cpu).unwrap();
+            let reps = 64 / n;
+            let mut ta = 0.0;
+            let mut te = 0.0;
+            let mut tm = 0.0;
+            for _ in 0..reps {
+                let t = Instant::now();
+                let (_, masked) = model.attend(&x, &t13, Mode::Eval).unwrap().unwrap();
+                let _ = masked.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                ta += t.elapsed().as_secs_f64();
+                let t = Instant::now();
+                let e = model.encode(&masked, &t13, &z, Mode::Eval).unwrap();
+                let _ = e.mean.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                te += t.elapsed().as_secs_f64();
+                let t = Instant::now();
+                let mut st = model.motor.zero_state(n, &Device::Cpu).unwrap();
+                let _ = model
+                    .motor_step(&t17, &e.mean, &mut st)
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap();
+                tm += t.elapsed().as_secs_f64();
+            }
+            let per = |t: f64| t * 1e3 / (reps * n) as f64;
+            eprintln!(
+                "n={n:2}: per row attention {:.3} ms, encoder {:.3} ms, motor {:.3} ms",
+                per(ta),
+                per(te),
+                per(tm)
+            );
+            if std::env::var_os("ASOR_KERNEL_PROFILE").is_some() {
+                eprintln!("   {:?}", asor_kernels::cpu::profile::report());
+            }
+        }
     }
 }

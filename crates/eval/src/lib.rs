@@ -11,6 +11,11 @@
 //! step. [`evaluate`] runs every (task, clutter, trial) of an [`EvalConfig`]
 //! on worker threads and returns an [`EvalReport`].
 //!
+//! A [`BatchPolicy`] runs several trials ("lanes") at once: each worker of
+//! [`evaluate_batched`] steps its lanes' simulators in lockstep and asks for
+//! all their commands in one call, so that a network can batch its forward
+//! passes. Every trial still follows the rules below on its own.
+//!
 //! ## Episode rules
 //! * The scene is `SceneSpec::for_task(task, clutter, trial_seed)` with the
 //!   trial seed from [`trial_seed`]; a layout the generator cannot place is
@@ -37,7 +42,10 @@ pub use chart::{ChartSeries, comparison_chart_png, grouped_bar_chart};
 pub use expert::ExpertPolicy;
 pub use report::{CELLS_HEADER, TRIALS_HEADER, comparison_markdown};
 pub use rrd::TrialRecorder;
-pub use run::{FELL_BELOW, evaluate, run_trial, scene_for_trial, target_fell, trial_seed};
+pub use run::{
+    FELL_BELOW, Solo, as_worker, evaluate, evaluate_batched, run_trial, scene_for_trial,
+    target_fell, trial_seed,
+};
 pub use stats::wilson;
 
 use asor_proto::TaskSpec;
@@ -162,6 +170,36 @@ impl<P: Policy + ?Sized> Policy for Box<P> {
     fn act(&mut self, obs: &Observation) -> Result<PolicyAction, EvalError> {
         (**self).act(obs)
     }
+}
+
+/// A closed-loop controller of several independent episodes at once
+/// ("lanes"), so that their forward passes can share one batch.
+///
+/// The contract that keeps trials independent: the command for a lane
+/// depends only on that lane's episode (its task, its trial seed, the
+/// observations since its last [`BatchPolicy::reset_lane`]), never on which
+/// other lanes are in the same call or what they hold. Then
+/// [`evaluate_batched`] gives the same results whatever the thread count,
+/// lane count and order.
+pub trait BatchPolicy {
+    /// A name for reports.
+    fn name(&self) -> String;
+    /// Side of the square frames the policy reads.
+    fn input_size(&self) -> u32;
+    /// Control steps between policy steps (at least 1).
+    fn period_steps(&self) -> u32;
+    /// How many episodes it runs at once (at least 1).
+    fn lanes(&self) -> usize;
+    /// Starts a new episode of `task` in `lane` (`< lanes()`); the other
+    /// lanes are untouched.
+    fn reset_lane(&mut self, lane: usize, task: TaskSpec, trial_seed: u64)
+    -> Result<(), EvalError>;
+    /// One command per `(lane, observation)`, in the same order; each lane
+    /// appears at most once.
+    fn act_lanes(
+        &mut self,
+        steps: &[(usize, Observation<'_>)],
+    ) -> Result<Vec<PolicyAction>, EvalError>;
 }
 
 /// What to evaluate.

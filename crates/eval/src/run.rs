@@ -2,7 +2,8 @@
 
 use crate::rrd::TrialRecorder;
 use crate::{
-    CellResult, EvalConfig, EvalError, EvalReport, Observation, Policy, Tally, TrialResult, wilson,
+    BatchPolicy, CellResult, EvalConfig, EvalError, EvalReport, Observation, Policy, PolicyAction,
+    Tally, TrialResult, wilson,
 };
 use asor_proto::TaskSpec;
 use asor_world::scene::SceneError;
@@ -88,6 +89,192 @@ fn distance(a: [f32; 3], b: [f32; 3]) -> f32 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
 }
 
+/// What [`Episode::poll`] found.
+enum Poll {
+    /// The policy must act on the frame now held.
+    Act,
+    /// The trial is over.
+    Done,
+}
+
+/// One trial as a state machine, so that a worker can interleave many:
+/// [`Episode::poll`] steps the simulator until the policy has to act (or
+/// the trial ends), [`Episode::apply`] hands it the command. The episode
+/// rules of the crate docs live here and only here.
+struct Episode {
+    task: TaskSpec,
+    clutter: Clutter,
+    trial: usize,
+    seed: u64,
+    clutter_count: usize,
+    sim: Sim,
+    dt: f32,
+    max_steps: u32,
+    period: u32,
+    size: u32,
+    k: u32,
+    bad_rows: u64,
+    policy_steps: u64,
+    travel: f32,
+    tool: [f32; 3],
+    /// The frame of step `k` while the episode waits for a command.
+    frame: Option<RgbImage>,
+    /// The policy has acted at step `k` (the next poll steps the simulator).
+    acted: bool,
+    end: Option<(bool, &'static str)>,
+}
+
+impl Episode {
+    /// The scene of the trial and a fresh simulator; `period` and `size` are
+    /// the policy's (checked here).
+    fn new(
+        name: &str,
+        (task, clutter, trial): (TaskSpec, Clutter, usize),
+        (spec, seed): (SceneSpec, u64),
+        max_seconds: f32,
+        period: u32,
+        size: u32,
+    ) -> Result<Episode, EvalError> {
+        if period == 0 {
+            return Err(EvalError::Policy(format!(
+                "{name}: period_steps must be at least 1"
+            )));
+        }
+        if size == 0 {
+            return Err(EvalError::Policy(format!(
+                "{name}: input_size must be at least 1"
+            )));
+        }
+        // The harness counts control steps itself; the simulator's own limit
+        // gets a margin so that drift in its float clock never vetoes a success.
+        let sim_cfg = SimConfig {
+            time_limit: max_seconds + 1.0,
+            ..SimConfig::default()
+        };
+        let dt = sim_cfg.control_period;
+        let max_steps = (max_seconds / dt).round() as u32;
+        let sim = Sim::new(&spec, sim_cfg);
+        let tool = sim.joints().forward().tool;
+        Ok(Episode {
+            task,
+            clutter,
+            trial,
+            seed,
+            clutter_count: spec.objects.len().saturating_sub(1),
+            sim,
+            dt,
+            max_steps,
+            period,
+            size,
+            k: 0,
+            bad_rows: 0,
+            policy_steps: 0,
+            travel: 0.0,
+            tool,
+            frame: None,
+            acted: false,
+            end: None,
+        })
+    }
+
+    fn log_task(&self, name: &str, rec: &mut TrialRecorder) -> Result<(), EvalError> {
+        let (task, clutter, trial, seed) = (self.task, self.clutter, self.trial, self.seed);
+        rec.log_task(&format!(
+            "{task}\npolicy {name}, clutter {clutter} ({} distractors), trial {trial}, seed {seed}",
+            self.clutter_count
+        ))
+    }
+
+    /// Steps the simulator until the policy has to act on a new frame
+    /// ([`Poll::Act`], the frame is rendered) or the trial is over.
+    fn poll(&mut self) -> Poll {
+        loop {
+            if self.frame.is_some() {
+                return Poll::Act;
+            }
+            if self.end.is_some() {
+                return Poll::Done;
+            }
+            if self.k >= self.max_steps {
+                self.end = Some((false, "timeout"));
+                return Poll::Done;
+            }
+            if self.k.is_multiple_of(self.period) && !self.acted {
+                self.frame = Some(rgb(&self.sim.render(self.size)));
+                return Poll::Act;
+            }
+            self.acted = false;
+            self.sim.step();
+            self.k += 1;
+            let now = self.sim.joints().forward().tool;
+            self.travel += distance(self.tool, now);
+            self.tool = now;
+            let o = self.sim.outcome();
+            if o.success {
+                self.end = Some((true, "success"));
+            } else if target_fell(&o) {
+                self.end = Some((false, "target off table"));
+            }
+        }
+    }
+
+    /// What the policy sees (after [`Poll::Act`]).
+    fn observation(&self) -> Option<Observation<'_>> {
+        Some(Observation {
+            frame: self.frame.as_ref()?,
+            sim: &self.sim,
+            step: self.k,
+        })
+    }
+
+    /// Executes the policy's command for the frame of step `k`.
+    fn apply(
+        &mut self,
+        action: &PolicyAction,
+        recorder: Option<&mut TrialRecorder>,
+    ) -> Result<(), EvalError> {
+        let Some(frame) = self.frame.take() else {
+            return Err(EvalError::Policy(
+                "internal: a command without a frame".to_owned(),
+            ));
+        };
+        self.policy_steps += 1;
+        match Pulses::from_dataset_row(&action.row) {
+            Some(p) => {
+                self.sim.command(&p);
+            }
+            None => self.bad_rows += 1,
+        }
+        self.acted = true;
+        if let Some(rec) = recorder {
+            rec.log_step(self.k, &frame, action, &self.sim.outcome())?;
+        }
+        Ok(())
+    }
+
+    /// The result (after [`Poll::Done`]).
+    fn result(&self) -> TrialResult {
+        let (success, reason) = self.end.unwrap_or((false, "timeout"));
+        let o = self.sim.outcome();
+        TrialResult {
+            task: self.task,
+            clutter: self.clutter.to_string(),
+            clutter_count: self.clutter_count,
+            trial: self.trial,
+            seed: self.seed,
+            success,
+            seconds: self.k as f32 * self.dt,
+            reason: reason.to_owned(),
+            rejected_commands: self.bad_rows + self.sim.rejected_commands(),
+            policy_steps: self.policy_steps,
+            tool_travel_m: self.travel,
+            lift_m: o.lift,
+            dx_m: o.dx,
+            held: o.held,
+        }
+    }
+}
+
 /// Runs one trial of `policy` (see the crate docs for the rules), logging to
 /// `recorder` when given. `seed` is the trial's seed (see [`trial_seed`]).
 pub fn run_trial<P: Policy + ?Sized>(
@@ -99,97 +286,31 @@ pub fn run_trial<P: Policy + ?Sized>(
     max_seconds: f32,
     mut recorder: Option<&mut TrialRecorder>,
 ) -> Result<TrialResult, EvalError> {
-    let (spec, seed) = scene_for_trial(task, clutter, seed)?;
-    // The harness counts control steps itself; the simulator's own limit gets
-    // a margin so that drift in its float clock never vetoes a success.
-    let sim_cfg = SimConfig {
-        time_limit: max_seconds + 1.0,
-        ..SimConfig::default()
-    };
-    let dt = sim_cfg.control_period;
-    let max_steps = (max_seconds / dt).round() as u32;
-    let mut sim = Sim::new(&spec, sim_cfg);
+    let scene = scene_for_trial(task, clutter, seed)?;
+    let seed = scene.1;
     policy.reset(task, seed)?;
-    let period = policy.period_steps();
-    if period == 0 {
-        return Err(EvalError::Policy(format!(
-            "{}: period_steps must be at least 1",
-            policy.name()
-        )));
-    }
-    let clutter_count = spec.objects.len().saturating_sub(1);
+    let name = policy.name();
+    let mut ep = Episode::new(
+        &name,
+        (task, clutter, trial),
+        scene,
+        max_seconds,
+        policy.period_steps(),
+        policy.input_size(),
+    )?;
     if let Some(rec) = recorder.as_deref_mut() {
-        rec.log_task(&format!(
-            "{task}\npolicy {}, clutter {clutter} ({clutter_count} distractors), trial {trial}, seed {seed}",
-            policy.name()
-        ))?;
+        ep.log_task(&name, rec)?;
     }
-    let mut k = 0u32;
-    let mut bad_rows = 0u64;
-    let mut policy_steps = 0u64;
-    let mut travel = 0.0f32;
-    let mut tool = sim.joints().forward().tool;
-    let (success, reason) = loop {
-        if k >= max_steps {
-            break (false, "timeout");
-        }
-        if k.is_multiple_of(period) {
-            let size = policy.input_size();
-            if size == 0 {
-                return Err(EvalError::Policy(format!(
-                    "{}: input_size must be at least 1",
-                    policy.name()
-                )));
-            }
-            let frame = rgb(&sim.render(size));
-            let action = policy.act(&Observation {
-                frame: &frame,
-                sim: &sim,
-                step: k,
-            })?;
-            policy_steps += 1;
-            match Pulses::from_dataset_row(&action.row) {
-                Some(p) => {
-                    sim.command(&p);
-                }
-                None => bad_rows += 1,
-            }
-            if let Some(rec) = recorder.as_deref_mut() {
-                rec.log_step(k, &frame, &action, &sim.outcome())?;
-            }
-        }
-        sim.step();
-        k += 1;
-        let now = sim.joints().forward().tool;
-        travel += distance(tool, now);
-        tool = now;
-        let o = sim.outcome();
-        if o.success {
-            break (true, "success");
-        }
-        if target_fell(&o) {
-            break (false, "target off table");
-        }
-    };
-    let o = sim.outcome();
-    let result = TrialResult {
-        task,
-        clutter: clutter.to_string(),
-        clutter_count,
-        trial,
-        seed,
-        success,
-        seconds: k as f32 * dt,
-        reason: reason.to_owned(),
-        rejected_commands: bad_rows + sim.rejected_commands(),
-        policy_steps,
-        tool_travel_m: travel,
-        lift_m: o.lift,
-        dx_m: o.dx,
-        held: o.held,
-    };
+    while let Poll::Act = ep.poll() {
+        let action = match ep.observation() {
+            Some(obs) => policy.act(&obs)?,
+            None => break,
+        };
+        ep.apply(&action, recorder.as_deref_mut())?;
+    }
+    let result = ep.result();
     if let Some(rec) = recorder {
-        rec.log_outcome(k, &result)?;
+        rec.log_outcome(ep.k, &result)?;
     }
     Ok(result)
 }
@@ -231,6 +352,39 @@ enum Msg {
     Failed(EvalError),
 }
 
+/// A [`Policy`] as a one-lane [`BatchPolicy`]: [`evaluate`] runs plain
+/// policies through it.
+pub struct Solo<P>(pub P);
+
+impl<P: Policy> BatchPolicy for Solo<P> {
+    fn name(&self) -> String {
+        self.0.name()
+    }
+    fn input_size(&self) -> u32 {
+        self.0.input_size()
+    }
+    fn period_steps(&self) -> u32 {
+        self.0.period_steps()
+    }
+    fn lanes(&self) -> usize {
+        1
+    }
+    fn reset_lane(
+        &mut self,
+        _lane: usize,
+        task: TaskSpec,
+        trial_seed: u64,
+    ) -> Result<(), EvalError> {
+        self.0.reset(task, trial_seed)
+    }
+    fn act_lanes(
+        &mut self,
+        steps: &[(usize, Observation<'_>)],
+    ) -> Result<Vec<PolicyAction>, EvalError> {
+        steps.iter().map(|(_, obs)| self.0.act(obs)).collect()
+    }
+}
+
 /// Runs every (task, clutter, trial) of `cfg` independently: the scene and
 /// everything random in a trial come from (seed, task, clutter, trial) only
 /// (see [`trial_seed`]), so the same config gives the same results whatever
@@ -241,6 +395,25 @@ enum Msg {
 /// The first error (a policy error, an unplaceable scene, a failed
 /// recording) stops the evaluation and is returned.
 pub fn evaluate<P: Policy, F: Fn() -> Result<P, EvalError> + Sync>(
+    cfg: &EvalConfig,
+    make_policy: F,
+    progress: &dyn Fn(usize, usize),
+) -> Result<EvalReport, EvalError> {
+    evaluate_batched(cfg, || make_policy().map(Solo), progress)
+}
+
+/// [`evaluate`] for a [`BatchPolicy`]: each worker thread runs up to
+/// `lanes()` trials in lockstep and asks the policy for all their commands
+/// in one call, so that it can batch its forward passes. A trial's course
+/// is the same as under [`run_trial`]; which trials share a call depends on
+/// timing, so the results are independent of the thread and lane counts
+/// exactly when the policy's command for a lane depends on that lane's
+/// episode only (the contract of [`BatchPolicy::act_lanes`]).
+///
+/// Each worker thread is the single thread of its own rayon pool, so a
+/// policy's data-parallel kernels (rayon, `asor-kernels`) run on the
+/// worker's thread: the workers are the parallelism, one per core.
+pub fn evaluate_batched<B: BatchPolicy, F: Fn() -> Result<B, EvalError> + Sync>(
     cfg: &EvalConfig,
     make_policy: F,
     progress: &dyn Fn(usize, usize),
@@ -258,6 +431,8 @@ pub fn evaluate<P: Policy, F: Fn() -> Result<P, EvalError> + Sync>(
         n => n,
     }
     .min(total);
+    // No worker takes more trials at once than its share.
+    let share = total.div_ceil(threads.max(1));
     if let Some(dir) = &cfg.rrd_dir
         && cfg.rrd_trials > 0
     {
@@ -279,7 +454,13 @@ pub fn evaluate<P: Policy, F: Fn() -> Result<P, EvalError> + Sync>(
             let tx = tx.clone();
             let (next, abort, jobs, make_policy) = (&next, &abort, &jobs, &make_policy);
             handles.push(s.spawn(move || {
-                let mut policy = match make_policy() {
+                // The worker runs as the one thread of its own rayon pool:
+                // data-parallel kernels inside the policy then run on it,
+                // inline, instead of handing every layer to the global
+                // pool that all workers share (measured: three times the
+                // CPU time on two cores, most of it spinning), and their
+                // results do not depend on the number of cores.
+                let one = match worker_pool() {
                     Ok(p) => p,
                     Err(e) => {
                         abort.store(true, Ordering::SeqCst);
@@ -287,24 +468,29 @@ pub fn evaluate<P: Policy, F: Fn() -> Result<P, EvalError> + Sync>(
                         return;
                     }
                 };
-                let _ = tx.send(Msg::Started {
-                    name: policy.name(),
-                    input_size: policy.input_size(),
-                    period_steps: policy.period_steps(),
-                });
-                while !abort.load(Ordering::SeqCst) {
-                    let i = next.fetch_add(1, Ordering::SeqCst);
-                    let Some(&(t, c, trial)) = jobs.get(i) else {
-                        break;
+                one.install(|| {
+                    let mut policy = match make_policy() {
+                        Ok(p) => p,
+                        Err(e) => {
+                            abort.store(true, Ordering::SeqCst);
+                            let _ = tx.send(Msg::Failed(e));
+                            return;
+                        }
                     };
-                    let r = one_trial(&mut policy, cfg, t, c, trial);
-                    if r.is_err() {
-                        abort.store(true, Ordering::SeqCst);
-                    }
-                    if tx.send(Msg::Done(i, Box::new(r))).is_err() {
-                        break;
-                    }
-                }
+                    let _ = tx.send(Msg::Started {
+                        name: policy.name(),
+                        input_size: policy.input_size(),
+                        period_steps: policy.period_steps(),
+                    });
+                    let pool = Pool {
+                        cfg,
+                        jobs,
+                        next,
+                        abort,
+                        tx: &tx,
+                    };
+                    pool.work(&mut policy, share);
+                });
             }));
         }
         drop(tx);
@@ -364,40 +550,188 @@ pub fn evaluate<P: Policy, F: Fn() -> Result<P, EvalError> + Sync>(
     Ok(report)
 }
 
-fn one_trial<P: Policy>(
-    policy: &mut P,
-    cfg: &EvalConfig,
-    t: usize,
-    c: usize,
-    trial: usize,
-) -> Result<TrialResult, EvalError> {
-    let (task, clutter) = (cfg.tasks[t], cfg.clutter[c]);
-    let seed = trial_seed(cfg.seed, &task, clutter, trial);
-    let mut recorder = match &cfg.rrd_dir {
-        Some(dir) if trial < cfg.rrd_trials => {
-            let path = dir.join(format!(
-                "{}_{}_{trial:03}.rrd",
-                task.slug(),
-                clutter.to_string().replace('-', "to")
-            ));
-            let id = format!("eval-{}-{}-{clutter}-{trial}", policy.name(), task.slug());
-            Some(TrialRecorder::create(&path, &id)?)
+fn worker_pool() -> Result<rayon::ThreadPool, EvalError> {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .thread_name(|i| format!("asor-eval-{i}"))
+        .build()
+        .map_err(|e| EvalError::Config(format!("worker thread pool: {e}")))
+}
+
+/// Runs `f` as an evaluation worker runs a policy: on the one thread of a
+/// fresh rayon pool, so that data-parallel kernels inside run inline and
+/// see one thread (their results can depend on the thread count).
+pub fn as_worker<R: Send>(f: impl FnOnce() -> R + Send) -> Result<R, EvalError> {
+    Ok(worker_pool()?.install(f))
+}
+
+/// A trial in a lane.
+struct Running {
+    job: usize,
+    ep: Episode,
+    recorder: Option<TrialRecorder>,
+}
+
+/// What the workers share.
+struct Pool<'a> {
+    cfg: &'a EvalConfig,
+    jobs: &'a [(usize, usize, usize)],
+    next: &'a AtomicUsize,
+    abort: &'a AtomicBool,
+    tx: &'a mpsc::Sender<Msg>,
+}
+
+impl Pool<'_> {
+    fn aborted(&self) -> bool {
+        self.abort.load(Ordering::SeqCst)
+    }
+
+    fn fail(&self, job: usize, e: EvalError) {
+        self.abort.store(true, Ordering::SeqCst);
+        let _ = self.tx.send(Msg::Done(job, Box::new(Err(e))));
+    }
+
+    /// One worker: keeps up to `lanes()` (at most `share`) trials running,
+    /// steps each until its policy step, then asks for all commands at once.
+    fn work<B: BatchPolicy>(&self, policy: &mut B, share: usize) {
+        let lanes = policy.lanes().min(share);
+        if lanes == 0 {
+            self.abort.store(true, Ordering::SeqCst);
+            let _ = self.tx.send(Msg::Failed(EvalError::Policy(format!(
+                "{}: lanes must be at least 1",
+                policy.name()
+            ))));
+            return;
         }
-        _ => None,
-    };
-    let r = run_trial(
-        policy,
-        task,
-        clutter,
-        trial,
-        seed,
-        cfg.max_seconds,
-        recorder.as_mut(),
-    )?;
-    if let Some(rec) = recorder {
+        let mut slots: Vec<Option<Running>> = (0..lanes).map(|_| None).collect();
+        loop {
+            for (lane, slot) in slots.iter_mut().enumerate() {
+                loop {
+                    if slot.is_none() {
+                        if self.aborted() {
+                            return;
+                        }
+                        let i = self.next.fetch_add(1, Ordering::SeqCst);
+                        let Some(&job) = self.jobs.get(i) else {
+                            break;
+                        };
+                        match self.start(policy, lane, i, job) {
+                            Ok(r) => *slot = Some(r),
+                            Err(e) => return self.fail(i, e),
+                        }
+                    }
+                    let Some(r) = slot.as_mut() else { break };
+                    if let Poll::Act = r.ep.poll() {
+                        break;
+                    }
+                    let Some(r) = slot.take() else { break };
+                    let job = r.job;
+                    let result = finish(r);
+                    let failed = result.is_err();
+                    if failed {
+                        self.abort.store(true, Ordering::SeqCst);
+                    }
+                    if self.tx.send(Msg::Done(job, Box::new(result))).is_err() || failed {
+                        return;
+                    }
+                }
+            }
+            if self.aborted() {
+                return;
+            }
+            let active: Vec<usize> = (0..lanes).filter(|&l| slots[l].is_some()).collect();
+            let Some(first) = active
+                .first()
+                .and_then(|&l| slots[l].as_ref())
+                .map(|r| r.job)
+            else {
+                return;
+            };
+            let actions = {
+                let steps: Vec<(usize, Observation<'_>)> = active
+                    .iter()
+                    .filter_map(|&l| {
+                        let obs = slots[l].as_ref()?.ep.observation()?;
+                        Some((l, obs))
+                    })
+                    .collect();
+                match policy.act_lanes(&steps) {
+                    Ok(a) if a.len() == steps.len() && steps.len() == active.len() => a,
+                    Ok(a) => {
+                        return self.fail(
+                            first,
+                            EvalError::Policy(format!(
+                                "{}: {} commands for {} lanes",
+                                policy.name(),
+                                a.len(),
+                                steps.len()
+                            )),
+                        );
+                    }
+                    Err(e) => return self.fail(first, e),
+                }
+            };
+            for (&l, action) in active.iter().zip(&actions) {
+                let Some(r) = slots[l].as_mut() else { continue };
+                if let Err(e) = r.ep.apply(action, r.recorder.as_mut()) {
+                    return self.fail(r.job, e);
+                }
+            }
+        }
+    }
+
+    /// Starts job `i` (`(task, clutter, trial)` indices) in `lane`.
+    fn start<B: BatchPolicy>(
+        &self,
+        policy: &mut B,
+        lane: usize,
+        i: usize,
+        (t, c, trial): (usize, usize, usize),
+    ) -> Result<Running, EvalError> {
+        let cfg = self.cfg;
+        let (task, clutter) = (cfg.tasks[t], cfg.clutter[c]);
+        let name = policy.name();
+        let mut recorder = match &cfg.rrd_dir {
+            Some(dir) if trial < cfg.rrd_trials => {
+                let path = dir.join(format!(
+                    "{}_{}_{trial:03}.rrd",
+                    task.slug(),
+                    clutter.to_string().replace('-', "to")
+                ));
+                let id = format!("eval-{name}-{}-{clutter}-{trial}", task.slug());
+                Some(TrialRecorder::create(&path, &id)?)
+            }
+            _ => None,
+        };
+        let scene = scene_for_trial(task, clutter, trial_seed(cfg.seed, &task, clutter, trial))?;
+        policy.reset_lane(lane, task, scene.1)?;
+        let ep = Episode::new(
+            &name,
+            (task, clutter, trial),
+            scene,
+            cfg.max_seconds,
+            policy.period_steps(),
+            policy.input_size(),
+        )?;
+        if let Some(rec) = recorder.as_mut() {
+            ep.log_task(&name, rec)?;
+        }
+        Ok(Running {
+            job: i,
+            ep,
+            recorder,
+        })
+    }
+}
+
+/// The result of a finished trial, its recording closed.
+fn finish(r: Running) -> Result<TrialResult, EvalError> {
+    let result = r.ep.result();
+    if let Some(mut rec) = r.recorder {
+        rec.log_outcome(r.ep.k, &result)?;
         rec.finish()?;
     }
-    Ok(r)
+    Ok(result)
 }
 
 impl EvalReport {

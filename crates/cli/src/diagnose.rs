@@ -493,9 +493,9 @@ pub fn diagnose(ck: &Path, data: &Path, out: &Path, plan: &DiagnosePlan) -> Resu
         &rc.iter().map(|s| s.task).collect::<Vec<_>>(),
     )?;
     let attention_rc = attention_figures(&rc.iter().collect::<Vec<_>>(), &rc_seen);
-    for i in 0..plan.pictures.min(rc.len()) {
+    for (i, shot) in rc.iter().enumerate().take(plan.pictures) {
         rec.set_time_sequence("example", i as i64);
-        log_seen(&rec, "diagnose/rc", &rc[i].rgb, &rc_seen, i, s)?;
+        log_seen(&rec, "diagnose/rc", &shot.rgb, &rc_seen, i, s)?;
     }
 
     // Invariance on the evaluation's scenes.

@@ -209,10 +209,14 @@ impl ModelPolicy {
     }
 }
 
-/// The pictures of one pass for the recordings, row-major per row.
+/// Per row of a pass, one image (or map) as floats.
+type Rows = Vec<Vec<f32>>;
+
+/// The pictures of one pass for the recordings, row-major per row:
+/// the reconstructions, and the attention maps with the masked frames.
 struct Pictures {
-    reconstruction: Vec<Vec<f32>>,
-    attention: Option<(Vec<Vec<f32>>, Vec<Vec<f32>>)>,
+    reconstruction: Rows,
+    attention: Option<(Rows, Rows)>,
 }
 
 impl Pictures {

@@ -787,9 +787,9 @@ fn joint_spread(seqs: &[MotorSeq]) -> HashMap<[usize; 3], [f32; 7]> {
             .or_insert((0.0, [0.0; 7], [0.0; 7]));
         for row in &s.joints {
             e.0 += 1.0;
-            for j in 0..7 {
-                e.1[j] += f64::from(row[j]);
-                e.2[j] += f64::from(row[j]) * f64::from(row[j]);
+            for (j, &v) in row.iter().enumerate() {
+                e.1[j] += f64::from(v);
+                e.2[j] += f64::from(v) * f64::from(v);
             }
         }
     }

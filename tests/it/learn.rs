@@ -161,6 +161,97 @@ fn a_resumed_run_equals_an_uninterrupted_one() {
 }
 
 #[test]
+fn attention_steps_train_only_the_attention_and_resume_exactly() {
+    let root = scratch("learn-att-pretrain");
+    let mut sched = SCHEDULE.to_vec();
+    sched.extend_from_slice(&["--att-seqs", "2"]);
+    let with = |n: &'static str| {
+        let mut v = sched.clone();
+        v.extend_from_slice(&["--att-pretrain", n]);
+        v
+    };
+    // Attention steps alone change the attention network and nothing else.
+    let alone = root.join("alone");
+    ok(
+        &train("asor-ea", &alone, "0", "0", &with("2")),
+        "attention only",
+    );
+    let fresh = root.join("fresh");
+    ok(&train("asor-ea", &fresh, "0", "0", &sched), "no steps");
+    let weights = |d: &Path| {
+        let bytes = std::fs::read(d.join("checkpoint/model.safetensors")).unwrap();
+        safetensors_tensors(&bytes)
+    };
+    let (a, f) = (weights(&alone), weights(&fresh));
+    let mut att_changed = 0;
+    for (name, t) in &a {
+        let same = f.get(name) == Some(t);
+        if name.starts_with("att.") {
+            att_changed += usize::from(!same);
+        } else if !name.contains("running_") {
+            assert!(same, "{name} changed in attention-only steps");
+        }
+    }
+    assert!(
+        att_changed > 4,
+        "only {att_changed} attention tensors changed"
+    );
+    let metrics = std::fs::read_to_string(alone.join("metrics-att.csv")).unwrap();
+    assert!(metrics.starts_with("att_step,total,"), "{metrics}");
+    // 3 attention steps then 2 joint steps equal 1 + (grown to 3) + 2.
+    let straight = root.join("straight");
+    ok(
+        &train("asor-ea", &straight, "2", "3", &with("3")),
+        "straight",
+    );
+    let split = root.join("split");
+    ok(
+        &train("asor-ea", &split, "0", "3", &with("1")),
+        "first part",
+    );
+    let mut resume = with("3");
+    resume.push("--resume");
+    ok(&train("asor-ea", &split, "2", "3", &resume), "resume");
+    for f in [
+        "model.safetensors",
+        "optimizer-net.safetensors",
+        "optimizer-att.safetensors",
+    ] {
+        let a = std::fs::read(straight.join("checkpoint").join(f)).unwrap();
+        let b = std::fs::read(split.join("checkpoint").join(f)).unwrap();
+        assert!(a == b, "{f} differs after resume");
+    }
+    // Once joint steps ran, the attention steps are fixed.
+    let o = train("asor-ea", &split, "2", "3", &{
+        let mut v = with("5");
+        v.push("--resume");
+        v
+    });
+    assert!(!o.status.success(), "--att-pretrain grew after joint steps");
+}
+
+/// Tensor name → raw bytes of a safetensors file.
+fn safetensors_tensors(bytes: &[u8]) -> std::collections::HashMap<String, Vec<u8>> {
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+    let data = &bytes[8 + n..];
+    header
+        .as_object()
+        .unwrap()
+        .iter()
+        .filter(|(k, _)| *k != "__metadata__")
+        .map(|(k, v)| {
+            let off = v["data_offsets"].as_array().unwrap();
+            let (a, b) = (
+                off[0].as_u64().unwrap() as usize,
+                off[1].as_u64().unwrap() as usize,
+            );
+            (k.clone(), data[a..b].to_vec())
+        })
+        .collect()
+}
+
+#[test]
 fn a_second_motor_fine_tuning_starts_from_the_joint_motor_network() {
     let root = scratch("learn-refinetune");
     let direct = root.join("direct");

@@ -202,6 +202,17 @@ struct TrainArgs {
     /// Target noise σ of the motor fine-tuning (the authors' 0.05; 0 for none).
     #[arg(long, default_value_t = 0.0)]
     motor_target_noise: f64,
+    /// Steps of the attention network alone (classification, L1,
+    /// similarity) before the joint steps (explicit attention only).
+    #[arg(long, default_value_t = 0)]
+    att_pretrain: u64,
+    /// Sequences per batch of those steps (0: --seqs).
+    #[arg(long, default_value_t = 0)]
+    att_seqs: usize,
+    /// Also classify clean frames under an absent object's code as "not
+    /// here" (closes the attention network's shortcut through a fixed background).
+    #[arg(long)]
+    att_negatives: bool,
 }
 
 /// `asor eval`.
@@ -533,12 +544,20 @@ fn train_cmd(a: TrainArgs) -> Result<()> {
             p.motor_batch = a.motor_batch.max(1);
             p.motor_copies = a.motor_copies;
             p.motor_target_noise = a.motor_target_noise;
+            p.att_pretrain = a.att_pretrain;
+            p.att_seqs = a.att_seqs;
+            p.att_negatives = a.att_negatives;
             Some(p)
         }
         // A resume without --data keeps the run's settings; only the step
         // budgets may change.
-        None if a.resume && (a.steps.is_some() || a.motor_steps.is_some()) => {
+        None if a.resume
+            && (a.steps.is_some() || a.motor_steps.is_some() || a.att_pretrain > 0) =>
+        {
             let mut p = train::stored_plan(&a.out)?;
+            if a.att_pretrain > 0 {
+                p.att_pretrain = a.att_pretrain;
+            }
             if let Some(s) = a.steps {
                 p.steps = s;
             }

@@ -18,8 +18,8 @@ use anyhow::{Context, Result, bail};
 use asor_augment::{Batch, LiveClutter, Preprocess, Sampler, SamplerConfig, Sources};
 use asor_kernels::{AdamW, AdamWState};
 use asor_model::{
-    AsorModel, DIS_PREFIX, LossOptions, MaskGrad, Method, Mode, ModelConfig, Stream, TrainBatch,
-    checkpoint, class_labels, streams_for, task_tensors,
+    ATT_PREFIX, AsorModel, DIS_PREFIX, LossOptions, MaskGrad, Method, Mode, ModelConfig, Stream,
+    TrainBatch, checkpoint, class_labels, negative_tasks, streams_for, task_tensors,
 };
 use asor_world::Rng;
 use candle_core::{DType, Device, Tensor, Var};
@@ -82,6 +82,18 @@ pub struct TrainPlan {
     /// (their 0.05) and `std_task` the joint's spread over the task's demos.
     #[serde(default)]
     pub motor_target_noise: f64,
+    /// Steps of the attention network alone (its classification, L1 and
+    /// similarity terms, nothing else runs) before the joint steps; the
+    /// warm-up and ramp count from the first of them.
+    #[serde(default)]
+    pub att_pretrain: u64,
+    /// Sequences per batch of those steps (0: `seqs`).
+    #[serde(default)]
+    pub att_seqs: usize,
+    /// Classify clean frames under an absent object's code as "not here"
+    /// ([`LossOptions::att_negatives`]).
+    #[serde(default)]
+    pub att_negatives: bool,
 }
 
 fn default_motor_batch() -> usize {
@@ -102,6 +114,7 @@ impl TrainPlan {
             mask_terms,
             mask_grad: self.mask_grad,
             cut_rec_att: self.cut_rec_att,
+            att_negatives: self.att_negatives,
         }
     }
 }
@@ -110,6 +123,9 @@ impl TrainPlan {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 struct TrainerState {
     plan: TrainPlan,
+    /// Attention-only steps done (of `plan.att_pretrain`).
+    #[serde(default)]
+    att_step: u64,
     step: u64,
     motor_done: bool,
     wall_seconds: f64,
@@ -119,6 +135,9 @@ struct TrainerState {
 const TRAINER_FILE: &str = "trainer.json";
 const OPT_NET_FILE: &str = "optimizer-net.safetensors";
 const OPT_DIS_FILE: &str = "optimizer-dis.safetensors";
+const OPT_ATT_FILE: &str = "optimizer-att.safetensors";
+/// Mixed into the seed for the attention-only steps' batches.
+const ATT_SEED: u64 = 0x6174_7465_6e74;
 /// The motor network as the joint training left it, before its
 /// fine-tuning: a fine-tuning with other settings starts from it again.
 const MOTOR_JOINT_FILE: &str = "motor-joint.safetensors";
@@ -153,6 +172,7 @@ pub fn to_tensors(
         images.push((*st, img(data)?));
     }
     let (task13, task17) = task_tensors(&b.tasks, dev)?;
+    let (negative13, _) = task_tensors(&negative_tasks(&b.tasks), dev)?;
     let (shape, colour) = class_labels(&b.tasks, dev)?;
     let joints: Vec<f32> = b.joints.iter().flatten().copied().collect();
     let mut rng = Rng::derive(seed ^ 0x006e_6f69_7365, step);
@@ -162,6 +182,7 @@ pub fn to_tensors(
     Ok(TrainBatch {
         images,
         task13,
+        negative13,
         task17,
         shape,
         colour,
@@ -363,9 +384,13 @@ pub fn train(
             same.motor_batch = st.plan.motor_batch;
             same.motor_copies = st.plan.motor_copies;
             same.motor_target_noise = st.plan.motor_target_noise;
+            // The attention-only steps may grow while no joint step has run.
+            if st.step == 0 && p.att_pretrain >= st.att_step {
+                same.att_pretrain = st.plan.att_pretrain;
+            }
             if same != st.plan {
                 bail!(
-                    "--resume: the run in {} was started with other settings; only --steps and the --motor-* settings may change",
+                    "--resume: the run in {} was started with other settings; only --steps, the --motor-* settings and (before the joint steps) --att-pretrain may change",
                     out.display()
                 );
             }
@@ -394,6 +419,7 @@ pub fn train(
             }
             st.plan.steps = p.steps;
             st.plan.motor_steps = p.motor_steps;
+            st.plan.att_pretrain = p.att_pretrain;
         }
         st.command_lines.push(command_line.to_string());
         (st, Some(ck.clone()))
@@ -410,6 +436,7 @@ pub fn train(
         (
             TrainerState {
                 plan: p,
+                att_step: 0,
                 step: 0,
                 motor_done: false,
                 wall_seconds: 0.0,
@@ -455,6 +482,30 @@ pub fn train(
         plan.weight_decay,
     )?;
     let mut opt_dis = optimizer(dis_vars, plan.dis_lr, plan.weight_decay)?;
+    // Attention-only steps first (explicit attention only), with their own
+    // optimiser: the joint steps start every network's moments afresh.
+    let pretrain = if cfg.method.explicit_attention() {
+        plan.att_pretrain
+    } else {
+        0
+    };
+    let mut opt_att = if pretrain > 0 {
+        let att_vars: Vec<Var> = net_vars
+            .iter()
+            .filter(|(name, _)| name.starts_with(ATT_PREFIX))
+            .map(|(_, v)| v.clone())
+            .collect();
+        let mut o = optimizer(att_vars, plan.lr, plan.weight_decay)?;
+        if let Some(dir) = &from {
+            let f = dir.join(OPT_ATT_FILE);
+            if f.is_file() {
+                o.import_state(read_state(&f)?)?;
+            }
+        }
+        Some(o)
+    } else {
+        None
+    };
     if let Some(dir) = &from {
         opt_net.import_state(read_state(&dir.join(OPT_NET_FILE))?)?;
         opt_dis.import_state(read_state(&dir.join(OPT_DIS_FILE))?)?;
@@ -486,6 +537,7 @@ pub fn train(
     let save = |state: &TrainerState,
                 opt_net: &AdamW,
                 opt_dis: &AdamW,
+                opt_att: Option<&AdamW>,
                 motor_joint: Option<&[u8]>|
      -> Result<()> {
         let json = serde_json::to_vec_pretty(state)?;
@@ -494,20 +546,95 @@ pub fn train(
             (OPT_NET_FILE, state_bytes(&opt_net.export_state()?)?),
             (OPT_DIS_FILE, state_bytes(&opt_dis.export_state()?)?),
         ];
+        if let Some(o) = opt_att {
+            files.push((OPT_ATT_FILE, state_bytes(&o.export_state()?)?));
+        }
         if let Some(m) = motor_joint {
             files.push((MOTOR_JOINT_FILE, m.to_vec()));
         }
         checkpoint::save(&ck, &cfg, &varmap, &files)?;
         Ok(())
     };
-    let total = plan.steps + plan.motor_steps;
+    let total = pretrain + plan.steps + plan.motor_steps;
+    if state.att_step < pretrain {
+        let opt = opt_att
+            .as_mut()
+            .expect("an attention optimiser when pretraining");
+        let att_seqs = if plan.att_seqs == 0 {
+            plan.seqs
+        } else {
+            plan.att_seqs
+        };
+        let att_seed = plan.seed ^ ATT_SEED;
+        let att_sampler = Sampler::new(
+            Sources::open(&plan.data)?,
+            SamplerConfig {
+                seqs: att_seqs,
+                ..scfg
+            },
+            att_seed,
+        )
+        .context("setting up the attention batch sampler")?;
+        let mut att_metrics = fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(out.join("metrics-att.csv"))
+            .context("opening metrics-att.csv")?;
+        while state.att_step < pretrain {
+            let k = state.att_step;
+            let batch = att_sampler
+                .batch(k)
+                .with_context(|| format!("building attention batch {k}"))?;
+            let tb = to_tensors(&batch, &cfg, att_seqs, att_seed, k, &dev)?;
+            let losses = model
+                .attention_losses(&tb, &plan.loss_options(k))?
+                .context("attention steps need explicit attention")?;
+            let scalars: Vec<(&str, f32)> = losses
+                .terms
+                .iter()
+                .map(|(n, t)| Ok((*n, t.to_scalar::<f32>()?)))
+                .collect::<Result<_>>()?;
+            let net = losses.net.to_scalar::<f32>()?;
+            if !net.is_finite() {
+                bail!(
+                    "attention step {k}: loss is {net}; stopping (the last checkpoint is intact)"
+                );
+            }
+            opt.step(&losses.net.backward()?)?;
+            state.att_step += 1;
+            if k % plan.log_every == 0 || state.att_step == pretrain {
+                rec.set_time_sequence("att_step", k as i64);
+                rec.log("att_loss/total", &rerun::Scalars::single(f64::from(net)))?;
+                for (name, v) in &scalars {
+                    rec.log(
+                        format!("att_loss/{name}"),
+                        &rerun::Scalars::single(f64::from(*v)),
+                    )?;
+                }
+                let line: Vec<String> = scalars.iter().map(|(_, v)| format!("{v:.6}")).collect();
+                if k == 0 {
+                    let head: Vec<&str> = scalars.iter().map(|(n, _)| *n).collect();
+                    writeln!(att_metrics, "att_step,total,{}", head.join(","))?;
+                }
+                writeln!(att_metrics, "{k},{net:.6},{}", line.join(","))?;
+            }
+            if k % plan.image_every == 0 {
+                log_pictures(&rec, &model, &tb, "att_step", k)?;
+            }
+            state.wall_seconds = wall_before + t0.elapsed().as_secs_f64();
+            if state.att_step % plan.checkpoint_every == 0 || state.att_step == pretrain {
+                save(&state, &opt_net, &opt_dis, Some(&*opt), None)?;
+            }
+            progress(state.att_step, total, &format!("attention loss {net:.3}"));
+        }
+    }
     while state.step < plan.steps {
         let k = state.step;
         let batch = sampler
             .batch(k)
             .with_context(|| format!("building batch {k}"))?;
         let tb = to_tensors(&batch, &cfg, plan.seqs, plan.seed, k, &dev)?;
-        let losses = model.losses(&tb, &plan.loss_options(k))?;
+        let losses = model.losses(&tb, &plan.loss_options(pretrain + k))?;
         let scalars = losses.scalars()?;
         if let Some((name, v)) = scalars.iter().find(|(_, v)| !v.is_finite()) {
             bail!("step {k}: loss {name} is {v}; stopping (the last checkpoint is intact)");
@@ -531,14 +658,14 @@ pub fn train(
             writeln!(metrics, "{k},{}", line.join(","))?;
         }
         if k % plan.image_every == 0 {
-            log_pictures(&rec, &model, &tb, k)?;
+            log_pictures(&rec, &model, &tb, "step", k)?;
         }
         state.wall_seconds = wall_before + t0.elapsed().as_secs_f64();
         if state.step % plan.checkpoint_every == 0 || state.step == plan.steps {
-            save(&state, &opt_net, &opt_dis, None)?;
+            save(&state, &opt_net, &opt_dis, opt_att.as_ref(), None)?;
         }
         let net = scalars[0].1;
-        progress(state.step, total, &format!("loss {net:.3}"));
+        progress(pretrain + state.step, total, &format!("loss {net:.3}"));
     }
     if !state.motor_done && plan.motor_steps > 0 {
         // Fine-tune from the motor network the joint steps left: the stored
@@ -553,11 +680,21 @@ pub fn train(
             prefix_bytes(&varmap, MOTOR_PREFIX)?
         };
         finetune_motor(&model, &varmap, &sampler, &plan, &rec, &mut |d, m| {
-            progress(plan.steps + d, total, m)
+            progress(pretrain + plan.steps + d, total, m)
         })?;
         state.motor_done = true;
         state.wall_seconds = wall_before + t0.elapsed().as_secs_f64();
-        save(&state, &opt_net, &opt_dis, Some(&motor_joint))?;
+        save(
+            &state,
+            &opt_net,
+            &opt_dis,
+            opt_att.as_ref(),
+            Some(&motor_joint),
+        )?;
+    }
+    if !ck.join(TRAINER_FILE).is_file() {
+        // Nothing to train (`--steps 0`): the checkpoint holds the initial networks.
+        save(&state, &opt_net, &opt_dis, opt_att.as_ref(), None)?;
     }
     rec.flush_blocking()
         .context("flushing the training recording")?;
@@ -569,9 +706,10 @@ fn log_pictures(
     rec: &rerun::RecordingStream,
     model: &AsorModel,
     tb: &TrainBatch,
+    timeline: &'static str,
     step: u64,
 ) -> Result<()> {
-    rec.set_time_sequence("step", step as i64);
+    rec.set_time_sequence(timeline, step as i64);
     let cfg = model.config();
     let s = cfg.size;
     let zeros = Tensor::zeros((1, cfg.dz), DType::F32, model.device())?;
@@ -829,5 +967,8 @@ pub fn default_plan(method: Method, preset: &str, data: &Path) -> Result<TrainPl
         cut_rec_att: false,
         motor_batch: default_motor_batch(),
         motor_target_noise: 0.0,
+        att_pretrain: 0,
+        att_seqs: 0,
+        att_negatives: false,
     })
 }

@@ -91,5 +91,34 @@ pub fn class_labels(tasks: &[TaskSpec], dev: &Device) -> Result<(Tensor, Tensor)
     ))
 }
 
+/// For each task, a task that names an object absent from a clean frame of
+/// it: another of the paper tasks' objects, differing in shape and colour,
+/// chosen by rotating through them with the element's index. The codes are
+/// ones the positives use too, so the attention network cannot tell a
+/// negative from the code alone.
+pub fn negative_tasks(tasks: &[TaskSpec]) -> Vec<TaskSpec> {
+    let mut objects: Vec<TaskSpec> = Vec::new();
+    for t in TaskSpec::PAPER {
+        if !objects
+            .iter()
+            .any(|o| o.shape == t.shape && o.colour == t.colour)
+        {
+            objects.push(t);
+        }
+    }
+    tasks
+        .iter()
+        .enumerate()
+        .map(|(i, t)| {
+            let others: Vec<&TaskSpec> = objects
+                .iter()
+                .filter(|o| o.shape != t.shape && o.colour != t.colour)
+                .collect();
+            let o = others[i % others.len()];
+            TaskSpec::new(t.action, o.shape, o.colour)
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests;

@@ -73,6 +73,9 @@ pub struct TrainBatch {
     pub images: Vec<(Stream, Tensor)>,
     /// Shape + colour one-hot `[n, 13]`.
     pub task13: Tensor,
+    /// Shape + colour one-hot `[n, 13]` of an object absent from the clean
+    /// frames (O_D, O_EA) of each element ([`crate::negative_tasks`]).
+    pub negative13: Tensor,
     /// Action + shape + colour one-hot `[n, 17]`.
     pub task17: Tensor,
     /// Target shape class `[n]` u32, 1..=8 (0 is "fake").
@@ -188,6 +191,12 @@ pub struct LossOptions {
     /// Keep the masked-frame reconstruction term out of the attention
     /// network's gradient, as the authors' `unchain_backward` does.
     pub cut_rec_att: bool,
+    /// Also classify the clean frames (O_D, O_EA) under a task that names an
+    /// absent object, as class 0 ("not here"): without it, a fixed
+    /// background lets the attention network open a cell chosen by the task
+    /// code alone and the classifier read the task back from where it is.
+    #[serde(default)]
+    pub att_negatives: bool,
 }
 
 impl Default for LossOptions {
@@ -198,6 +207,7 @@ impl Default for LossOptions {
             mask_terms: 1.0,
             mask_grad: MaskGrad::Exact,
             cut_rec_att: false,
+            att_negatives: false,
         }
     }
 }
@@ -468,11 +478,10 @@ impl AsorModel {
 
         let mut rec_att_cut = None;
         if let (Some(att), Some(masked)) = (&v.attention, &v.masked) {
-            let a2 = cfg.att_side() * cfg.att_side();
-            let l1 = (att.mask.sum_all()? / (ns * n * a2) as f64)?;
-            let cls = ((cross_entropy(&att.shape_logits, &shape_all)?
-                + cross_entropy(&att.colour_logits, &colour_all)?)?
-                / 2.0)?;
+            let mut at = attention_terms(cfg, att, masked, &kinds, n, &shape_all, &colour_all)?;
+            if opts.att_negatives {
+                at.add_negatives(self.negatives(b, &x_all, &kinds, n, opts)?)?;
+            }
             let rec_att_full = v.generated.narrow(1, 3, 3)?;
             let mut ra = Vec::new();
             for &(i, _) in &pairs {
@@ -480,26 +489,13 @@ impl AsorModel {
             }
             let rec_att = mean_of(&ra)?;
             let weighted = (&rec_att * weights::REC_ATT)?;
-            net = ((net + (&l1 * (weights::ATT_L1 * opts.mask_terms))?)?
-                + (&cls * weights::ATT_CLASS)?)?;
+            net = (net + at.weighted(opts)?)?;
             if opts.cut_rec_att {
                 rec_att_cut = Some(weighted);
             } else {
                 net = (net + weighted)?;
             }
-            let mut sim = Vec::new();
-            for (clean, clutter) in [(Stream::D, Stream::Da), (Stream::Ea, Stream::Eac)] {
-                if let (Some(i), Some(j)) = (idx(clean), idx(clutter)) {
-                    sim.push(mse(&part(masked, i)?, &part(masked, j)?)?);
-                }
-            }
-            if !sim.is_empty() {
-                let att_sim = sum_of(&sim)?;
-                net = (net + (&att_sim * (weights::ATT_SIMILARITY * opts.mask_terms))?)?;
-                terms.push(("att_similarity", att_sim));
-            }
-            terms.push(("att_l1", l1));
-            terms.push(("att_class", cls));
+            at.push_terms(&mut terms);
             terms.push(("rec_att", rec_att));
         }
 
@@ -541,6 +537,85 @@ impl AsorModel {
         })
     }
 
+    /// The attention network's own objective on a batch, for training it
+    /// alone before the joint steps: classification on every stream plus
+    /// the L1 and similarity terms (scaled by `opts.mask_terms`), with the
+    /// weights of [`AsorModel::losses`]. Only the attention network runs,
+    /// so only its variables get a gradient. `None` without explicit
+    /// attention.
+    pub fn attention_losses(&self, b: &TrainBatch, opts: &LossOptions) -> Result<Option<Losses>> {
+        let Some(att) = &self.attention else {
+            return Ok(None);
+        };
+        let cfg = &self.cfg;
+        let kinds: Vec<Stream> = b.images.iter().map(|(k, _)| *k).collect();
+        let ns = kinds.len();
+        let n = b.images[0].1.dim(0)?;
+        let x_all = Tensor::cat(&b.images.iter().map(|(_, t)| t).collect::<Vec<_>>(), 0)?;
+        let rep = |t: &Tensor| Tensor::cat(&vec![t; ns], 0);
+        let out = att.fwd_with(&x_all, &rep(&b.task13)?, Mode::Train, opts.mask_grad)?;
+        let (_, _, s, _) = x_all.dims4()?;
+        let a = cfg.att_side();
+        let up = resize(&out.mask.reshape((ns * n, a, a))?, s, s)?.unsqueeze(1)?;
+        let masked = x_all.broadcast_mul(&up)?;
+        let at = attention_terms(
+            cfg,
+            &out,
+            &masked,
+            &kinds,
+            n,
+            &rep(&b.shape)?,
+            &rep(&b.colour)?,
+        )?;
+        let mut at = at;
+        if opts.att_negatives {
+            at.add_negatives(self.negatives(b, &x_all, &kinds, n, opts)?)?;
+        }
+        let net = at.weighted(opts)?;
+        let mut terms = Vec::new();
+        at.push_terms(&mut terms);
+        Ok(Some(Losses {
+            net,
+            rec_att_cut: None,
+            dis: Tensor::zeros((), DType::F32, &self.device)?,
+            terms,
+        }))
+    }
+
+    /// The classification loss of the clean frames (O_D, O_EA) under the
+    /// absent objects' codes, against class 0, and how many frames it
+    /// averages (`None` without those streams).
+    fn negatives(
+        &self,
+        b: &TrainBatch,
+        x_all: &Tensor,
+        kinds: &[Stream],
+        n: usize,
+        opts: &LossOptions,
+    ) -> Result<Option<(Tensor, usize)>> {
+        let Some(att) = &self.attention else {
+            return Ok(None);
+        };
+        let clean: Vec<Tensor> = kinds
+            .iter()
+            .enumerate()
+            .filter(|(_, k)| matches!(k, Stream::D | Stream::Ea))
+            .map(|(i, _)| x_all.narrow(0, i * n, n))
+            .collect::<Result<_>>()?;
+        if clean.is_empty() {
+            return Ok(None);
+        }
+        let m = clean.len() * n;
+        let x = Tensor::cat(&clean, 0)?;
+        let codes = Tensor::cat(&vec![&b.negative13; clean.len()], 0)?;
+        let out = att.fwd_with(&x, &codes, Mode::Train, opts.mask_grad)?;
+        let none = Tensor::zeros(m, DType::U32, &self.device)?;
+        let cls = ((cross_entropy(&out.shape_logits, &none)?
+            + cross_entropy(&out.colour_logits, &none)?)?
+            / 2.0)?;
+        Ok(Some((cls, m)))
+    }
+
     /// One motor step at run time: the mixture's most probable mean.
     pub fn motor_step(
         &self,
@@ -550,6 +625,91 @@ impl AsorModel {
     ) -> Result<Tensor> {
         self.motor.step(task17, z, state)?.mode_mean()
     }
+}
+
+/// The attention network's terms of one batch (unweighted).
+struct AttentionTerms {
+    l1: Tensor,
+    cls: Tensor,
+    /// Frames `cls` averages.
+    frames: usize,
+    /// The negatives' classification term, when they are used.
+    neg: Option<Tensor>,
+    sim: Option<Tensor>,
+}
+
+impl AttentionTerms {
+    /// Folds the negatives into the classification mean (frame-weighted).
+    fn add_negatives(&mut self, neg: Option<(Tensor, usize)>) -> Result<()> {
+        if let Some((cls, m)) = neg {
+            let all = (self.frames + m) as f64;
+            self.cls = ((&self.cls * (self.frames as f64 / all))? + (&cls * (m as f64 / all))?)?;
+            self.frames += m;
+            self.neg = Some(cls);
+        }
+        Ok(())
+    }
+
+    /// `cls + mask_terms · (2 · l1 + 10 · sim)`.
+    fn weighted(&self, opts: &LossOptions) -> Result<Tensor> {
+        let mut t = ((&self.l1 * (weights::ATT_L1 * opts.mask_terms))?
+            + (&self.cls * weights::ATT_CLASS)?)?;
+        if let Some(sim) = &self.sim {
+            t = (t + (sim * (weights::ATT_SIMILARITY * opts.mask_terms))?)?;
+        }
+        Ok(t)
+    }
+
+    fn push_terms(&self, terms: &mut Vec<(&'static str, Tensor)>) {
+        if let Some(sim) = &self.sim {
+            terms.push(("att_similarity", sim.clone()));
+        }
+        terms.push(("att_l1", self.l1.clone()));
+        terms.push(("att_class", self.cls.clone()));
+        if let Some(neg) = &self.neg {
+            terms.push(("att_negatives", neg.clone()));
+        }
+    }
+}
+
+/// L1 of the masks, shape + colour classification, and the similarity of
+/// the masked clean and cluttered frames (O_D / O_DA, O_EA / O_EAC), over
+/// `kinds.len()` streams of `n` images each.
+fn attention_terms(
+    cfg: &ModelConfig,
+    att: &AttentionOut,
+    masked: &Tensor,
+    kinds: &[Stream],
+    n: usize,
+    shape_all: &Tensor,
+    colour_all: &Tensor,
+) -> Result<AttentionTerms> {
+    let ns = kinds.len();
+    let a2 = cfg.att_side() * cfg.att_side();
+    let l1 = (att.mask.sum_all()? / (ns * n * a2) as f64)?;
+    let cls = ((cross_entropy(&att.shape_logits, shape_all)?
+        + cross_entropy(&att.colour_logits, colour_all)?)?
+        / 2.0)?;
+    let idx = |k: Stream| kinds.iter().position(|&q| q == k);
+    let part = |i: usize| masked.narrow(0, i * n, n);
+    let mut sim = Vec::new();
+    for (clean, clutter) in [(Stream::D, Stream::Da), (Stream::Ea, Stream::Eac)] {
+        if let (Some(i), Some(j)) = (idx(clean), idx(clutter)) {
+            sim.push(mse(&part(i)?, &part(j)?)?);
+        }
+    }
+    let sim = if sim.is_empty() {
+        None
+    } else {
+        Some(sum_of(&sim)?)
+    };
+    Ok(AttentionTerms {
+        l1,
+        cls,
+        frames: ns * n,
+        neg: None,
+        sim,
+    })
 }
 
 fn sum_of(v: &[Tensor]) -> Result<Tensor> {

@@ -70,9 +70,11 @@ fn batch(cfg: &ModelConfig, seqs: usize, seed: u64) -> TrainBatch {
         .iter()
         .map(|v| 0.5 + 0.2 * v)
         .collect();
+    let (negative13, _) = task_tensors(&negative_tasks(&tasks), &dev).unwrap();
     TrainBatch {
         images,
         task13: t13,
+        negative13,
         task17: t17,
         shape,
         colour,
@@ -495,4 +497,120 @@ fn a_checkpoint_caught_mid_swap_is_put_back() {
     checkpoint::save(&ck, &cfg, &vm, &[("note.txt", b"second".to_vec())]).unwrap();
     assert_eq!(std::fs::read(ck.join("note.txt")).unwrap(), b"second");
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn the_attention_losses_are_the_joint_losses_attention_terms_and_train_only_it() {
+    let dev = Device::Cpu;
+    let cfg = ModelConfig::tiny(Method::AsorEa);
+    let (vm, model) = checkpoint::trainable(&cfg, None, &dev).unwrap();
+    seed_weights(&vm, 11);
+    let b = batch(&cfg, 2, 12);
+    let o = LossOptions {
+        mask_terms: 0.5,
+        mask_grad: MaskGrad::StraightThrough,
+        cut_rec_att: true,
+        att_negatives: false,
+    };
+    let joint = model.losses(&b, &o).unwrap().scalars().unwrap();
+    let alone = model.attention_losses(&b, &o).unwrap().unwrap();
+    let terms = alone.scalars().unwrap();
+    let get = |s: &[(&str, f32)], k: &str| s.iter().find(|(n, _)| *n == k).unwrap().1 as f64;
+    for k in ["att_l1", "att_class", "att_similarity"] {
+        let (a, j) = (get(&terms, k), get(&joint, k));
+        assert!((a - j).abs() <= 1e-5 * j.abs().max(1.0), "{k}: {a} vs {j}");
+    }
+    let want = get(&terms, "att_class") * weights::ATT_CLASS
+        + 0.5
+            * (weights::ATT_L1 * get(&terms, "att_l1")
+                + weights::ATT_SIMILARITY * get(&terms, "att_similarity"));
+    let total = get(&terms, "total/net");
+    assert!(
+        (total - want).abs() <= 1e-5 * want.abs(),
+        "{total} vs {want}"
+    );
+    let grads = alone.net.backward().unwrap();
+    let mut att_grads = 0;
+    let mut all = trainable_vars(&vm, false);
+    all.extend(trainable_vars(&vm, true));
+    for (name, var) in all {
+        let g = grad_of(&grads, &var);
+        if name.starts_with(ATT_PREFIX) {
+            att_grads += usize::from(g.is_some_and(|g| g.iter().any(|x| *x != 0.0)));
+        } else {
+            assert!(
+                g.is_none(),
+                "{name} has a gradient from the attention losses"
+            );
+        }
+    }
+    assert!(att_grads > 4, "only {att_grads} attention variables learn");
+    // Without explicit attention there is nothing to train alone.
+    let cfg = ModelConfig::tiny(Method::NoAttention);
+    let (vm, model) = checkpoint::trainable(&cfg, None, &dev).unwrap();
+    seed_weights(&vm, 11);
+    assert!(
+        model
+            .attention_losses(&batch(&cfg, 2, 12), &o)
+            .unwrap()
+            .is_none()
+    );
+}
+
+#[test]
+fn negative_tasks_name_a_paper_object_absent_from_the_clean_frame() {
+    let tasks: Vec<TaskSpec> = (0..40).map(|i| TaskSpec::PAPER[i % 10]).collect();
+    let neg = negative_tasks(&tasks);
+    let mut seen = std::collections::HashSet::new();
+    for (t, n) in tasks.iter().zip(&neg) {
+        assert!(n.shape != t.shape && n.colour != t.colour, "{t} → {n}");
+        assert_eq!(n.action, t.action);
+        assert!(
+            TaskSpec::PAPER
+                .iter()
+                .any(|p| p.shape == n.shape && p.colour == n.colour),
+            "{n} is no paper object"
+        );
+        seen.insert((n.shape, n.colour));
+    }
+    assert!(seen.len() >= 6, "the negatives rotate: {seen:?}");
+}
+
+#[test]
+fn negatives_join_the_classification_mean_and_train_the_attention() {
+    let dev = Device::Cpu;
+    let cfg = ModelConfig::tiny(Method::AsorEa);
+    let (vm, model) = checkpoint::trainable(&cfg, None, &dev).unwrap();
+    seed_weights(&vm, 13);
+    let b = batch(&cfg, 2, 14);
+    let base = LossOptions {
+        mask_grad: MaskGrad::StraightThrough,
+        ..LossOptions::default()
+    };
+    let with = LossOptions {
+        att_negatives: true,
+        ..base
+    };
+    let get = |s: &[(&str, f32)], k: &str| s.iter().find(|(n, _)| *n == k).map(|v| v.1 as f64);
+    for joint in [false, true] {
+        let run = |o: &LossOptions| {
+            if joint {
+                model.losses(&b, o).unwrap().scalars().unwrap()
+            } else {
+                model
+                    .attention_losses(&b, o)
+                    .unwrap()
+                    .unwrap()
+                    .scalars()
+                    .unwrap()
+            }
+        };
+        let (off, on) = (run(&base), run(&with));
+        assert!(get(&off, "att_negatives").is_none());
+        let neg = get(&on, "att_negatives").unwrap();
+        // 5 streams of n frames, 2 clean streams of negatives.
+        let want = (5.0 * get(&off, "att_class").unwrap() + 2.0 * neg) / 7.0;
+        let got = get(&on, "att_class").unwrap();
+        assert!((got - want).abs() < 1e-5, "joint {joint}: {got} vs {want}");
+    }
 }

@@ -56,6 +56,14 @@ pub fn run(
     out: &Path,
     progress: &dyn Fn(usize, usize),
 ) -> Result<Vec<EvalReport>> {
+    // Before any thread exists: candle's ops on the workers' own threads.
+    let set = crate::policy::candle_inline();
+    if !set.is_empty() {
+        tracing::debug!(
+            "set {} to 1 (candle on the workers' threads)",
+            set.join(", ")
+        );
+    }
     let cks = dirs
         .iter()
         .map(|d| resolve_checkpoint(d))

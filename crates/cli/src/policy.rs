@@ -28,6 +28,26 @@
 //!
 //! The generator (the reconstruction) only runs when pictures are asked
 //! for: the command does not depend on it.
+//!
+//! ## Where the time goes
+//! Measured on this 2-core machine (AMD EPYC, AVX2, 512 KiB L2 a core) with
+//! the shipped `asor-ea-cpu` checkpoint, one thread: a policy step costs
+//! the attention network ~1.0 ms a row, the encoder ~0.72 ms, the motor
+//! network ~0.1 ms (at 3 rows), the render 0.28 ms and the five control
+//! steps of physics 0.27 ms (`profile_trial_costs`, `batch_cost`). In a
+//! `perf` profile of `asor eval` the forward passes are 88 % of the CPU
+//! time: the convolutions (`asor-kernels`, GEMM at ~45 % of the core's fp32
+//! peak) 67 %, the eval-mode batch norms (three candle passes each) 10 %,
+//! the motor network 6 %; the simulator is 11 %. A trial of that
+//! checkpoint averages ~180 policy steps, ~0.48 CPU s.
+//!
+//! Passes of more rows do not pay: a row costs the same from 2 to 32 rows
+//! in the networks' convolutions, and whole evaluations in passes of 8 and
+//! 16 rows took 1.0× and 1.14× the CPU time of passes of 3 (`eval_speed`,
+//! interleaved, 2 × 60 trials each): 16 frames' feature maps no longer fit
+//! in L2. `asor eval` runs candle's own ops on the workers' threads
+//! ([`candle_inline`]), which removes a `/proc/cpuinfo` parse from every
+//! matmul.
 
 use std::path::Path;
 
@@ -54,7 +74,8 @@ const CANDLE_PARALLEL_ELEMENTS: usize = 64 * 1024;
 
 /// Rows of every forward pass of a model: as many as keep its largest
 /// activation (the input or the first feature map) under candle's parallel
-/// threshold, at most [`MAX_ROWS`], at least 1. It depends on the
+/// threshold, at most [`MAX_ROWS`], at least 1 (for the `cpu` models 3,
+/// also the fastest measured: see the module docs). It depends on the
 /// configuration only, never on the evaluation: changing it changes the
 /// float rounding of every trial (see the module docs).
 pub fn rows_for(cfg: &asor_model::ModelConfig) -> usize {
@@ -62,8 +83,49 @@ pub fn rows_for(cfg: &asor_model::ModelConfig) -> usize {
     ((CANDLE_PARALLEL_ELEMENTS - 1) / per_row.max(1)).clamp(1, MAX_ROWS)
 }
 
+/// Environment variables [`candle_inline`] sets, when unset, to 1.
+pub const CANDLE_THREAD_VARS: [&str; 2] = ["RAYON_NUM_THREADS", "CANDLE_NUM_THREADS"];
+
+/// Makes candle's own CPU ops run on the calling thread for the rest of the
+/// process, as the evaluation workers want (each is one core's worth of
+/// work already): sets [`CANDLE_THREAD_VARS`] to 1 where the user has not
+/// set them, and returns the ones it set. Two costs it removes, both in
+/// candle-core 0.11:
+/// * every matmul asks `utils::get_num_threads`, which with
+///   `RAYON_NUM_THREADS` unset counts the physical cores by parsing
+///   `/proc/cpuinfo` (`num_cpus::get_physical`, not cached): about 17 times
+///   a forward pass, ~6 % of an evaluation's CPU time in `perf`;
+/// * element-wise ops over 64 Ki elements go to one process-wide spinning
+///   pool (`CANDLE_NUM_THREADS` − 1 threads) that both workers queue for.
+///
+/// Neither changes a result: the element-wise ops and the matmuls'
+/// parallel split are per output element, so their bits are the same on any
+/// number of threads (the tests run without these variables).
+///
+/// Must run before the process starts any other thread (first thing in
+/// `asor eval`): `std::env::set_var` is only sound then.
+pub fn candle_inline() -> Vec<&'static str> {
+    let mut set = Vec::new();
+    for var in CANDLE_THREAD_VARS {
+        if std::env::var_os(var).is_none() {
+            // SAFETY: setting the environment races only with a concurrent
+            // read or write of it on another thread; `asor eval` calls this
+            // on its main thread before it starts any thread (no progress
+            // bar ticker, no worker, no Rerun sink yet).
+            #[allow(unsafe_code)]
+            unsafe {
+                std::env::set_var(var, "1");
+            }
+            set.push(var);
+        }
+    }
+    set
+}
+
 /// Length of the task code the motor network reads (action, shape, colour).
 const TASK17: usize = 17;
+/// Length of the shape + colour code the attention network and encoder read.
+const TASK13: usize = 13;
 
 /// One lane's episode: its task and its motor state (three LSTM layers'
 /// `h` and `c`, `hidden` values each).
@@ -97,11 +159,19 @@ impl ModelPolicy {
         Ok(ModelPolicy::new(model, viz))
     }
 
-    /// Wraps a loaded model.
+    /// Wraps a loaded model; passes of [`rows_for`] its configuration.
     pub fn new(model: AsorModel, viz: bool) -> ModelPolicy {
+        let rows = rows_for(model.config());
+        ModelPolicy::with_rows(model, viz, rows)
+    }
+
+    /// Wraps a loaded model with passes of `rows` rows (at least 1) and
+    /// [`LANES`] episodes rounded up to whole passes. The row count enters
+    /// the float rounding of every trial: one evaluation uses one.
+    pub fn with_rows(model: AsorModel, viz: bool, rows: usize) -> ModelPolicy {
         let size = model.config().size as u32;
         let name = model.config().method.to_string();
-        let rows = rows_for(model.config());
+        let rows = rows.max(1);
         ModelPolicy {
             model,
             pre: Preprocess { size },
@@ -110,6 +180,11 @@ impl ModelPolicy {
             rows,
             lanes: vec![None; LANES.div_ceil(rows) * rows],
         }
+    }
+
+    /// Rows of every forward pass.
+    pub fn rows(&self) -> usize {
+        self.rows
     }
 
     /// The commands (and pictures) for `steps` (lane, frame): the steps in
@@ -130,52 +205,66 @@ impl ModelPolicy {
         &mut self,
         steps: &[(usize, &RgbImage)],
     ) -> Result<Vec<PolicyAction>, candle_core::Error> {
-        let cfg = self.model.config().clone();
-        let (s, dz, hd) = (cfg.size, cfg.dz, cfg.hidden);
+        let cfg = self.model.config();
+        let (s, dz, hd, att_side) = (cfg.size, cfg.dz, cfg.hidden, cfg.att_side());
         let dev = self.model.device().clone();
         let plane = 3 * s * s;
         let rows_n = self.rows;
-        let mut x = vec![0f32; rows_n * plane];
-        let mut t17 = vec![0f32; rows_n * TASK17];
-        let mut state: [(Vec<f32>, Vec<f32>); 3] =
-            std::array::from_fn(|_| (vec![0f32; rows_n * hd], vec![0f32; rows_n * hd]));
         if steps.len() > rows_n {
             candle_core::bail!("{} rows in a pass of {rows_n}", steps.len());
         }
+        let mut x = vec![0f32; rows_n * plane];
+        let mut t13 = vec![0f32; rows_n * TASK13];
+        let mut t17 = vec![0f32; rows_n * TASK17];
+        // Per layer, the rows' h then c.
+        let mut state: [(Vec<f32>, Vec<f32>); 3] =
+            std::array::from_fn(|_| (vec![0f32; rows_n * hd], vec![0f32; rows_n * hd]));
         for (r, &(l, frame)) in steps.iter().enumerate() {
             let Some(Some(lane)) = self.lanes.get(l) else {
                 candle_core::bail!("lane {l} has no episode (reset_lane first)");
             };
             self.pre
                 .chw_into(frame, (0, 0), &mut x[r * plane..(r + 1) * plane]);
-            t17[r * TASK17..(r + 1) * TASK17].copy_from_slice(&lane.task.one_hot());
+            let code = lane.task.one_hot();
+            t17[r * TASK17..(r + 1) * TASK17].copy_from_slice(&code);
+            t13[r * TASK13..(r + 1) * TASK13].copy_from_slice(&code[TASK17 - TASK13..]);
             for (layer, (h, c)) in state.iter_mut().enumerate() {
                 h[r * hd..(r + 1) * hd].copy_from_slice(&lane.h[layer]);
                 c[r * hd..(r + 1) * hd].copy_from_slice(&lane.c[layer]);
             }
         }
         let t17 = Tensor::from_vec(t17, (rows_n, TASK17), &dev)?;
-        let t13 = t17.narrow(1, TASK17 - 13, 13)?.contiguous()?;
+        let t13 = Tensor::from_vec(t13, (rows_n, TASK13), &dev)?;
         let x = Tensor::from_vec(x, (rows_n, 3, s, s), &dev)?;
         let att = self.model.attend(&x, &t13, Mode::Eval)?;
         let input = att.as_ref().map_or(&x, |(_, masked)| masked);
         let zeros = Tensor::zeros((rows_n, dz), DType::F32, &dev)?;
         let e = self.model.encode(input, &t13, &zeros, Mode::Eval)?;
         let mut layers = Vec::with_capacity(state.len());
-        for (h, c) in &state {
+        for (h, c) in state {
             layers.push((
-                Tensor::from_slice(h, (rows_n, hd), &dev)?,
-                Tensor::from_slice(c, (rows_n, hd), &dev)?,
+                Tensor::from_vec(h, (rows_n, hd), &dev)?,
+                Tensor::from_vec(c, (rows_n, hd), &dev)?,
             ));
         }
         let layers: [LstmState; 3] = layers
             .try_into()
             .map_err(|_| candle_core::Error::Msg("three motor layers".into()))?;
         let mut ms = MotorState(layers);
-        let rows: Vec<Vec<f32>> = self.model.motor_step(&t17, &e.mean, &mut ms)?.to_vec2()?;
+        let rows: Vec<f32> = self
+            .model
+            .motor_step(&t17, &e.mean, &mut ms)?
+            .flatten_all()?
+            .to_vec1()?;
+        if rows.len() != rows_n * 7 {
+            candle_core::bail!("the motor network gave {} values", rows.len());
+        }
         let mut new_state = Vec::with_capacity(ms.0.len());
         for (h, c) in &ms.0 {
-            new_state.push((h.to_vec2::<f32>()?, c.to_vec2::<f32>()?));
+            new_state.push((
+                h.flatten_all()?.to_vec1::<f32>()?,
+                c.flatten_all()?.to_vec1::<f32>()?,
+            ));
         }
         let pictures = if self.viz {
             Some(Pictures::of(
@@ -189,18 +278,15 @@ impl ModelPolicy {
         let mut out = Vec::with_capacity(steps.len());
         for (r, &(l, _)) in steps.iter().enumerate() {
             let mut row = [0f32; 7];
-            if rows[r].len() != row.len() {
-                candle_core::bail!("the motor network gave {} values", rows[r].len());
-            }
-            row.copy_from_slice(&rows[r]);
+            row.copy_from_slice(&rows[r * 7..(r + 1) * 7]);
             if let Some(Some(lane)) = self.lanes.get_mut(l) {
                 for (layer, (h, c)) in new_state.iter().enumerate() {
-                    lane.h[layer].clone_from(&h[r]);
-                    lane.c[layer].clone_from(&c[r]);
+                    lane.h[layer].copy_from_slice(&h[r * hd..(r + 1) * hd]);
+                    lane.c[layer].copy_from_slice(&c[r * hd..(r + 1) * hd]);
                 }
             }
             let viz = match &pictures {
-                Some(p) => p.row(r, s, cfg.att_side()),
+                Some(p) => p.row(r, s, att_side),
                 None => PolicyViz::default(),
             };
             out.push(PolicyAction { row, viz });
@@ -561,6 +647,77 @@ mod tests {
         same_trials(&one.trials, &many.trials);
         eprintln!("{}", one.markdown());
     }
+
+    /// Where [`asor_eval_path_child`] writes its trials (set by the parent test).
+    const CHILD_OUT: &str = "ASOR_EVAL_PATH_CHILD_OUT";
+
+    fn shipped_cfg() -> EvalConfig {
+        cfg(vec![TaskSpec::PAPER[0], TaskSpec::PAPER[8]], 3, 20.0, 1)
+    }
+
+    /// `asor eval`'s path: the environment [`candle_inline`] sets (given by
+    /// the parent test, as a test cannot set it), two workers in lockstep.
+    #[test]
+    #[ignore = "the child process of asor_eval_path_is_one_at_a_time"]
+    fn asor_eval_path_child() {
+        let Some(out) = std::env::var_os(CHILD_OUT) else {
+            return;
+        };
+        for var in CANDLE_THREAD_VARS {
+            assert_eq!(std::env::var(var).as_deref(), Ok("1"), "{var}");
+        }
+        // Nothing left to set: the parent set it all.
+        assert!(candle_inline().is_empty());
+        let dir = shipped("asor-ea-cpu");
+        let many = evaluate_batched(
+            &EvalConfig {
+                threads: 2,
+                ..shipped_cfg()
+            },
+            || ModelPolicy::load(&dir, false),
+            &no_progress,
+        )
+        .unwrap();
+        std::fs::write(out, serde_json::to_vec(&many.trials).unwrap()).unwrap();
+    }
+
+    /// The trials of `asor eval`'s path (candle inline, lockstep, two
+    /// workers), run in a child process of this test binary, are the
+    /// trials run one at a time here without that environment, bit for bit.
+    #[test]
+    fn asor_eval_path_is_one_at_a_time() {
+        let dir = shipped("asor-ea-cpu");
+        let one = evaluate_batched(
+            &shipped_cfg(),
+            || ModelPolicy::load(&dir, false).map(OneAtATime),
+            &no_progress,
+        )
+        .unwrap();
+        let out = std::env::temp_dir().join(format!("asor-eval-path-{}.json", std::process::id()));
+        let mut child = std::process::Command::new(std::env::current_exe().unwrap());
+        child
+            .args([
+                "--ignored",
+                "--exact",
+                "policy::tests::asor_eval_path_child",
+            ])
+            .env(CHILD_OUT, &out);
+        for var in CANDLE_THREAD_VARS {
+            child.env(var, "1");
+        }
+        let run = child.output().unwrap();
+        assert!(
+            run.status.success(),
+            "child: {}\n{}{}",
+            run.status,
+            String::from_utf8_lossy(&run.stdout),
+            String::from_utf8_lossy(&run.stderr)
+        );
+        let many: Vec<TrialResult> = serde_json::from_slice(&std::fs::read(&out).unwrap()).unwrap();
+        let _ = std::fs::remove_file(&out);
+        same_trials(&one.trials, &many);
+        assert!(one.trials.iter().all(|t| t.tool_travel_m > 0.0));
+    }
 }
 
 /// Where the time of a trial goes, measured on the shipped checkpoints:
@@ -703,6 +860,87 @@ mod profile {
                 fw.ms() / fw.1.max(1) as f64,
                 fw.ms() / (fw.1.max(1) * n) as f64
             );
+        }
+    }
+}
+
+/// Closed-loop evaluation speed of the shipped `asor-ea-cpu` checkpoint at
+/// several pass sizes, interleaved in one process (round-robin, so a change
+/// of machine load hits every variant alike):
+/// `ASOR_EVAL_SPEED_ROWS=3,5,8,16 ASOR_EVAL_SPEED_ROUNDS=2 cargo test --release --workspace --lib -- --ignored --nocapture eval_speed`.
+#[cfg(test)]
+mod eval_speed {
+    use super::*;
+    use asor_eval::{EvalConfig, evaluate_batched};
+    use asor_world::Clutter;
+    use std::time::Instant;
+
+    /// CPU seconds (user + system) this process has used so far.
+    fn cpu_seconds() -> f64 {
+        let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+        let rest = stat.rsplit_once(')').map_or("", |(_, r)| r);
+        let f: Vec<f64> = rest
+            .split_whitespace()
+            .map(|v| v.parse().unwrap_or(0.0))
+            .collect();
+        // Fields 14 and 15 of stat(5), counted after the command name; 100 ticks a second.
+        (f.get(11).copied().unwrap_or(0.0) + f.get(12).copied().unwrap_or(0.0)) / 100.0
+    }
+
+    fn env_list(name: &str, default: &[usize]) -> Vec<usize> {
+        std::env::var(name).map_or_else(
+            |_| default.to_vec(),
+            |v| v.split(',').filter_map(|x| x.trim().parse().ok()).collect(),
+        )
+    }
+
+    #[test]
+    #[ignore = "a measurement, not a check"]
+    fn eval_speed() {
+        let dir =
+            std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../models/asor-ea-cpu");
+        let rows = env_list("ASOR_EVAL_SPEED_ROWS", &[3, 5, 8, 16]);
+        let rounds = env_list("ASOR_EVAL_SPEED_ROUNDS", &[2])[0];
+        let trials = env_list("ASOR_EVAL_SPEED_TRIALS", &[2])[0];
+        let cfg = EvalConfig {
+            tasks: TaskSpec::PAPER.to_vec(),
+            clutter: vec![Clutter::NONE, Clutter::PAPER],
+            trials,
+            seed: 1,
+            max_seconds: 120.0,
+            threads: 0,
+            rrd_dir: None,
+            rrd_trials: 0,
+        };
+        let mut first: Vec<Option<Vec<asor_eval::TrialResult>>> = vec![None; rows.len()];
+        for round in 0..rounds {
+            for (i, &r) in rows.iter().enumerate() {
+                let (cpu, t) = (cpu_seconds(), Instant::now());
+                let rep = evaluate_batched(
+                    &cfg,
+                    || {
+                        ModelPolicy::load(&dir, false)
+                            .map(|p| ModelPolicy::with_rows(p.model, false, r))
+                    },
+                    &|_, _| {},
+                )
+                .unwrap();
+                let (wall, cpu) = (t.elapsed().as_secs_f64(), cpu_seconds() - cpu);
+                let n = rep.trials.len();
+                let steps: u64 = rep.trials.iter().map(|t| t.policy_steps).sum();
+                let ok = rep.trials.iter().filter(|t| t.success).count();
+                let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
+                eprintln!(
+                    "round {round} rows {r:2}: {n} trials ({ok} successes, {steps} policy steps) in {wall:.1} s = {:.1} trials/min; {cpu:.1} CPU s = {:.3} CPU s/trial; load {}",
+                    n as f64 * 60.0 / wall,
+                    cpu / n as f64,
+                    load.split_whitespace().next().unwrap_or("?")
+                );
+                match &first[i] {
+                    Some(f) => assert_eq!(f, &rep.trials, "rows {r}: a rerun differs"),
+                    None => first[i] = Some(rep.trials),
+                }
+            }
         }
     }
 }

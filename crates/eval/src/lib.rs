@@ -16,6 +16,17 @@
 //! all their commands in one call, so that a network can batch its forward
 //! passes. Every trial still follows the rules below on its own.
 //!
+//! ## Speed
+//! `asor eval` of the shipped `asor-ea-cpu` checkpoint (10 tasks × 2 clutter
+//! conditions, 120 s limit, ~180 policy steps a trial) on this 2-core
+//! machine: 124 trials a minute against 110 before its candle ops ran on the
+//! workers' threads (1.13×; 4 × 60 trials each, alternated, results
+//! identical, load average 3.3–5.3 from a training run and builds, so the
+//! evaluation had about one core), 0.48 CPU s a trial against 0.54. On two
+//! idle cores that is ~250 trials a minute (computed from the CPU time, not
+//! measured). 88 % of the CPU time is the policy's forward passes, most of
+//! it convolutions; see `asor-cli`'s `policy` module for the split.
+//!
 //! ## Episode rules
 //! * The scene is `SceneSpec::for_task(task, clutter, trial_seed)` with the
 //!   trial seed from [`trial_seed`]; a layout the generator cannot place is

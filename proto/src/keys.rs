@@ -161,24 +161,74 @@ impl<M> fmt::Display for Key<M> {
     }
 }
 
+/// A service of the pipeline: the key chunk it joins the bus and publishes
+/// under, and the binary that runs it. Each service's names are defined
+/// here once: the service declares itself with its constant, the launcher
+/// reads [`SERVICES`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct Service {
+    /// The name on the bus (a key chunk, a valid [`Name`]).
+    pub name: &'static str,
+    /// The binary's name.
+    pub bin: &'static str,
+}
+
+/// The simulator (plays the camera hardware and the SSC-32 board).
+pub const SIM: Service = Service {
+    name: "sim",
+    bin: "asor-sim",
+};
+/// The camera stage.
+pub const CAMERA: Service = Service {
+    name: "camera",
+    bin: "asor-camera",
+};
+/// The augmentor stage.
+pub const AUGMENTOR: Service = Service {
+    name: "augmentor",
+    bin: "asor-augmentor",
+};
+/// The attention stage.
+pub const ATTENTION: Service = Service {
+    name: "attention",
+    bin: "asor-attention",
+};
+/// The vision stage (encoder and generator).
+pub const VISION: Service = Service {
+    name: "vision",
+    bin: "asor-vision",
+};
+/// The motor stage (LSTM-MDN).
+pub const MOTOR: Service = Service {
+    name: "motor",
+    bin: "asor-motor",
+};
+/// The arm bridge.
+pub const ARM: Service = Service {
+    name: "arm",
+    bin: "asor-arm-bridge",
+};
+/// Every service of the pipeline, in the order of the stream.
+pub const SERVICES: [Service; 7] = [SIM, CAMERA, AUGMENTOR, ATTENTION, VISION, MOTOR, ARM];
+
 /// Raw frames of the simulated camera (the simulator plays camera hardware).
-pub const SIM_FRAME: Topic<Frame> = Topic::new("sim", "frame");
+pub const SIM_FRAME: Topic<Frame> = Topic::new(SIM.name, "frame");
 /// Finished episodes, judged by the simulator.
-pub const SIM_EPISODE: Topic<Episode> = Topic::new("sim", "episode");
+pub const SIM_EPISODE: Topic<Episode> = Topic::new(SIM.name, "episode");
 /// Camera frames, preprocessed to the model's input size.
-pub const CAMERA_FRAME: Topic<Frame> = Topic::new("camera", "frame");
+pub const CAMERA_FRAME: Topic<Frame> = Topic::new(CAMERA.name, "frame");
 /// Augmented frames (pasted clutter).
-pub const AUGMENTOR_FRAME: Topic<Frame> = Topic::new("augmentor", "frame");
+pub const AUGMENTOR_FRAME: Topic<Frame> = Topic::new(AUGMENTOR.name, "frame");
 /// Attention maps and masked frames.
-pub const ATTENTION_MAP: Topic<Attention> = Topic::new("attention", "map");
+pub const ATTENTION_MAP: Topic<Attention> = Topic::new(ATTENTION.name, "map");
 /// Latents of masked frames.
-pub const VISION_LATENT: Topic<Latent> = Topic::new("vision", "latent");
+pub const VISION_LATENT: Topic<Latent> = Topic::new(VISION.name, "latent");
 /// Reconstructions from latents.
-pub const VISION_RECONSTRUCTION: Topic<Reconstruction> = Topic::new("vision", "reconstruction");
+pub const VISION_RECONSTRUCTION: Topic<Reconstruction> = Topic::new(VISION.name, "reconstruction");
 /// Arm commands.
-pub const MOTOR_COMMAND: Topic<MotorCommand> = Topic::new("motor", "command");
+pub const MOTOR_COMMAND: Topic<MotorCommand> = Topic::new(MOTOR.name, "command");
 /// Arm state.
-pub const ARM_STATE: Topic<ArmState> = Topic::new("arm", "state");
+pub const ARM_STATE: Topic<ArmState> = Topic::new(ARM.name, "state");
 /// The task of the current episode.
 pub const TASK_SPEC: Topic<TaskMsg> = Topic::new("task", "spec");
 
@@ -207,6 +257,20 @@ pub fn health_all(robot: &Name) -> Key<Health> {
 /// The liveliness-token key of one service.
 pub fn alive(robot: &Name, service: &Name) -> String {
     format!("{PREFIX}/{robot}/{service}/alive")
+}
+
+/// The service chunk of a liveliness-token key made by [`alive`].
+pub fn service_of_alive(key: &str) -> Option<&str> {
+    let rest = key.strip_prefix(PREFIX)?.strip_prefix('/')?;
+    let mut parts = rest.split('/');
+    let (_robot, service, alive) = (parts.next()?, parts.next()?, parts.next()?);
+    (alive == "alive" && parts.next().is_none()).then_some(service)
+}
+
+/// A key outside the pipeline's topics for raw-byte benchmarks
+/// (`{robot}/raw/{topic}`): nothing of the pipeline subscribes to it.
+pub fn bench_raw(robot: &Name, topic: &str) -> String {
+    format!("{PREFIX}/{robot}/raw/{topic}")
 }
 
 /// The liveliness-token keys of every service of one robot (a wildcard).

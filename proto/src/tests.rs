@@ -610,6 +610,26 @@ fn keys_are_built_in_one_place() {
 }
 
 #[test]
+fn services_have_valid_unique_names_and_their_tokens_parse_back() {
+    let robot = Name::new("al5d").unwrap();
+    let mut names: Vec<&str> = keys::SERVICES.iter().map(|s| s.name).collect();
+    for s in keys::SERVICES {
+        let name = Name::new(s.name).unwrap();
+        assert!(s.bin.starts_with("asor-"), "{}", s.bin);
+        assert_eq!(
+            keys::service_of_alive(&keys::alive(&robot, &name)),
+            Some(s.name)
+        );
+    }
+    names.sort_unstable();
+    names.dedup();
+    assert_eq!(names.len(), keys::SERVICES.len());
+    assert_eq!(keys::service_of_alive("asor/@v1/al5d/motor/health"), None);
+    assert_eq!(keys::service_of_alive("asor/@v1/al5d/motor/alive/x"), None);
+    assert_eq!(keys::service_of_alive("other/al5d/motor/alive"), None);
+}
+
+#[test]
 fn names_that_would_break_a_key_are_refused() {
     assert_eq!(Name::new(""), Err(NameError::Empty));
     for (s, c) in [

@@ -1,6 +1,7 @@
 //! Which episode a stage is in: the task messages it has seen decide, and
 //! the frames, latents and commands of other episodes are not its business.
 
+use crate::Dropped;
 use asor_proto::{Header, TaskMsg, TaskSpec};
 
 /// The current (episode id, task) of a stage.
@@ -40,6 +41,18 @@ impl TaskTracker {
         } else {
             self.current = Some(next);
             TaskChange::Started(next.0, next.1)
+        }
+    }
+
+    /// Lets an input of `episode` through to the stage, or says why not.
+    pub fn admit(&self, episode: u64) -> Result<(), Dropped> {
+        match self.current {
+            None => Err(Dropped::NoTask),
+            Some((current, _)) if current != episode => Err(Dropped::OtherEpisode {
+                got: episode,
+                current,
+            }),
+            Some(_) => Ok(()),
         }
     }
 
@@ -87,5 +100,11 @@ mod tests {
             TaskChange::Started(2, _)
         ));
         assert!(t.accepts(&h(2)) && !t.accepts(&h(1)));
+        assert!(t.admit(2).is_ok());
+        assert!(matches!(
+            t.admit(1),
+            Err(Dropped::OtherEpisode { got: 1, current: 2 })
+        ));
+        assert!(matches!(TaskTracker::new().admit(0), Err(Dropped::NoTask)));
     }
 }

@@ -2,6 +2,9 @@
 //! subscribers over the `asor-proto` codec, a liveliness token, a health
 //! report, tracing and shutdown.
 //!
+//! A service is a [`Stage`] (a pure core and the declaration of its
+//! [`Ports`]) that [`serve`] runs; see [`stage`].
+//!
 //! A service opens one [`Node`] and asks it for [`Publisher`]s,
 //! [`Subscriber`]s (reliable, every message) and [`Latest`] subscribers
 //! (latest-only, for camera frames). No service formats a key or calls the
@@ -11,6 +14,7 @@
 //! Zenoh needs a multi-thread tokio runtime (it panics on a current-thread
 //! one): `#[tokio::main]` and `#[tokio::test(flavor = "multi_thread")]`.
 
+mod clock;
 pub mod config;
 pub mod episode;
 mod pubsub;
@@ -21,11 +25,12 @@ pub mod viz;
 #[cfg(test)]
 mod tests;
 
+pub use clock::{Clock, Now, wall_ns};
 pub use config::{Mode, RuntimeConfig};
 pub use episode::{TaskChange, TaskTracker};
 pub use pubsub::{Delivery, Latest, Publisher, RawPublisher, RawSink, RawSubscriber, Subscriber};
 pub use shutdown::{Shutdown, ShutdownTrigger, shutdown, shutdown_on_signal};
-pub use stage::Dropped;
+pub use stage::{Dropped, Pipe, Ports, ServeArgs, Stage, Wake, main, serve};
 pub use viz::{Viz, VizArgs, VizTarget};
 
 use asor_proto::keys::{self, Key, Name, NameError, Topic};

@@ -369,3 +369,143 @@ fn flags_parse_into_a_runtime_config() {
     let d = Args::parse_from(["svc"]);
     assert_eq!(d.rt, RuntimeConfig::loopback("al5d"));
 }
+
+/// A stage that passes frames on under a new header, and counts its tasks.
+struct Echo {
+    tasks: u64,
+}
+
+struct EchoBus {
+    frames: Subscriber<Frame>,
+    out: Publisher<Frame>,
+}
+
+impl Ports for EchoBus {
+    type Input = Frame;
+    type Output = Frame;
+
+    fn episode(f: &Frame) -> Option<u64> {
+        Some(f.header.episode_id)
+    }
+
+    async fn recv(&mut self) -> Result<Frame, RuntimeError> {
+        self.frames.recv().await
+    }
+
+    async fn send(&mut self, f: &Frame) -> Result<(), RuntimeError> {
+        self.out.put(f).await
+    }
+}
+
+impl Stage for Echo {
+    const SERVICE: keys::Service = keys::AUGMENTOR;
+    type Ports = EchoBus;
+
+    async fn ports(&mut self, node: &Node) -> anyhow::Result<EchoBus> {
+        Ok(EchoBus {
+            frames: node.subscriber(keys::CAMERA_FRAME).await?,
+            out: node
+                .publisher(keys::AUGMENTOR_FRAME, Delivery::Reliable)
+                .await?,
+        })
+    }
+
+    fn on_task(&mut self, _: Now, _: u64, _: TaskSpec) -> Result<Option<Frame>, Dropped> {
+        self.tasks += 1;
+        Ok(None)
+    }
+
+    fn on_input(&mut self, now: Now, f: Frame) -> Result<Option<Frame>, Dropped> {
+        assert!(now.wall_ns > 0);
+        let header = Header {
+            source: "echo".into(),
+            ..f.header.clone()
+        };
+        Ok(Some(Frame { header, ..f }))
+    }
+
+    fn report(&self, stats: &Stats) {
+        stats.set_extra("tasks", self.tasks);
+    }
+}
+
+fn frame_of(episode_id: u64, frame_id: u64) -> Frame {
+    Frame {
+        header: Header {
+            episode_id,
+            frame_id,
+            ..Header::new("camera")
+        },
+        width: 1,
+        height: 1,
+        rgb: vec![1, 2, 3],
+    }
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn serve_passes_only_the_current_episode_and_stops_on_shutdown() {
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let here = RuntimeConfig {
+        listen: vec![ep.clone()],
+        connect: vec!["none".into()],
+        ..RuntimeConfig::loopback("serve")
+    };
+    let args = ServeArgs {
+        bus: RuntimeConfig {
+            listen: vec!["none".into()],
+            connect: vec![ep],
+            ..RuntimeConfig::loopback("serve")
+        },
+        viz: VizArgs {
+            rerun: VizTarget::Off,
+            ..VizArgs::default()
+        },
+    };
+    let driver = within("open", Node::open(&here, "driver")).await.unwrap();
+    let out = driver.subscriber(keys::AUGMENTOR_FRAME).await.unwrap();
+    let health = driver
+        .subscriber_at(keys::health_all(driver.robot()))
+        .await
+        .unwrap();
+    let frames = driver
+        .publisher(keys::CAMERA_FRAME, Delivery::Reliable)
+        .await
+        .unwrap();
+    let tasks = driver
+        .publisher(keys::TASK_SPEC, Delivery::Reliable)
+        .await
+        .unwrap();
+    let (trigger, shutdown) = crate::shutdown();
+    let served = tokio::spawn(async move { serve(Echo { tasks: 0 }, &args, shutdown).await });
+    wait_matched(&frames).await;
+    wait_matched(&tasks).await;
+    // Before any task nothing passes; then only the task's episode does,
+    // and a republished task is no new episode.
+    frames.put(&frame_of(1, 1)).await.unwrap();
+    let task = TaskMsg {
+        header: Header {
+            episode_id: 2,
+            ..Header::new("driver")
+        },
+        task: "pick up the red bowl".parse().unwrap(),
+    };
+    tasks.put(&task).await.unwrap();
+    tasks.put(&task).await.unwrap();
+    frames.put(&frame_of(1, 2)).await.unwrap();
+    frames.put(&frame_of(2, 3)).await.unwrap();
+    let got = within("an echoed frame", out.recv()).await.unwrap();
+    assert_eq!((got.header.episode_id, got.header.frame_id), (2, 3));
+    assert_eq!(got.header.source, "echo");
+    let h = within("a health report", async {
+        loop {
+            let h = health.recv().await.unwrap();
+            if h.service == "augmentor" && h.counters.dropped_stale == 2 {
+                break h;
+            }
+        }
+    })
+    .await;
+    assert!(h.extra.contains(&("tasks".to_owned(), 1)), "{:?}", h.extra);
+    trigger.fire();
+    within("serve to stop", served).await.unwrap().unwrap();
+}

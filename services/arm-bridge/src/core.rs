@@ -3,6 +3,7 @@
 //! and no clock reads: the shell passes a monotonic `now` (for the
 //! watchdog) and the wall time in ns since the Unix epoch (for latency).
 
+use crate::SERVICE;
 use asor_proto::{ArmState, Header, MotorCommand, WatchdogState};
 use asor_ssc32::{
     Bridge, BridgeConfig, BridgeCounters, ByteSink, Dropped, GroupMove, WatchdogAction,
@@ -96,7 +97,7 @@ pub struct Report {
 
 /// The arm bridge without its I/O.
 #[derive(Debug)]
-pub struct ArmCore<S> {
+pub struct Core<S> {
     bridge: Bridge,
     sink: S,
     last: Header,
@@ -105,13 +106,13 @@ pub struct ArmCore<S> {
     last_latency: Option<u64>,
 }
 
-impl<S: ByteSink> ArmCore<S> {
-    /// A bridge writing to `sink`; call [`ArmCore::init`] first.
-    pub fn new(cfg: BridgeConfig, sink: S) -> ArmCore<S> {
-        ArmCore {
+impl<S: ByteSink> Core<S> {
+    /// A bridge writing to `sink`; call [`Core::init`] first.
+    pub fn new(cfg: BridgeConfig, sink: S) -> Core<S> {
+        Core {
             bridge: Bridge::new(cfg),
             sink,
-            last: Header::new("arm"),
+            last: Header::new(SERVICE.name),
             seq: 0,
             latencies: Latencies::default(),
             last_latency: None,
@@ -152,7 +153,7 @@ impl<S: ByteSink> ArmCore<S> {
     fn state(&mut self, latency_ns: Option<u64>) -> ArmState {
         let pulses = self.bridge.target();
         let watchdog = wire_state(self.bridge.watchdog());
-        let header = Header::derived(&self.last, "arm", self.seq);
+        let header = Header::derived(&self.last, SERVICE.name, self.seq);
         self.seq += 1;
         ArmState {
             header,

@@ -3,24 +3,30 @@
 //! line `arm/ssc32` (`--backend sim`); the arm state (`arm/state`) after
 //! every command and on a 100 ms tick, with the watchdog's state.
 //!
-//! The pure core is [`ArmCore`]; [`run`] is the thin shell over the bus.
+//! The pure core is [`Core`]; its [`Stage`] declaration is the rest, which
+//! [`asor_runtime::serve`] runs.
 
 mod core;
 #[cfg(test)]
 mod tests;
 
-pub use crate::core::{ArmCore, Latencies, LatencySummary, Report, joints_from_pulses};
+pub use crate::core::{Core, Latencies, LatencySummary, Report, joints_from_pulses};
 
 use anyhow::Context as _;
-use asor_proto::keys;
-use asor_runtime::{Delivery, Node, RawPublisher, RuntimeConfig, Shutdown, Stats, Viz, VizArgs};
+use asor_proto::keys::{self, Service};
+use asor_proto::{ArmState, MotorCommand};
+use asor_runtime::{
+    Delivery, Node, Now, Ports, Publisher, RawPublisher, RuntimeError, ServeArgs, Shutdown, Stage,
+    Stats, Subscriber, Viz,
+};
 use asor_ssc32::{BridgeConfig, BridgeCounters, ByteSink, Calibration, SerialSink};
+use std::path::PathBuf;
 use std::sync::atomic::Ordering;
 use std::sync::{Arc, Mutex};
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::Duration;
 
-/// The zenoh service name.
-pub const SERVICE: &str = "arm";
+/// The service's names.
+pub const SERVICE: Service = keys::ARM;
 
 /// Period of the state report and watchdog tick.
 pub const TICK: Duration = Duration::from_millis(100);
@@ -71,9 +77,7 @@ pub struct Args {
     #[arg(long, value_enum, default_value = "none")]
     pub calibration: CalibrationArg,
     #[command(flatten)]
-    pub bus: RuntimeConfig,
-    #[command(flatten)]
-    pub viz: VizArgs,
+    pub serve: ServeArgs,
 }
 
 impl Args {
@@ -133,12 +137,6 @@ impl Line {
     }
 }
 
-fn wall_ns() -> u64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map_or(0, |d| d.as_nanos() as u64)
-}
-
 fn report_counters(stats: &Stats, c: &BridgeCounters) {
     let s = |a: &std::sync::atomic::AtomicU64, v| a.store(v, Ordering::Relaxed);
     s(
@@ -173,104 +171,151 @@ fn log_state(viz: &Viz, s: &asor_proto::ArmState) {
     }
 }
 
-/// Runs the bridge until `shutdown`.
-pub async fn run(args: Args, shutdown: Shutdown) -> anyhow::Result<()> {
-    let cfg = args.bridge_config();
-    match args.backend {
-        Backend::Ssc32 => {
-            let sink = SerialSink::open(&args.port, args.baud).with_context(|| {
-                format!("opening the SSC-32 on {} at {} baud", args.port, args.baud)
-            })?;
-            let core = ArmCore::new(cfg, Box::new(sink) as Box<dyn ByteSink + Send>);
-            serve(&args, core, None, shutdown).await
+/// The bridge stage: the core over either backend's sink.
+pub struct ArmBridge {
+    core: Core<Box<dyn ByteSink + Send>>,
+    /// The `sim` backend's bytes, published on `arm/ssc32`.
+    buf: Option<SharedBuf>,
+    run_dir: PathBuf,
+    watchdog_ms: u64,
+}
+
+/// One input of the bridge.
+pub enum Input {
+    /// A motor command.
+    Command(MotorCommand),
+    /// The state report and watchdog tick.
+    Tick,
+}
+
+/// The bridge's ports: commands and the tick in, the serial line and the
+/// arm state out.
+pub struct Bus {
+    commands: Subscriber<MotorCommand>,
+    tick: tokio::time::Interval,
+    line: Line,
+    states: Publisher<ArmState>,
+}
+
+impl Ports for Bus {
+    type Input = Input;
+    type Output = ArmState;
+
+    fn episode(_: &Input) -> Option<u64> {
+        None
+    }
+
+    async fn recv(&mut self) -> Result<Input, RuntimeError> {
+        tokio::select! {
+            m = self.commands.recv() => m.map(Input::Command),
+            _ = self.tick.tick() => Ok(Input::Tick),
         }
-        Backend::Sim => {
-            let buf = SharedBuf::default();
-            let core = ArmCore::new(cfg, Box::new(buf.clone()) as Box<dyn ByteSink + Send>);
-            serve(&args, core, Some(buf), shutdown).await
-        }
+    }
+
+    // The command's bytes go out before the state that answers its frame.
+    async fn send(&mut self, s: &ArmState) -> Result<(), RuntimeError> {
+        self.line.flush().await;
+        self.states.put(s).await
     }
 }
 
-async fn serve(
-    args: &Args,
-    mut core: ArmCore<Box<dyn ByteSink + Send>>,
-    buf: Option<SharedBuf>,
-    mut shutdown: Shutdown,
-) -> anyhow::Result<()> {
-    let viz = Viz::open(&args.viz, SERVICE).context("opening the Rerun stream")?;
-    let node = Arc::new(
-        Node::open(&args.bus, SERVICE)
-            .await
-            .context("joining the bus")?,
-    );
-    let line = match buf {
-        Some(buf) => Line::Bus {
-            buf,
-            raw: node.raw_publisher(keys::arm_serial(node.robot())).await?,
-        },
-        None => Line::Port,
-    };
-    let states = node.publisher(keys::ARM_STATE, Delivery::Reliable).await?;
-    let commands = node.subscriber(keys::MOTOR_COMMAND).await?;
-    let health = node
-        .spawn_health(Duration::from_secs(1), shutdown.clone())
-        .await?;
-    let stats = node.stats().clone();
-    core.init().context("sending the init line")?;
-    line.flush().await;
-    tracing::info!(backend = ?args.backend, "arm bridge ready");
-    let start = Instant::now();
-    let mut tick = tokio::time::interval(TICK);
-    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-    loop {
-        let report = tokio::select! {
-            () = shutdown.wait() => break,
-            m = commands.recv() => {
-                let m = m?;
-                match core.command(start.elapsed(), wall_ns(), &m) {
-                    Ok(r) => r,
-                    Err(e) => {
-                        tracing::warn!(frame = m.header.frame_id, error = %e, "command dropped");
-                        report_counters(&stats, &core.counters());
-                        continue;
-                    }
-                }
-            }
-            _ = tick.tick() => core.tick(start.elapsed()),
+impl Stage for ArmBridge {
+    const SERVICE: Service = SERVICE;
+    // The bridge executes whatever safe command comes, of any episode.
+    const FOLLOWS_TASKS: bool = false;
+    type Ports = Bus;
+
+    async fn ports(&mut self, node: &Node) -> anyhow::Result<Bus> {
+        let line = match &self.buf {
+            Some(buf) => Line::Bus {
+                buf: buf.clone(),
+                raw: node.raw_publisher(keys::arm_serial(node.robot())).await?,
+            },
+            None => Line::Port,
+        };
+        let states = node.publisher(keys::ARM_STATE, Delivery::Reliable).await?;
+        let commands = node.subscriber(keys::MOTOR_COMMAND).await?;
+        self.core.init().context("sending the init line")?;
+        line.flush().await;
+        let mut tick = tokio::time::interval(TICK);
+        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        Ok(Bus {
+            commands,
+            tick,
+            line,
+            states,
+        })
+    }
+
+    fn on_input(&mut self, now: Now, i: Input) -> Result<Option<ArmState>, asor_runtime::Dropped> {
+        let report = match i {
+            Input::Command(m) => self
+                .core
+                .command(now.since_start, now.wall_ns, &m)
+                .map_err(|e| {
+                    asor_runtime::Dropped::Unsafe(format!(
+                        "command of frame {}: {e}",
+                        m.header.frame_id
+                    ))
+                })?,
+            Input::Tick => self.core.tick(now.since_start),
         };
         if let Some(e) = &report.write_error {
             tracing::warn!(error = %e, "write to the arm failed");
         }
         if report.held {
             tracing::warn!(
-                watchdog_ms = args.watchdog_ms,
+                watchdog_ms = self.watchdog_ms,
                 "no valid command in time: holding the arm"
             );
         }
-        line.flush().await;
-        report_counters(&stats, &core.counters());
-        log_state(&viz, &report.state);
-        if let Err(e) = states.put(&report.state).await {
-            tracing::warn!(error = %e, "arm state not published");
+        Ok(Some(report.state))
+    }
+
+    fn log(&self, viz: &Viz, s: &ArmState) {
+        log_state(viz, s);
+    }
+
+    fn report(&self, stats: &Stats) {
+        report_counters(stats, &self.core.counters());
+    }
+
+    fn finish(&mut self) -> anyhow::Result<()> {
+        let summary = self.core.latencies().summary();
+        tracing::info!(
+            frames = summary.frames,
+            p50_ms = summary.p50_ms,
+            p99_ms = summary.p99_ms,
+            max_ms = summary.max_ms,
+            "capture-to-command latency"
+        );
+        write_summary(&self.run_dir, &summary)
+    }
+}
+
+/// Runs the bridge until `shutdown`.
+pub async fn run(args: Args, shutdown: Shutdown) -> anyhow::Result<()> {
+    let cfg = args.bridge_config();
+    let (sink, buf): (Box<dyn ByteSink + Send>, _) = match args.backend {
+        Backend::Ssc32 => {
+            let sink = SerialSink::open(&args.port, args.baud).with_context(|| {
+                format!("opening the SSC-32 on {} at {} baud", args.port, args.baud)
+            })?;
+            (Box::new(sink), None)
         }
-    }
-    let summary = core.latencies().summary();
-    tracing::info!(
-        frames = summary.frames,
-        p50_ms = summary.p50_ms,
-        p99_ms = summary.p99_ms,
-        max_ms = summary.max_ms,
-        "capture-to-command latency"
-    );
-    write_summary(&args.viz.run_dir, &summary)?;
-    health.await.ok();
-    viz.flush();
-    drop((states, commands, line));
-    if let Ok(node) = Arc::try_unwrap(node) {
-        node.close().await?;
-    }
-    Ok(())
+        Backend::Sim => {
+            let buf = SharedBuf::default();
+            (Box::new(buf.clone()), Some(buf))
+        }
+    };
+    tracing::info!(backend = ?args.backend, "arm bridge");
+    let bridge = ArmBridge {
+        core: Core::new(cfg, sink),
+        buf,
+        run_dir: args.serve.viz.run_dir.clone(),
+        watchdog_ms: args.watchdog_ms,
+    };
+    asor_runtime::serve(bridge, &args.serve, shutdown).await
 }
 
 /// Writes `{run_dir}/latency.json`.

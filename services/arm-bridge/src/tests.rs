@@ -39,7 +39,7 @@ fn joints_agree_with_the_simulator() {
 
 #[test]
 fn a_command_is_written_measured_and_reported() {
-    let mut core = ArmCore::new(BridgeConfig::default(), Vec::new());
+    let mut core = Core::new(BridgeConfig::default(), Vec::new());
     core.init().unwrap();
     assert_eq!(core.sink().as_slice(), asor_ssc32::INIT.as_bytes());
     core.sink_mut().clear();
@@ -67,7 +67,7 @@ fn a_command_is_written_measured_and_reported() {
 
 #[test]
 fn a_nan_row_is_dropped_and_nothing_is_written() {
-    let mut core = ArmCore::new(BridgeConfig::default(), Vec::new());
+    let mut core = Core::new(BridgeConfig::default(), Vec::new());
     core.init().unwrap();
     core.sink_mut().clear();
     let mut bad = row(0.76);
@@ -82,7 +82,7 @@ fn a_nan_row_is_dropped_and_nothing_is_written() {
 
 #[test]
 fn the_watchdog_holds_and_resends_the_targets() {
-    let mut core = ArmCore::new(BridgeConfig::default(), Vec::new());
+    let mut core = Core::new(BridgeConfig::default(), Vec::new());
     core.init().unwrap();
     core.command(Duration::ZERO, 0, &cmd(3, 0, row(0.76)))
         .unwrap();
@@ -151,7 +151,7 @@ fn read_lines(port: &mut serialport::TTYPort, want: usize) -> Vec<GroupMove> {
 fn the_ssc32_backend_writes_group_moves_to_a_pseudo_terminal() {
     let (mut board, bridge_end) = serialport::TTYPort::pair().expect("a pseudo-terminal pair");
     let sink = asor_ssc32::SerialSink::from_port(Box::new(bridge_end));
-    let mut core = ArmCore::new(
+    let mut core = Core::new(
         BridgeConfig {
             calibration: asor_ssc32::Calibration::AUTHORS,
             ..BridgeConfig::default()

@@ -4,24 +4,18 @@
 //! runs; for the other methods the stage passes the frame through with a
 //! 1 × 1 map of ones, so the vision stage always reads [`ATTENTION_MAP`].
 //!
-//! [`Core`] is the pure part (no bus, no clock); [`run`] the shell.
+//! [`Core`] is the pure part (no bus, no clock); its [`Stage`] declaration
+//! is the rest, which [`asor_runtime::serve`] runs.
 
 use std::path::PathBuf;
-use std::sync::Arc;
-use std::time::Duration;
 
 use anyhow::Context;
 use asor_augment::{Preprocess, chw_to_rgb};
 use asor_model::{AsorModel, TaskCode, checkpoint};
-use asor_proto::keys::{ATTENTION_MAP, AUGMENTOR_FRAME, TASK_SPEC};
-use asor_proto::{Attention, Frame, Header, TaskMsg, Tensor};
-use asor_runtime::{
-    Delivery, Dropped, Node, RuntimeConfig, Shutdown, TaskChange, TaskTracker, Viz, VizArgs,
-};
+use asor_proto::keys::{self, ATTENTION_MAP, AUGMENTOR_FRAME, Service};
+use asor_proto::{Attention, Frame, Header, TaskSpec, Tensor};
+use asor_runtime::{Delivery, Dropped, Node, Now, Pipe, ServeArgs, Shutdown, Stage, Viz};
 use image::RgbImage;
-
-/// The service's name on the bus.
-pub const SERVICE: &str = "attention";
 
 /// Flags of `asor-attention`.
 #[derive(Debug, Clone, clap::Parser)]
@@ -30,12 +24,8 @@ pub const SERVICE: &str = "attention";
     about = "Task-conditioned attention over the camera stream"
 )]
 pub struct Args {
-    /// Zenoh session.
     #[command(flatten)]
-    pub bus: RuntimeConfig,
-    /// Rerun logging.
-    #[command(flatten)]
-    pub viz: VizArgs,
+    pub serve: ServeArgs,
     /// Checkpoint directory (`config.json` + `model.safetensors`).
     #[arg(long)]
     pub checkpoint: PathBuf,
@@ -45,9 +35,10 @@ pub struct Args {
 pub struct Core {
     model: AsorModel,
     pre: Preprocess,
-    tracker: TaskTracker,
     code: Option<TaskCode>,
     seq: u64,
+    /// The frame of the last attention message.
+    shown: Option<Frame>,
 }
 
 impl Core {
@@ -57,9 +48,9 @@ impl Core {
         Core {
             model,
             pre: Preprocess { size },
-            tracker: TaskTracker::new(),
             code: None,
             seq: 0,
+            shown: None,
         }
     }
 
@@ -68,30 +59,18 @@ impl Core {
         self.pre.size
     }
 
-    /// Takes in a task message.
-    pub fn on_task(&mut self, m: &TaskMsg) -> Result<TaskChange, Dropped> {
-        let change = self.tracker.update(m);
-        if let TaskChange::Started(_, task) = change {
-            self.code = Some(
-                TaskCode::new(task, self.model.device())
-                    .map_err(|e| Dropped::Model(e.to_string()))?,
-            );
-        }
-        Ok(change)
+    /// A new episode's task.
+    pub fn start(&mut self, task: TaskSpec) -> Result<(), Dropped> {
+        let code = TaskCode::new(task, self.model.device());
+        self.code = Some(code.map_err(|e| Dropped::Model(e.to_string()))?);
+        Ok(())
     }
 
-    /// One frame → its attention message (header derived from the frame's,
-    /// so frame id, episode and capture time travel on).
+    /// One frame of the current episode → its attention message (header
+    /// derived from the frame's, so frame id, episode and capture time
+    /// travel on).
     pub fn on_frame(&mut self, f: &Frame) -> Result<Attention, Dropped> {
-        let (Some((episode, _)), Some(code)) = (self.tracker.current(), &self.code) else {
-            return Err(Dropped::NoTask);
-        };
-        if !self.tracker.accepts(&f.header) {
-            return Err(Dropped::OtherEpisode {
-                got: f.header.episode_id,
-                current: episode,
-            });
-        }
+        let code = self.code.as_ref().ok_or(Dropped::NoTask)?;
         let img = RgbImage::from_raw(f.width, f.height, f.rgb.clone())
             .ok_or_else(|| Dropped::Mismatch("frame bytes do not fill width x height".into()))?;
         let chw = self.pre.chw(&img, (0, 0));
@@ -104,13 +83,46 @@ impl Core {
             Some(a) => (a.map, a.side as u32, a.masked),
             None => (vec![1.0], 1, chw),
         };
-        let header = Header::derived(&f.header, SERVICE, self.seq);
+        let header = Header::derived(&f.header, SERVICE.name, self.seq);
         self.seq += 1;
         Ok(Attention {
             header,
             map: Tensor::from_f32(&[side, side], &map),
             masked: Tensor::from_f32(&[3, s, s], &masked),
         })
+    }
+}
+
+/// The service's names.
+pub const SERVICE: Service = keys::ATTENTION;
+
+impl Stage for Core {
+    const SERVICE: Service = SERVICE;
+    type Ports = Pipe<Frame, Attention>;
+
+    async fn ports(&mut self, node: &Node) -> anyhow::Result<Self::Ports> {
+        Ok(Pipe::latest(node, AUGMENTOR_FRAME, ATTENTION_MAP, Delivery::Reliable).await?)
+    }
+
+    fn on_task(&mut self, _: Now, _: u64, task: TaskSpec) -> Result<Option<Attention>, Dropped> {
+        self.start(task).map(|()| None)
+    }
+
+    fn on_input(&mut self, _: Now, frame: Frame) -> Result<Option<Attention>, Dropped> {
+        let a = self.on_frame(&frame)?;
+        // Kept for the overlay, which is drawn at the frame's resolution.
+        self.shown = Some(frame);
+        Ok(Some(a))
+    }
+
+    fn log(&self, viz: &Viz, a: &Attention) {
+        if let Some(f) = &self.shown {
+            log(viz, f, a, self.size());
+        }
+    }
+
+    fn log_task(&self, viz: &Viz, h: &Header, episode: u64, task: TaskSpec) {
+        viz.text(h, "task", &format!("**{task}** (episode {episode})"));
     }
 }
 
@@ -164,49 +176,11 @@ fn log(viz: &Viz, f: &Frame, a: &Attention, s: u32) {
 }
 
 /// Runs the service until `shutdown`.
-pub async fn run(args: Args, mut shutdown: Shutdown) -> anyhow::Result<()> {
+pub async fn run(args: Args, shutdown: Shutdown) -> anyhow::Result<()> {
     let model = checkpoint::load(&args.checkpoint, &candle_core::Device::Cpu)
         .with_context(|| format!("loading the checkpoint {}", args.checkpoint.display()))?;
     tracing::info!(method = %model.config().method, size = model.config().size, "checkpoint loaded");
-    let mut core = Core::new(model);
-    let viz = Viz::open(&args.viz, SERVICE)?;
-    let node = Arc::new(Node::open(&args.bus, SERVICE).await?);
-    let frames = node.latest(AUGMENTOR_FRAME).await?;
-    let tasks = node.subscriber(TASK_SPEC).await?;
-    let out = node.publisher(ATTENTION_MAP, Delivery::Reliable).await?;
-    let health = node
-        .spawn_health(Duration::from_secs(1), shutdown.clone())
-        .await?;
-    let stats = node.stats().clone();
-    let result = loop {
-        tokio::select! {
-            () = shutdown.wait() => break Ok(()),
-            t = tasks.recv() => {
-                let t = match t { Ok(t) => t, Err(e) => break Err(e.into()) };
-                match core.on_task(&t) {
-                    Ok(TaskChange::Started(episode, task)) => {
-                        tracing::info!(episode, %task, "new episode");
-                        viz.text(&t.header, "task", &format!("**{task}** (episode {episode})"));
-                    }
-                    Ok(TaskChange::Same) => {}
-                    Err(d) => d.count(&stats),
-                }
-            }
-            f = frames.recv() => {
-                match tokio::task::block_in_place(|| core.on_frame(&f)) {
-                    Ok(a) => {
-                        if let Err(e) = out.put(&a).await { break Err(e.into()); }
-                        log(&viz, &f, &a, core.size());
-                    }
-                    Err(d) => d.count(&stats),
-                }
-            }
-        }
-    };
-    health.abort();
-    viz.flush();
-    node.close_shared().await?;
-    result
+    asor_runtime::serve(Core::new(model), &args.serve, shutdown).await
 }
 
 #[cfg(test)]

@@ -4,24 +4,12 @@ use candle_core::{DType, Device};
 use candle_nn::{VarBuilder, VarMap};
 
 fn model(method: Method) -> AsorModel {
-    let cfg = ModelConfig::tiny(method);
-    let vm = VarMap::new();
-    AsorModel::new(
-        &cfg,
-        VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu),
-        false,
-    )
-    .unwrap()
+    let vb = VarBuilder::from_varmap(&VarMap::new(), DType::F32, &Device::Cpu);
+    AsorModel::new(&ModelConfig::tiny(method), vb, false).unwrap()
 }
 
-fn task(episode: u64) -> TaskMsg {
-    TaskMsg {
-        header: Header {
-            episode_id: episode,
-            ..Header::new("driver")
-        },
-        task: "pick up the red bowl".parse().unwrap(),
-    }
+fn bowl() -> TaskSpec {
+    "pick up the red bowl".parse().unwrap()
 }
 
 fn frame(episode: u64, frame_id: u64, side: u32) -> Frame {
@@ -39,22 +27,17 @@ fn frame(episode: u64, frame_id: u64, side: u32) -> Frame {
 }
 
 #[test]
-fn frames_wait_for_their_episode_task() {
+fn frames_wait_for_a_task_and_keep_their_ids() {
     let mut c = Core::new(model(Method::AsorEa));
     let s = c.size();
     assert!(matches!(c.on_frame(&frame(1, 0, s)), Err(Dropped::NoTask)));
-    assert!(matches!(c.on_task(&task(1)), Ok(TaskChange::Started(1, _))));
-    assert!(matches!(c.on_task(&task(1)), Ok(TaskChange::Same)));
-    assert!(matches!(
-        c.on_frame(&frame(2, 1, s)),
-        Err(Dropped::OtherEpisode { got: 2, current: 1 })
-    ));
+    c.start(bowl()).unwrap();
     let a = c.on_frame(&frame(1, 7, s)).unwrap();
     assert_eq!(
         (a.header.frame_id, a.header.episode_id, a.header.capture_ns),
         (7, 1, 42_007)
     );
-    assert_eq!(a.header.source, SERVICE);
+    assert_eq!(a.header.source, SERVICE.name);
     let side = s / 8;
     assert_eq!(a.map.shape, vec![side, side]);
     assert_eq!(a.masked.shape, vec![3, s, s]);
@@ -66,7 +49,7 @@ fn frames_wait_for_their_episode_task() {
 fn methods_without_attention_pass_the_frame_through() {
     let mut c = Core::new(model(Method::NoAttention));
     let s = c.size();
-    c.on_task(&task(3)).unwrap();
+    c.start(bowl()).unwrap();
     let f = frame(3, 0, s);
     let a = c.on_frame(&f).unwrap();
     assert_eq!(a.map.shape, vec![1, 1]);
@@ -86,7 +69,7 @@ fn methods_without_attention_pass_the_frame_through() {
 fn a_frame_of_another_size_is_resized_and_a_torn_one_dropped() {
     let mut c = Core::new(model(Method::AsorEa));
     let s = c.size();
-    c.on_task(&task(1)).unwrap();
+    c.start(bowl()).unwrap();
     let a = c.on_frame(&frame(1, 0, s * 2)).unwrap();
     assert_eq!(a.masked.shape, vec![3, s, s]);
     let mut torn = frame(1, 1, s);

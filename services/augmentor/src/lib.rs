@@ -2,7 +2,8 @@
 //! latest only) in; the same frames, or the frames with synthetic clutter
 //! pasted by the training code's [`LiveClutter`], out on `augmentor/frame`.
 //!
-//! The pure core is [`AugmentorCore`]; [`run`] is the thin shell.
+//! The pure core is [`Core`]; its [`Stage`] declaration is the rest, which
+//! [`asor_runtime::serve`] runs.
 
 #[cfg(test)]
 mod tests;
@@ -10,16 +11,15 @@ mod tests;
 use anyhow::Context as _;
 use asor_augment::LiveClutter;
 use asor_data::CutoutLibrary;
-use asor_proto::{Frame, Header, TaskMsg, TaskSpec, keys};
-use asor_runtime::{Delivery, Node, RuntimeConfig, Shutdown, Viz, VizArgs};
+use asor_proto::keys::{self, Service};
+use asor_proto::{Frame, Header, TaskSpec};
+use asor_runtime::{Delivery, Dropped, Node, Now, Pipe, ServeArgs, Shutdown, Stage, Viz};
 use asor_world::Rng;
 use image::RgbImage;
 use std::path::PathBuf;
-use std::sync::Arc;
-use std::time::Duration;
 
-/// The zenoh service name.
-pub const SERVICE: &str = "augmentor";
+/// The service's names.
+pub const SERVICE: Service = keys::AUGMENTOR;
 
 /// What the augmentor does to a frame.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, clap::ValueEnum)]
@@ -71,9 +71,7 @@ pub struct Args {
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     #[command(flatten)]
-    pub bus: RuntimeConfig,
-    #[command(flatten)]
-    pub viz: VizArgs,
+    pub serve: ServeArgs,
 }
 
 struct Clutter {
@@ -85,25 +83,25 @@ struct Clutter {
 }
 
 /// The augmentor without its I/O.
-pub struct AugmentorCore {
+pub struct Core {
     clutter: Option<Clutter>,
     task: Option<(u64, TaskSpec)>,
     seq: u64,
 }
 
-impl std::fmt::Debug for AugmentorCore {
+impl std::fmt::Debug for Core {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("AugmentorCore")
+        f.debug_struct("Core")
             .field("clutter", &self.clutter.is_some())
             .field("task", &self.task)
             .finish_non_exhaustive()
     }
 }
 
-impl AugmentorCore {
+impl Core {
     /// Frames pass through unchanged (new header only).
-    pub fn passthrough() -> AugmentorCore {
-        AugmentorCore {
+    pub fn passthrough() -> Core {
+        Core {
             clutter: None,
             task: None,
             seq: 0,
@@ -112,8 +110,8 @@ impl AugmentorCore {
 
     /// Frames get `count` cut-outs of `library`; the layout is drawn per
     /// (episode, task) from `seed` and the episode id, never the target.
-    pub fn clutter(library: CutoutLibrary, count: Count, seed: u64) -> AugmentorCore {
-        AugmentorCore {
+    pub fn clutter(library: CutoutLibrary, count: Count, seed: u64) -> Core {
+        Core {
             clutter: Some(Clutter {
                 library,
                 count,
@@ -125,9 +123,9 @@ impl AugmentorCore {
         }
     }
 
-    /// The latest task (its target is kept free of clutter).
-    pub fn on_task(&mut self, m: &TaskMsg) {
-        self.task = Some((m.header.episode_id, m.task));
+    /// The current episode's task (its target is kept free of clutter).
+    pub fn start(&mut self, episode: u64, task: TaskSpec) {
+        self.task = Some((episode, task));
     }
 
     /// The augmented frame, with a derived header. `None` if the frame's
@@ -149,7 +147,7 @@ impl AugmentorCore {
                 live.apply(&mut img);
             }
         }
-        let header = Header::derived(&f.header, SERVICE, self.seq);
+        let header = Header::derived(&f.header, SERVICE.name, self.seq);
         self.seq += 1;
         Some(Frame {
             header,
@@ -160,10 +158,35 @@ impl AugmentorCore {
     }
 }
 
+impl Stage for Core {
+    const SERVICE: Service = SERVICE;
+    type Ports = Pipe<Frame, Frame>;
+
+    async fn ports(&mut self, node: &Node) -> anyhow::Result<Self::Ports> {
+        let out = keys::AUGMENTOR_FRAME;
+        Ok(Pipe::latest(node, keys::CAMERA_FRAME, out, Delivery::Latest).await?)
+    }
+
+    fn on_task(&mut self, _: Now, episode: u64, task: TaskSpec) -> Result<Option<Frame>, Dropped> {
+        self.start(episode, task);
+        Ok(None)
+    }
+
+    fn on_input(&mut self, _: Now, f: Frame) -> Result<Option<Frame>, Dropped> {
+        self.augment(&f)
+            .map(Some)
+            .ok_or_else(|| Dropped::Mismatch("frame bytes do not fill width x height".into()))
+    }
+
+    fn log(&self, viz: &Viz, a: &Frame) {
+        viz.rgb(&a.header, "augmentor/frame", a.width, a.height, &a.rgb);
+    }
+}
+
 /// Runs the augmentor until `shutdown`.
-pub async fn run(args: Args, mut shutdown: Shutdown) -> anyhow::Result<()> {
-    let mut core = match args.mode {
-        Mode::Passthrough => AugmentorCore::passthrough(),
+pub async fn run(args: Args, shutdown: Shutdown) -> anyhow::Result<()> {
+    let core = match args.mode {
+        Mode::Passthrough => Core::passthrough(),
         Mode::Clutter => {
             let dir = args
                 .cutouts
@@ -176,42 +199,9 @@ pub async fn run(args: Args, mut shutdown: Shutdown) -> anyhow::Result<()> {
                 "the cut-out library {} is empty",
                 dir.display()
             );
-            AugmentorCore::clutter(lib, args.count, args.seed)
+            Core::clutter(lib, args.count, args.seed)
         }
     };
-    let viz = Viz::open(&args.viz, SERVICE).context("opening the Rerun stream")?;
-    let node = Arc::new(
-        Node::open(&args.bus, SERVICE)
-            .await
-            .context("joining the bus")?,
-    );
-    let out = node
-        .publisher(keys::AUGMENTOR_FRAME, Delivery::Latest)
-        .await?;
-    let frames = node.latest(keys::CAMERA_FRAME).await?;
-    let tasks = node.subscriber(keys::TASK_SPEC).await?;
-    let health = node
-        .spawn_health(Duration::from_secs(1), shutdown.clone())
-        .await?;
-    tracing::info!(mode = ?args.mode, "augmentor ready");
-    loop {
-        tokio::select! {
-            () = shutdown.wait() => break,
-            m = tasks.recv() => core.on_task(&m?),
-            f = frames.recv() => {
-                let Some(a) = core.augment(&f) else { continue };
-                viz.rgb(&a.header, "augmentor/frame", a.width, a.height, &a.rgb);
-                if let Err(e) = out.put(&a).await {
-                    tracing::warn!(error = %e, "frame not published");
-                }
-            }
-        }
-    }
-    health.await.ok();
-    viz.flush();
-    drop((out, frames, tasks));
-    if let Ok(node) = Arc::try_unwrap(node) {
-        node.close().await?;
-    }
-    Ok(())
+    tracing::info!(mode = ?args.mode, "augmentor");
+    asor_runtime::serve(core, &args.serve, shutdown).await
 }

@@ -47,7 +47,7 @@ fn frame(episode_id: u64, frame_id: u64) -> Frame {
 
 #[test]
 fn passthrough_keeps_pixels_and_derives_the_header() {
-    let mut core = AugmentorCore::passthrough();
+    let mut core = Core::passthrough();
     let f = frame(2, 10);
     let a = core.augment(&f).unwrap();
     assert_eq!(a.rgb, f.rgb);
@@ -61,15 +61,9 @@ fn passthrough_keeps_pixels_and_derives_the_header() {
 #[test]
 fn clutter_is_pasted_kept_within_an_episode_and_redrawn_for_the_next() {
     let (dir, lib) = library("clutter");
-    let mut core = AugmentorCore::clutter(lib.clone(), Count(2, 2), 5);
-    let task = TaskMsg {
-        header: Header {
-            episode_id: 1,
-            ..Header::new("task")
-        },
-        task: TaskSpec::PAPER[0], // the red bowl: only blue boxes may be pasted
-    };
-    core.on_task(&task);
+    let mut core = Core::clutter(lib.clone(), Count(2, 2), 5);
+    // The red bowl: only blue boxes may be pasted.
+    core.start(1, TaskSpec::PAPER[0]);
     let a = core.augment(&frame(1, 1)).unwrap();
     assert_ne!(a.rgb, frame(1, 1).rgb, "something was pasted");
     let red = a.rgb.chunks_exact(3).any(|p| p[0] > 200 && p[2] < 100);
@@ -79,7 +73,7 @@ fn clutter_is_pasted_kept_within_an_episode_and_redrawn_for_the_next() {
     assert_eq!(a.rgb, b.rgb, "one layout per episode");
     // Another episode gets its own layout, the same on every run.
     let c = core.augment(&frame(2, 3)).unwrap();
-    let mut again = AugmentorCore::clutter(lib, Count(2, 2), 5);
+    let mut again = Core::clutter(lib, Count(2, 2), 5);
     assert_eq!(again.augment(&frame(2, 9)).unwrap().rgb, c.rgb);
     std::fs::remove_dir_all(dir).ok();
 }

@@ -1,26 +1,27 @@
 //! The camera's pure core: preprocessing and headers. No zenoh, no clock.
 
+use crate::SERVICE;
 use asor_augment::Preprocess;
-use asor_proto::{Frame, Header, TaskMsg, TaskSpec};
+use asor_proto::{Frame, Header};
 use image::RgbImage;
 
 /// Preprocesses frames to the model's input side and stamps their headers.
 #[derive(Debug, Clone)]
-pub struct CameraCore {
+pub struct Core {
     pre: Preprocess,
     seq: u64,
     next_frame_id: u64,
-    task: Option<(u64, TaskSpec)>,
+    episode: u64,
 }
 
-impl CameraCore {
+impl Core {
     /// A camera whose frames come out `size`×`size`.
-    pub fn new(size: u32) -> CameraCore {
-        CameraCore {
+    pub fn new(size: u32) -> Core {
+        Core {
             pre: Preprocess { size: size.max(1) },
             seq: 0,
             next_frame_id: 1,
-            task: None,
+            episode: 0,
         }
     }
 
@@ -29,18 +30,14 @@ impl CameraCore {
         self.pre.size
     }
 
-    /// The latest task: its episode id stamps the frames of a real (or
-    /// replayed) camera. Returns whether the (episode, task) changed.
-    pub fn on_task(&mut self, m: &TaskMsg) -> bool {
-        let t = Some((m.header.episode_id, m.task));
-        let changed = self.task != t;
-        self.task = t;
-        changed
+    /// A new episode: its id stamps the frames of a real (or replayed) camera.
+    pub fn start(&mut self, episode: u64) {
+        self.episode = episode;
     }
 
     /// The episode id frames of this camera get (0 before any task).
     pub fn episode_id(&self) -> u64 {
-        self.task.map_or(0, |(id, _)| id)
+        self.episode
     }
 
     /// The model's view of `img`: resized as [`Preprocess`] resizes, still
@@ -66,7 +63,7 @@ impl CameraCore {
     pub fn from_sim(&mut self, raw: &Frame) -> Option<Frame> {
         let img = RgbImage::from_raw(raw.width, raw.height, raw.rgb.clone())?;
         let out = self.preprocess(&img);
-        let header = Header::derived(&raw.header, "camera", self.seq);
+        let header = Header::derived(&raw.header, SERVICE.name, self.seq);
         Some(self.frame(header, out))
     }
 
@@ -79,7 +76,7 @@ impl CameraCore {
             capture_ns,
             frame_id: self.next_frame_id,
             episode_id: self.episode_id(),
-            ..Header::new("camera")
+            ..Header::new(SERVICE.name)
         };
         self.next_frame_id += 1;
         self.frame(header, out)

@@ -3,7 +3,8 @@
 //! `v4l2`), preprocessed once to the model's input side and published on
 //! `camera/frame`.
 //!
-//! The pure core is [`CameraCore`]; [`run`] is the thin shell over the bus.
+//! The pure core is [`Core`]; its [`Stage`] declaration is the rest, which
+//! [`asor_runtime::serve`] runs.
 
 mod core;
 #[cfg(test)]
@@ -11,17 +12,21 @@ mod tests;
 #[cfg(feature = "v4l2")]
 mod v4l2;
 
-pub use crate::core::{CameraCore, yuyv_to_rgb};
+pub use crate::core::{Core, yuyv_to_rgb};
 
 use anyhow::Context as _;
-use asor_proto::{Frame, keys};
-use asor_runtime::{Delivery, Node, Publisher, RuntimeConfig, Shutdown, Subscriber, Viz, VizArgs};
+use asor_proto::keys::{self, Service};
+use asor_proto::{Frame, TaskSpec};
+use asor_runtime::{
+    Delivery, Dropped, Latest, Node, Now, Ports, Publisher, RuntimeError, ServeArgs, Shutdown,
+    Stage, Viz,
+};
+use image::RgbImage;
 use std::path::PathBuf;
-use std::sync::Arc;
-use std::time::{Duration, SystemTime, UNIX_EPOCH};
+use std::time::Duration;
 
-/// The zenoh service name.
-pub const SERVICE: &str = "camera";
+/// The service's names.
+pub const SERVICE: Service = keys::CAMERA;
 
 /// Where frames come from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, clap::ValueEnum)]
@@ -64,16 +69,7 @@ pub struct Args {
     #[arg(long, default_value = "640x480")]
     pub resolution: String,
     #[command(flatten)]
-    pub bus: RuntimeConfig,
-    #[command(flatten)]
-    pub viz: VizArgs,
-}
-
-/// Wall time in ns since the Unix epoch.
-pub fn now_ns() -> u64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map_or(0, |d| d.as_nanos() as u64)
+    pub serve: ServeArgs,
 }
 
 /// `WIDTHxHEIGHT`.
@@ -93,25 +89,136 @@ pub fn parse_resolution(s: &str) -> anyhow::Result<(u32, u32)> {
     Ok((w, h))
 }
 
-struct Shell {
-    viz: Viz,
-    out: Publisher<Frame>,
-    core: CameraCore,
+/// Where the frames of a camera come from, before its ports are declared.
+enum Feed {
+    Sim,
+    Replay(Box<asor_data::Episode>, f64),
+    #[cfg(feature = "v4l2")]
+    V4l2(PathBuf, (u32, u32), f64),
 }
 
-impl Shell {
-    async fn publish(&self, f: &Frame) {
-        self.viz
-            .rgb(&f.header, "camera/frame", f.width, f.height, &f.rgb);
-        if let Err(e) = self.out.put(f).await {
-            tracing::warn!(error = %e, "frame not published");
+/// The camera stage: the core and its source.
+pub struct Camera {
+    core: Core,
+    feed: Option<Feed>,
+}
+
+/// One input of the camera.
+pub enum Input {
+    /// A raw frame of the simulator.
+    Raw(Frame),
+    /// An image of a real or replayed camera, and when it was captured
+    /// (`None`: when the stage sees it).
+    Captured(RgbImage, Option<u64>),
+}
+
+/// The frames of the camera's source.
+enum Frames {
+    Sim(Latest<Frame>),
+    Replay {
+        tick: tokio::time::Interval,
+        episode: Box<asor_data::Episode>,
+        next: usize,
+    },
+    #[cfg(feature = "v4l2")]
+    V4l2(tokio::sync::mpsc::Receiver<(RgbImage, u64)>),
+}
+
+/// The camera's ports: its source in, frames out (latest only).
+pub struct Bus {
+    source: Frames,
+    out: Publisher<Frame>,
+}
+
+impl Ports for Bus {
+    type Input = Input;
+    type Output = Frame;
+
+    fn episode(i: &Input) -> Option<u64> {
+        match i {
+            Input::Raw(f) => Some(f.header.episode_id),
+            Input::Captured(..) => None,
         }
     }
 
-    fn on_task(&mut self, m: asor_proto::TaskMsg) {
-        if self.core.on_task(&m) {
-            tracing::info!(episode = m.header.episode_id, task = %m.task, "task");
+    async fn recv(&mut self) -> Result<Input, RuntimeError> {
+        match &mut self.source {
+            Frames::Sim(raw) => Ok(Input::Raw(raw.recv().await)),
+            Frames::Replay {
+                tick,
+                episode,
+                next,
+            } => loop {
+                tick.tick().await;
+                let i = *next;
+                *next = (i + 1) % episode.len().max(1);
+                match episode.frame(i) {
+                    Ok(img) => return Ok(Input::Captured(img, None)),
+                    // A damaged file is skipped, the replay goes on.
+                    Err(e) => tracing::warn!(frame = i, error = %e, "replay frame not read"),
+                }
+            },
+            #[cfg(feature = "v4l2")]
+            Frames::V4l2(rx) => match rx.recv().await {
+                Some((img, t)) => Ok(Input::Captured(img, Some(t))),
+                None => {
+                    tracing::error!("the capture thread ended");
+                    Err(RuntimeError::Closed)
+                }
+            },
         }
+    }
+
+    async fn send(&mut self, f: &Frame) -> Result<(), RuntimeError> {
+        self.out.put(f).await
+    }
+}
+
+impl Stage for Camera {
+    const SERVICE: Service = SERVICE;
+    type Ports = Bus;
+
+    async fn ports(&mut self, node: &Node) -> anyhow::Result<Bus> {
+        let source = match self.feed.take().unwrap_or(Feed::Sim) {
+            Feed::Sim => Frames::Sim(node.latest(keys::SIM_FRAME).await?),
+            Feed::Replay(episode, fps) => {
+                let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / fps));
+                tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+                Frames::Replay {
+                    tick,
+                    episode,
+                    next: 0,
+                }
+            }
+            #[cfg(feature = "v4l2")]
+            Feed::V4l2(device, res, fps) => Frames::V4l2(v4l2::start(&device, res, fps).await?),
+        };
+        Ok(Bus {
+            source,
+            out: node.publisher(keys::CAMERA_FRAME, Delivery::Latest).await?,
+        })
+    }
+
+    fn on_task(&mut self, _: Now, episode: u64, _: TaskSpec) -> Result<Option<Frame>, Dropped> {
+        self.core.start(episode);
+        Ok(None)
+    }
+
+    fn on_input(&mut self, now: Now, i: Input) -> Result<Option<Frame>, Dropped> {
+        match i {
+            Input::Raw(f) => {
+                self.core.from_sim(&f).map(Some).ok_or_else(|| {
+                    Dropped::Mismatch("frame bytes do not fill width x height".into())
+                })
+            }
+            Input::Captured(img, t) => {
+                Ok(Some(self.core.from_capture(&img, t.unwrap_or(now.wall_ns))))
+            }
+        }
+    }
+
+    fn log(&self, viz: &Viz, f: &Frame) {
+        viz.rgb(&f.header, "camera/frame", f.width, f.height, &f.rgb);
     }
 }
 
@@ -123,7 +230,7 @@ pub async fn run(args: Args, shutdown: Shutdown) -> anyhow::Result<()> {
         args.fps
     );
     // Sources are checked before joining the bus: a bad flag fails at once.
-    let replay = match args.source {
+    let feed = match args.source {
         Source::Replay => {
             let dir = args
                 .dataset
@@ -139,101 +246,25 @@ pub async fn run(args: Args, shutdown: Shutdown) -> anyhow::Result<()> {
                     dir.display()
                 )
             })?;
-            Some(ep)
-        }
-        _ => None,
-    };
-    #[cfg(not(feature = "v4l2"))]
-    if args.source == Source::V4l2 {
-        anyhow::bail!(
-            "--source v4l2: this asor-camera was built without the cargo feature `v4l2` \
-             (rebuild with `--features asor-camera/v4l2`)"
-        );
-    }
-    let viz = Viz::open(&args.viz, SERVICE).context("opening the Rerun stream")?;
-    let node = Arc::new(
-        Node::open(&args.bus, SERVICE)
-            .await
-            .context("joining the bus")?,
-    );
-    let out = node.publisher(keys::CAMERA_FRAME, Delivery::Latest).await?;
-    let tasks = node.subscriber(keys::TASK_SPEC).await?;
-    let health = node
-        .spawn_health(Duration::from_secs(1), shutdown.clone())
-        .await?;
-    let mut shell = Shell {
-        viz,
-        out,
-        core: CameraCore::new(args.size),
-    };
-    tracing::info!(source = ?args.source, size = args.size, "camera ready");
-    let result = match (args.source, replay) {
-        (Source::Replay, Some(ep)) => {
-            serve_replay(&mut shell, &tasks, &ep, args.fps, shutdown).await
+            Feed::Replay(Box::new(ep), args.fps)
         }
         #[cfg(feature = "v4l2")]
-        (Source::V4l2, _) => {
-            let res = parse_resolution(&args.resolution)?;
-            v4l2::serve(&mut shell, &tasks, &args.device, res, args.fps, shutdown).await
-        }
-        _ => serve_sim(&node, &mut shell, &tasks, shutdown).await,
+        Source::V4l2 => Feed::V4l2(
+            args.device.clone(),
+            parse_resolution(&args.resolution)?,
+            args.fps,
+        ),
+        #[cfg(not(feature = "v4l2"))]
+        Source::V4l2 => anyhow::bail!(
+            "--source v4l2: this asor-camera was built without the cargo feature `v4l2` \
+             (rebuild with `--features asor-camera/v4l2`)"
+        ),
+        Source::Sim => Feed::Sim,
     };
-    health.await.ok();
-    shell.viz.flush();
-    drop((shell, tasks));
-    if let Ok(node) = Arc::try_unwrap(node) {
-        node.close().await?;
-    }
-    result
-}
-
-type Tasks = Subscriber<asor_proto::TaskMsg>;
-
-async fn serve_sim(
-    node: &Node,
-    shell: &mut Shell,
-    tasks: &Tasks,
-    mut shutdown: Shutdown,
-) -> anyhow::Result<()> {
-    let raw = node.latest(keys::SIM_FRAME).await?;
-    loop {
-        tokio::select! {
-            () = shutdown.wait() => return Ok(()),
-            m = tasks.recv() => shell.on_task(m?),
-            f = raw.recv() => {
-                if let Some(out) = shell.core.from_sim(&f) {
-                    shell.publish(&out).await;
-                }
-            }
-        }
-    }
-}
-
-async fn serve_replay(
-    shell: &mut Shell,
-    tasks: &Tasks,
-    ep: &asor_data::Episode,
-    fps: f64,
-    mut shutdown: Shutdown,
-) -> anyhow::Result<()> {
-    let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / fps));
-    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-    let mut i = 0usize;
-    loop {
-        tokio::select! {
-            () = shutdown.wait() => return Ok(()),
-            m = tasks.recv() => shell.on_task(m?),
-            _ = tick.tick() => {
-                match ep.frame(i) {
-                    Ok(img) => {
-                        let f = shell.core.from_capture(&img, now_ns());
-                        shell.publish(&f).await;
-                    }
-                    // A damaged file is skipped, the replay goes on.
-                    Err(e) => tracing::warn!(frame = i, error = %e, "replay frame not read"),
-                }
-                i = (i + 1) % ep.len().max(1);
-            }
-        }
-    }
+    tracing::info!(source = ?args.source, size = args.size, "camera");
+    let camera = Camera {
+        core: Core::new(args.size),
+        feed: Some(feed),
+    };
+    asor_runtime::serve(camera, &args.serve, shutdown).await
 }

@@ -1,5 +1,5 @@
 use crate::*;
-use asor_proto::{Header, TaskMsg, TaskSpec};
+use asor_proto::Header;
 use image::{Rgb, RgbImage};
 
 fn raw(side: u32) -> Frame {
@@ -20,7 +20,7 @@ fn raw(side: u32) -> Frame {
 
 #[test]
 fn sim_frames_are_resized_as_preprocess_does_and_keep_their_ids() {
-    let mut core = CameraCore::new(32);
+    let mut core = Core::new(32);
     let f = raw(96);
     let out = core.from_sim(&f).unwrap();
     assert_eq!((out.width, out.height), (32, 32));
@@ -35,25 +35,17 @@ fn sim_frames_are_resized_as_preprocess_does_and_keep_their_ids() {
     let out_img = RgbImage::from_raw(32, 32, out.rgb.clone()).unwrap();
     assert_eq!(pre.chw(&raw_img, (0, 0)), pre.chw(&out_img, (0, 0)));
     // A frame already at the size is copied exactly.
-    let same = CameraCore::new(96).from_sim(&f).unwrap();
+    let same = Core::new(96).from_sim(&f).unwrap();
     assert_eq!(same.rgb, f.rgb);
 }
 
 #[test]
-fn captured_frames_get_new_ids_and_the_latest_tasks_episode() {
-    let mut core = CameraCore::new(16);
+fn captured_frames_get_new_ids_and_the_current_episode() {
+    let mut core = Core::new(16);
     let img = RgbImage::from_pixel(40, 30, Rgb([10, 20, 30]));
     let a = core.from_capture(&img, 1_000);
     assert_eq!((a.header.frame_id, a.header.episode_id), (1, 0));
-    let task = TaskMsg {
-        header: Header {
-            episode_id: 7,
-            ..Header::new("task")
-        },
-        task: TaskSpec::PAPER[1],
-    };
-    assert!(core.on_task(&task));
-    assert!(!core.on_task(&task), "a republished task is no change");
+    core.start(7);
     let b = core.from_capture(&img, 2_000);
     assert_eq!(
         (b.header.frame_id, b.header.episode_id, b.header.capture_ns),

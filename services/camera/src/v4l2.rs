@@ -1,9 +1,8 @@
 //! A Video4Linux2 camera (cargo feature `v4l2`): captured on a blocking
 //! thread, converted to RGB, preprocessed by the core.
 
-use crate::{Shell, Tasks, now_ns};
 use anyhow::Context as _;
-use asor_runtime::Shutdown;
+use asor_runtime::wall_ns;
 use image::RgbImage;
 use std::path::Path;
 
@@ -46,20 +45,18 @@ fn to_rgb(frame: &rscam::Frame, format: &[u8]) -> Option<RgbImage> {
     }
 }
 
-pub(crate) async fn serve(
-    shell: &mut Shell,
-    tasks: &Tasks,
+/// Starts the capture thread; its frames (and their capture times) come
+/// over the receiver until it is dropped.
+pub(crate) async fn start(
     device: &Path,
     res: (u32, u32),
     fps: f64,
-    mut shutdown: Shutdown,
-) -> anyhow::Result<()> {
+) -> anyhow::Result<tokio::sync::mpsc::Receiver<(RgbImage, u64)>> {
     // The camera lives on its own thread (capture blocks; the handle may
     // not be Send); frames come over a small queue, and a full queue drops
-    // the frame (latest wins).
-    let (tx, mut rx) = tokio::sync::mpsc::channel::<(RgbImage, u64)>(2);
+    // the frame (latest wins). The thread ends with the receiver.
+    let (tx, rx) = tokio::sync::mpsc::channel::<(RgbImage, u64)>(2);
     let (opened_tx, opened) = tokio::sync::oneshot::channel::<anyhow::Result<&'static [u8]>>();
-    let stop = shutdown.clone();
     let dev = device.to_owned();
     std::thread::spawn(move || {
         let (cam, format) = match open(&dev, res, fps) {
@@ -70,10 +67,10 @@ pub(crate) async fn serve(
             }
         };
         opened_tx.send(Ok(format)).ok();
-        while !stop.is_fired() {
+        while !tx.is_closed() {
             match cam.capture() {
                 Ok(f) => {
-                    let t = now_ns();
+                    let t = wall_ns();
                     match to_rgb(&f, format) {
                         Some(img) => {
                             if let Err(tokio::sync::mpsc::error::TrySendError::Closed(_)) =
@@ -94,17 +91,5 @@ pub(crate) async fn serve(
     });
     let format = opened.await.context("the capture thread ended")??;
     tracing::info!(device = %device.display(), format = %String::from_utf8_lossy(format), "camera started");
-    loop {
-        tokio::select! {
-            () = shutdown.wait() => return Ok(()),
-            m = tasks.recv() => shell.on_task(m?),
-            f = rx.recv() => {
-                let Some((img, t)) = f else {
-                    anyhow::bail!("the capture thread ended");
-                };
-                let out = shell.core.from_capture(&img, t);
-                shell.publish(&out).await;
-            }
-        }
-    }
+    Ok(rx)
 }

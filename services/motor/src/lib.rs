@@ -2,22 +2,19 @@
 //! command, the authors' row `[gripper, joint1..joint6]`. The recurrent
 //! state lives here and starts afresh with every new episode or task.
 //!
-//! [`Core`] is the pure part (no bus, no clock); [`run`] the shell.
+//! [`Core`] is the pure part (no bus, no clock); its [`Stage`] declaration
+//! is the rest, which [`asor_runtime::serve`] runs.
 
 use std::path::PathBuf;
-use std::sync::Arc;
-use std::time::Duration;
 
 use anyhow::Context;
 use asor_model::{AsorModel, TaskCode, checkpoint, nets::MotorState};
-use asor_proto::keys::{MOTOR_COMMAND, TASK_SPEC, VISION_LATENT};
-use asor_proto::{Header, Latent, MotorCommand, TaskMsg};
-use asor_runtime::{
-    Delivery, Dropped, Node, RuntimeConfig, Shutdown, TaskChange, TaskTracker, Viz, VizArgs,
-};
+use asor_proto::keys::{self, MOTOR_COMMAND, Service, VISION_LATENT};
+use asor_proto::{Header, Latent, MotorCommand, TaskSpec};
+use asor_runtime::{Delivery, Dropped, Node, Now, Pipe, ServeArgs, Shutdown, Stage, Stats, Viz};
 
-/// The service's name on the bus.
-pub const SERVICE: &str = "motor";
+/// The service's names.
+pub const SERVICE: Service = keys::MOTOR;
 
 /// Names of the command row's entries, as the dataset's CSV columns.
 pub const CHANNELS: [&str; 7] = [
@@ -31,12 +28,8 @@ pub const CHANNELS: [&str; 7] = [
     about = "LSTM-MDN motor network: latent to joint command"
 )]
 pub struct Args {
-    /// Zenoh session.
     #[command(flatten)]
-    pub bus: RuntimeConfig,
-    /// Rerun logging.
-    #[command(flatten)]
-    pub viz: VizArgs,
+    pub serve: ServeArgs,
     /// Checkpoint directory (`config.json` + `model.safetensors`).
     #[arg(long)]
     pub checkpoint: PathBuf,
@@ -45,7 +38,6 @@ pub struct Args {
 /// The stage's state: the model, the task and the recurrent state.
 pub struct Core {
     model: AsorModel,
-    tracker: TaskTracker,
     episode: Option<(TaskCode, MotorState)>,
     steps: u64,
     resets: u64,
@@ -57,7 +49,6 @@ impl Core {
     pub fn new(model: AsorModel) -> Core {
         Core {
             model,
-            tracker: TaskTracker::new(),
             episode: None,
             steps: 0,
             resets: 0,
@@ -75,33 +66,21 @@ impl Core {
         self.resets
     }
 
-    /// Takes in a task message; a new episode or task resets the state.
-    pub fn on_task(&mut self, m: &TaskMsg) -> Result<TaskChange, Dropped> {
-        let change = self.tracker.update(m);
-        if let TaskChange::Started(_, task) = change {
-            let fail = |e: asor_model::ModelError| Dropped::Model(e.to_string());
-            let code = TaskCode::new(task, self.model.device()).map_err(fail)?;
-            let state = self.model.motor_state().map_err(fail)?;
-            self.episode = Some((code, state));
-            self.steps = 0;
-            self.resets += 1;
-        }
-        Ok(change)
+    /// A new episode or task: a fresh recurrent state.
+    pub fn start(&mut self, task: TaskSpec) -> Result<(), Dropped> {
+        let fail = |e: asor_model::ModelError| Dropped::Model(e.to_string());
+        let code = TaskCode::new(task, self.model.device()).map_err(fail)?;
+        let state = self.model.motor_state().map_err(fail)?;
+        self.episode = Some((code, state));
+        self.steps = 0;
+        self.resets += 1;
+        Ok(())
     }
 
-    /// One latent → the next command (header derived from the latent's).
+    /// One latent of the current episode → the next command (header
+    /// derived from the latent's).
     pub fn on_latent(&mut self, l: &Latent) -> Result<MotorCommand, Dropped> {
-        let (Some((current, _)), Some((code, state))) =
-            (self.tracker.current(), self.episode.as_mut())
-        else {
-            return Err(Dropped::NoTask);
-        };
-        if !self.tracker.accepts(&l.header) {
-            return Err(Dropped::OtherEpisode {
-                got: l.header.episode_id,
-                current,
-            });
-        }
+        let (code, state) = self.episode.as_mut().ok_or(Dropped::NoTask)?;
         let dz = self.model.config().dz;
         if l.z.len() != dz {
             return Err(Dropped::Mismatch(format!(
@@ -114,59 +93,48 @@ impl Core {
             .motor_row(&l.z, code, state)
             .map_err(|e| Dropped::Model(e.to_string()))?;
         self.steps += 1;
-        let header = Header::derived(&l.header, SERVICE, self.seq);
+        let header = Header::derived(&l.header, SERVICE.name, self.seq);
         self.seq += 1;
         Ok(MotorCommand { header, row })
     }
 }
 
+impl Stage for Core {
+    const SERVICE: Service = SERVICE;
+    type Ports = Pipe<Latent, MotorCommand>;
+
+    async fn ports(&mut self, node: &Node) -> anyhow::Result<Self::Ports> {
+        Ok(Pipe::every(node, VISION_LATENT, MOTOR_COMMAND, Delivery::Reliable).await?)
+    }
+
+    fn on_task(&mut self, _: Now, _: u64, task: TaskSpec) -> Result<Option<MotorCommand>, Dropped> {
+        self.start(task).map(|()| None)
+    }
+
+    fn on_input(&mut self, _: Now, l: Latent) -> Result<Option<MotorCommand>, Dropped> {
+        self.on_latent(&l).map(Some)
+    }
+
+    fn log(&self, viz: &Viz, c: &MotorCommand) {
+        let values: Vec<(&str, f64)> = CHANNELS
+            .iter()
+            .zip(c.row)
+            .map(|(n, v)| (*n, f64::from(v)))
+            .collect();
+        viz.scalars(&c.header, "motor/command", &values);
+    }
+
+    fn report(&self, stats: &Stats) {
+        stats.set_extra("state_resets", self.resets);
+    }
+}
+
 /// Runs the service until `shutdown`.
-pub async fn run(args: Args, mut shutdown: Shutdown) -> anyhow::Result<()> {
+pub async fn run(args: Args, shutdown: Shutdown) -> anyhow::Result<()> {
     let model = checkpoint::load(&args.checkpoint, &candle_core::Device::Cpu)
         .with_context(|| format!("loading the checkpoint {}", args.checkpoint.display()))?;
     tracing::info!(method = %model.config().method, "checkpoint loaded");
-    let mut core = Core::new(model);
-    let viz = Viz::open(&args.viz, SERVICE)?;
-    let node = Arc::new(Node::open(&args.bus, SERVICE).await?);
-    let latents = node.subscriber(VISION_LATENT).await?;
-    let tasks = node.subscriber(TASK_SPEC).await?;
-    let commands = node.publisher(MOTOR_COMMAND, Delivery::Reliable).await?;
-    let health = node
-        .spawn_health(Duration::from_secs(1), shutdown.clone())
-        .await?;
-    let stats = node.stats().clone();
-    let result: anyhow::Result<()> = loop {
-        tokio::select! {
-            () = shutdown.wait() => break Ok(()),
-            t = tasks.recv() => {
-                let t = match t { Ok(t) => t, Err(e) => break Err(e.into()) };
-                match core.on_task(&t) {
-                    Ok(TaskChange::Started(episode, task)) => {
-                        tracing::info!(episode, %task, "new episode: motor state reset");
-                        stats.set_extra("state_resets", core.resets());
-                    }
-                    Ok(TaskChange::Same) => {}
-                    Err(d) => d.count(&stats),
-                }
-            }
-            l = latents.recv() => {
-                let l = match l { Ok(l) => l, Err(e) => break Err(e.into()) };
-                match tokio::task::block_in_place(|| core.on_latent(&l)) {
-                    Ok(c) => {
-                        if let Err(e) = commands.put(&c).await { break Err(e.into()); }
-                        let values: Vec<(&str, f64)> =
-                            CHANNELS.iter().zip(c.row).map(|(n, v)| (*n, f64::from(v))).collect();
-                        viz.scalars(&c.header, "motor/command", &values);
-                    }
-                    Err(d) => d.count(&stats),
-                }
-            }
-        }
-    };
-    health.abort();
-    viz.flush();
-    node.close_shared().await?;
-    result
+    asor_runtime::serve(Core::new(model), &args.serve, shutdown).await
 }
 
 #[cfg(test)]

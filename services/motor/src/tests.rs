@@ -4,24 +4,12 @@ use candle_core::{DType, Device};
 use candle_nn::{VarBuilder, VarMap};
 
 fn model() -> AsorModel {
-    let cfg = ModelConfig::tiny(Method::AsorEa);
-    let vm = VarMap::new();
-    AsorModel::new(
-        &cfg,
-        VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu),
-        false,
-    )
-    .unwrap()
+    let vb = VarBuilder::from_varmap(&VarMap::new(), DType::F32, &Device::Cpu);
+    AsorModel::new(&ModelConfig::tiny(Method::AsorEa), vb, false).unwrap()
 }
 
-fn task(episode: u64, t: &str) -> TaskMsg {
-    TaskMsg {
-        header: Header {
-            episode_id: episode,
-            ..Header::new("driver")
-        },
-        task: t.parse().unwrap(),
-    }
+fn task(t: &str) -> TaskSpec {
+    t.parse().unwrap()
 }
 
 fn latent(episode: u64, k: usize, dz: usize) -> Latent {
@@ -48,44 +36,37 @@ fn rows(c: &mut Core, episode: u64, n: usize) -> Vec<[f32; 7]> {
 }
 
 #[test]
-fn the_state_restarts_with_each_episode_and_not_on_a_republished_task() {
+fn the_state_restarts_with_each_episode() {
     let mut c = Core::new(model());
     let dz = ModelConfig::tiny(Method::AsorEa).dz;
     assert!(matches!(
         c.on_latent(&latent(1, 0, dz)),
         Err(Dropped::NoTask)
     ));
-    c.on_task(&task(1, "pick up the red bowl")).unwrap();
+    c.start(task("pick up the red bowl")).unwrap();
     let first = rows(&mut c, 1, 4);
     assert!(first.iter().flatten().all(|v| v.is_finite()));
-    // The same task republished mid-episode changes nothing: the state goes on.
-    c.on_task(&task(1, "pick up the red bowl")).unwrap();
-    assert_eq!(c.steps(), 4);
-    assert_eq!(c.resets(), 1);
+    assert_eq!((c.steps(), c.resets()), (4, 1));
     // A new episode starts from a fresh state: the same latents give the same rows.
-    c.on_task(&task(2, "pick up the red bowl")).unwrap();
+    c.start(task("pick up the red bowl")).unwrap();
     assert_eq!(rows(&mut c, 2, 4), first);
     assert_eq!(c.resets(), 2);
     // The state carries: step 2 of a sequence differs from step 1 of a fresh one
     // given the same latent (the LSTM remembers).
-    c.on_task(&task(3, "pick up the red bowl")).unwrap();
+    c.start(task("pick up the red bowl")).unwrap();
     let a = c.on_latent(&latent(3, 1, dz)).unwrap().row;
     assert_ne!(a, first[1], "a fresh state must not equal a carried one");
-    assert!(matches!(
-        c.on_latent(&latent(1, 5, dz)),
-        Err(Dropped::OtherEpisode { got: 1, current: 3 })
-    ));
 }
 
 #[test]
 fn a_latent_of_the_wrong_size_is_dropped() {
     let mut c = Core::new(model());
-    c.on_task(&task(1, "push the blue ring")).unwrap();
+    c.start(task("push the blue ring")).unwrap();
     let dz = ModelConfig::tiny(Method::AsorEa).dz;
     assert!(matches!(
         c.on_latent(&latent(1, 0, dz + 1)),
         Err(Dropped::Mismatch(_))
     ));
     let c2 = c.on_latent(&latent(1, 0, dz)).unwrap();
-    assert_eq!(c2.header.source, SERVICE);
+    assert_eq!(c2.header.source, SERVICE.name);
 }

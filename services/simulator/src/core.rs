@@ -1,12 +1,14 @@
 //! The simulator's pure core: episodes, the serial line, the control clock.
 //!
 //! No zenoh and no clock reads: the shell passes the wall time in
-//! nanoseconds since the Unix epoch, and publishes what [`SimCore::advance`]
+//! nanoseconds since the Unix epoch, and publishes what [`Core::advance`]
 //! returns. The episode loop mirrors `asor_eval::run_trial` step for step, so
 //! a pipeline episode of a task and seed is the scene `asor eval` draws.
 
+use crate::SERVICE;
 use asor_eval::{EvalError, scene_for_trial, target_fell, trial_seed};
 use asor_proto::{Episode, Frame, Header, Outcome, TaskSpec};
+use asor_runtime::Wake;
 use asor_ssc32::protocol::INIT_PULSES;
 use asor_ssc32::{Calibration, Receiver};
 use asor_world::{Clutter, Pulses, Sim, SimConfig};
@@ -72,18 +74,7 @@ pub enum SimError {
     },
 }
 
-/// What the shell should do after [`SimCore::advance`].
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Next {
-    /// Call `advance` again at once.
-    Now,
-    /// Call `advance` again at this wall time (ns), or earlier on an input.
-    At(u64),
-    /// No episode runs: wait for a task.
-    Idle,
-}
-
-/// What one [`SimCore::advance`] produced.
+/// What one [`Core::advance`] produced.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Advance {
     /// A rendered frame to publish.
@@ -91,7 +82,7 @@ pub struct Advance {
     /// An episode that ended.
     pub episode: Option<Episode>,
     /// When to call again.
-    pub next: Next,
+    pub next: Wake,
 }
 
 struct Run {
@@ -126,7 +117,7 @@ fn tool_to_target(sim: &Sim) -> f32 {
 }
 
 /// The simulator process without its I/O.
-pub struct SimCore {
+pub struct Core {
     cfg: CoreConfig,
     receiver: Receiver,
     /// Serial lines arrived since targets were last applied.
@@ -139,20 +130,20 @@ pub struct SimCore {
     episode_seq: u64,
 }
 
-impl std::fmt::Debug for SimCore {
+impl std::fmt::Debug for Core {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("SimCore")
+        f.debug_struct("Core")
             .field("cfg", &self.cfg)
             .field("episode", &self.run.as_ref().map(|r| r.id))
             .finish_non_exhaustive()
     }
 }
 
-impl SimCore {
+impl Core {
     /// A core with no episode running. The serial line starts at the
     /// authors' init pose (what the bridge's init line sets).
-    pub fn new(cfg: CoreConfig) -> SimCore {
-        SimCore {
+    pub fn new(cfg: CoreConfig) -> Core {
+        Core {
             cfg: CoreConfig {
                 frame_every: cfg.frame_every.max(1),
                 camera_size: cfg.camera_size.max(1),
@@ -296,7 +287,7 @@ impl SimCore {
         let idle = Advance {
             frame: None,
             episode: None,
-            next: Next::Idle,
+            next: Wake::Idle,
         };
         let Some(run) = &mut self.run else {
             return idle;
@@ -317,7 +308,7 @@ impl SimCore {
                     capture_ns: now_ns,
                     frame_id,
                     episode_id: run.id,
-                    ..Header::new("sim")
+                    ..Header::new(SERVICE.name)
                 },
                 width: r.width,
                 height: r.height,
@@ -327,9 +318,9 @@ impl SimCore {
             let next = match self.cfg.clock {
                 Clock::Lockstep => {
                     run.awaiting = Some((frame_id, now_ns));
-                    Next::At(now_ns.saturating_add(self.cfg.lockstep_timeout_ns))
+                    Wake::At(now_ns.saturating_add(self.cfg.lockstep_timeout_ns))
                 }
-                Clock::Realtime => Next::Now,
+                Clock::Realtime => Wake::Now,
             };
             return Advance {
                 frame: Some(frame),
@@ -345,7 +336,7 @@ impl SimCore {
                         return Advance {
                             frame: None,
                             episode: None,
-                            next: Next::At(deadline),
+                            next: Wake::At(deadline),
                         };
                     }
                     run.late_frames += 1;
@@ -357,7 +348,7 @@ impl SimCore {
                     return Advance {
                         frame: None,
                         episode: None,
-                        next: Next::At(run.due_ns),
+                        next: Wake::At(run.due_ns),
                     };
                 }
                 // Paced from the schedule, not from now, so the rate holds;
@@ -381,8 +372,8 @@ impl SimCore {
             return self.end(Outcome::TargetFell, now_ns);
         }
         let next = match (self.cfg.clock, self.run.as_ref()) {
-            (Clock::Realtime, Some(r)) => Next::At(r.due_ns),
-            _ => Next::Now,
+            (Clock::Realtime, Some(r)) => Wake::At(r.due_ns),
+            _ => Wake::Now,
         };
         Advance {
             frame: None,
@@ -396,7 +387,7 @@ impl SimCore {
         Advance {
             frame: None,
             episode,
-            next: Next::Idle,
+            next: Wake::Idle,
         }
     }
 
@@ -408,7 +399,7 @@ impl SimCore {
                 capture_ns: now_ns,
                 frame_id: self.next_frame_id - 1,
                 episode_id: run.id,
-                ..Header::new("sim")
+                ..Header::new(SERVICE.name)
             },
             task: run.task,
             outcome,

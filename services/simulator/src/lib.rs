@@ -3,23 +3,25 @@
 //! `arm/ssc32`), runs one episode per task (`task/spec`) and judges it
 //! (`sim/episode`).
 //!
-//! The pure core is [`SimCore`]; [`run`] is the thin shell over the bus.
+//! The pure core is [`Core`]; its [`Stage`] declaration is the rest, which
+//! [`asor_runtime::serve`] runs.
 
 mod core;
 #[cfg(test)]
 mod tests;
 
-pub use crate::core::{Advance, Clock, CoreConfig, Next, SimCore, SimError, episode_text};
+pub use crate::core::{Advance, Clock, Core, CoreConfig, SimError, episode_text};
 
-use anyhow::Context as _;
-use asor_proto::keys;
-use asor_runtime::{Delivery, Node, RuntimeConfig, Shutdown, Viz, VizArgs};
+use asor_proto::keys::{self, Service};
+use asor_proto::{ArmState, Episode, Frame, Header, TaskSpec};
+use asor_runtime::{
+    Delivery, Dropped, Node, Now, Ports, Publisher, RawSubscriber, RuntimeError, ServeArgs,
+    Shutdown, Stage, Stats, Subscriber, Viz, Wake,
+};
 use asor_world::Clutter;
-use std::sync::Arc;
-use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
-/// The zenoh service name.
-pub const SERVICE: &str = "sim";
+/// The service's names.
+pub const SERVICE: Service = keys::SIM;
 
 /// Flags of `asor-sim`.
 #[derive(Debug, Clone, clap::Parser)]
@@ -50,9 +52,7 @@ pub struct Args {
     #[arg(long, default_value_t = 3000)]
     pub lockstep_timeout_ms: u64,
     #[command(flatten)]
-    pub bus: RuntimeConfig,
-    #[command(flatten)]
-    pub viz: VizArgs,
+    pub serve: ServeArgs,
 }
 
 impl Args {
@@ -75,129 +75,169 @@ impl Args {
     }
 }
 
-/// Wall time in ns since the Unix epoch.
-pub fn now_ns() -> u64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map_or(0, |d| d.as_nanos() as u64)
+/// The simulator stage: the core and the count of finished episodes.
+pub struct Simulator {
+    core: Core,
+    episodes: u64,
+    late_frames_last: u64,
+}
+
+/// One input of the simulator.
+pub enum Input {
+    /// Bytes of the serial line.
+    Serial(Vec<u8>),
+    /// An arm state's header (its frame id answers a frame in lockstep).
+    Arm(Header),
+}
+
+/// What the simulator publishes.
+pub enum Output {
+    /// A rendered frame.
+    Frame(Frame),
+    /// An episode that ended (or was aborted by a new task).
+    Episode(Episode),
+}
+
+/// The simulator's ports: the serial line and the arm state in, frames and
+/// episodes out.
+pub struct Bus {
+    serial: RawSubscriber,
+    arm: Subscriber<ArmState>,
+    frames: Publisher<Frame>,
+    episodes: Publisher<Episode>,
+}
+
+impl Ports for Bus {
+    type Input = Input;
+    type Output = Output;
+
+    fn episode(_: &Input) -> Option<u64> {
+        // The simulator makes the episodes: every input is its business.
+        None
+    }
+
+    // Serial bytes first: the bridge sends a command's bytes before the arm
+    // state that answers the frame, and they must be applied in the step
+    // that frame releases.
+    async fn recv(&mut self) -> Result<Input, RuntimeError> {
+        tokio::select! {
+            biased;
+            b = self.serial.recv() => b.map(Input::Serial),
+            s = self.arm.recv() => s.map(|s| Input::Arm(s.header)),
+        }
+    }
+
+    async fn send(&mut self, o: &Output) -> Result<(), RuntimeError> {
+        match o {
+            Output::Frame(f) => self.frames.put(f).await,
+            Output::Episode(e) => self.episodes.put(e).await,
+        }
+    }
+}
+
+impl Stage for Simulator {
+    const SERVICE: Service = SERVICE;
+    // The serial bytes of a step go before a new task resets the line.
+    const TASKS_FIRST: bool = false;
+    type Ports = Bus;
+
+    async fn ports(&mut self, node: &Node) -> anyhow::Result<Bus> {
+        Ok(Bus {
+            serial: node.raw_subscriber(keys::arm_serial(node.robot())).await?,
+            arm: node.subscriber(keys::ARM_STATE).await?,
+            frames: node.publisher(keys::SIM_FRAME, Delivery::Latest).await?,
+            episodes: node
+                .publisher(keys::SIM_EPISODE, Delivery::Reliable)
+                .await?,
+        })
+    }
+
+    fn on_task(
+        &mut self,
+        now: Now,
+        episode: u64,
+        task: TaskSpec,
+    ) -> Result<Option<Output>, Dropped> {
+        match self.core.start_episode(task, episode, now.wall_ns) {
+            Ok(aborted) => Ok(aborted.map(Output::Episode)),
+            Err(e) => {
+                tracing::error!(error = %e, "episode not started");
+                Ok(None)
+            }
+        }
+    }
+
+    fn on_input(&mut self, _: Now, i: Input) -> Result<Option<Output>, Dropped> {
+        match i {
+            Input::Serial(b) => {
+                self.core.on_serial(&b);
+            }
+            Input::Arm(h) => {
+                self.core.on_arm_state(&h);
+            }
+        }
+        Ok(None)
+    }
+
+    fn advance(&mut self, now: Now) -> (Option<Output>, Wake) {
+        let a = self.core.advance(now.wall_ns);
+        if let Some(e) = &a.episode {
+            self.episodes += 1;
+            self.late_frames_last = e.late_frames;
+        }
+        let out = match (a.frame, a.episode) {
+            (Some(f), _) => Some(Output::Frame(f)),
+            (None, e) => e.map(Output::Episode),
+        };
+        (out, a.next)
+    }
+
+    fn log(&self, viz: &Viz, o: &Output) {
+        match o {
+            Output::Frame(f) => viz.rgb(&f.header, "sim/frame", f.width, f.height, &f.rgb),
+            Output::Episode(e) => {
+                tracing::info!(
+                    episode = e.header.episode_id,
+                    task = %e.task,
+                    outcome = e.outcome.name(),
+                    seconds = e.seconds,
+                    frames = e.frames,
+                    late = e.late_frames,
+                    "episode ended"
+                );
+                viz.text(&e.header, "sim/episode", &episode_text(e));
+            }
+        }
+    }
+
+    fn log_task(&self, viz: &Viz, h: &Header, episode: u64, task: TaskSpec) {
+        if self.core.episode_id() == Some(episode) {
+            viz.text(h, "task", &format!("**{task}**\n\nepisode {episode}"));
+        }
+    }
+
+    fn report(&self, stats: &Stats) {
+        stats.set_extra("serial_malformed", self.core.serial_malformed());
+        if self.episodes > 0 {
+            stats.set_extra("episodes", self.episodes);
+            stats.set_extra("late_frames_last", self.late_frames_last);
+        }
+    }
 }
 
 /// Runs the simulator until `shutdown`.
-pub async fn run(args: Args, mut shutdown: Shutdown) -> anyhow::Result<()> {
+pub async fn run(args: Args, shutdown: Shutdown) -> anyhow::Result<()> {
     let cfg = args.core_config()?;
-    let viz = Viz::open(&args.viz, SERVICE).context("opening the Rerun stream")?;
-    let node = Arc::new(
-        Node::open(&args.bus, SERVICE)
-            .await
-            .context("joining the bus")?,
-    );
-    let frames = node.publisher(keys::SIM_FRAME, Delivery::Latest).await?;
-    let episodes = node
-        .publisher(keys::SIM_EPISODE, Delivery::Reliable)
-        .await?;
-    let tasks = node.subscriber(keys::TASK_SPEC).await?;
-    let arm = node.subscriber(keys::ARM_STATE).await?;
-    let serial = node.raw_subscriber(keys::arm_serial(node.robot())).await?;
-    let health = node
-        .spawn_health(Duration::from_secs(1), shutdown.clone())
-        .await?;
     tracing::info!(
         clutter = %cfg.clutter,
         seed = cfg.seed,
         clock = ?cfg.clock,
-        "simulator ready, waiting for a task"
+        "simulator, waiting for a task"
     );
-    let mut core = SimCore::new(cfg);
-    let stats = node.stats().clone();
-    let mut next = Next::Idle;
-    let mut done = 0u64;
-    loop {
-        let wait = async move {
-            match next {
-                Next::Now => {}
-                Next::At(t) => {
-                    let d = Duration::from_nanos(t.saturating_sub(now_ns()));
-                    tokio::time::sleep(d).await;
-                }
-                Next::Idle => std::future::pending().await,
-            }
-        };
-        // Serial bytes first: the bridge sends a command's bytes before the
-        // arm state that answers the frame, and they must be applied in the
-        // step that frame releases.
-        tokio::select! {
-            biased;
-            () = shutdown.wait() => break,
-            b = serial.recv() => {
-                core.on_serial(&b?);
-                stats.set_extra("serial_malformed", core.serial_malformed());
-                continue;
-            }
-            m = tasks.recv() => {
-                let m = m?;
-                match core.start_episode(m.task, m.header.episode_id, now_ns()) {
-                    Ok(aborted) => {
-                        if let Some(e) = aborted {
-                            publish_episode(&episodes, &viz, &e).await?;
-                        }
-                        if core.episode_id() == Some(m.header.episode_id) {
-                            tracing::info!(episode = m.header.episode_id, task = %m.task, "episode started");
-                            viz.text(&m.header, "task", &format!("**{}**\n\nepisode {}", m.task, m.header.episode_id));
-                        }
-                    }
-                    Err(e) => tracing::error!(error = %e, "episode not started"),
-                }
-            }
-            s = arm.recv() => {
-                core.on_arm_state(&s?.header);
-            }
-            () = wait => {}
-        }
-        let a = core.advance(now_ns());
-        next = a.next;
-        if let Some(f) = a.frame {
-            viz.rgb(&f.header, "sim/frame", f.width, f.height, &f.rgb);
-            if let Err(e) = frames.put(&f).await {
-                tracing::warn!(error = %e, "frame not published");
-            }
-        }
-        if let Some(e) = a.episode {
-            done += 1;
-            stats.set_extra("episodes", done);
-            stats.set_extra("late_frames_last", e.late_frames);
-            publish_episode(&episodes, &viz, &e).await?;
-        }
-        if next == Next::Now {
-            // Steps between frames run at once; let the other tasks in.
-            tokio::task::yield_now().await;
-        }
-    }
-    health.await.ok();
-    viz.flush();
-    drop((frames, episodes, tasks, arm, serial));
-    if let Ok(node) = Arc::try_unwrap(node) {
-        node.close().await?;
-    }
-    Ok(())
-}
-
-async fn publish_episode(
-    publisher: &asor_runtime::Publisher<asor_proto::Episode>,
-    viz: &Viz,
-    e: &asor_proto::Episode,
-) -> anyhow::Result<()> {
-    tracing::info!(
-        episode = e.header.episode_id,
-        task = %e.task,
-        outcome = e.outcome.name(),
-        seconds = e.seconds,
-        frames = e.frames,
-        late = e.late_frames,
-        "episode ended"
-    );
-    viz.text(&e.header, "sim/episode", &episode_text(e));
-    if let Err(err) = publisher.put(e).await {
-        tracing::warn!(error = %err, "episode not published");
-    }
-    Ok(())
+    let sim = Simulator {
+        core: Core::new(cfg),
+        episodes: 0,
+        late_frames_last: 0,
+    };
+    asor_runtime::serve(sim, &args.serve, shutdown).await
 }

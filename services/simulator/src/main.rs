@@ -1,9 +1,3 @@
-use clap::Parser;
-
-#[tokio::main(flavor = "multi_thread")]
-async fn main() -> anyhow::Result<()> {
-    let args = asor_sim::Args::parse();
-    asor_runtime::init_tracing();
-    let shutdown = asor_runtime::shutdown_on_signal();
-    asor_sim::run(args, shutdown).await
+fn main() -> anyhow::Result<()> {
+    asor_runtime::main(asor_sim::run)
 }

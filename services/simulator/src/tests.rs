@@ -27,8 +27,8 @@ fn answer(frame: &asor_proto::Frame) -> Header {
 
 /// Runs the episode to its end, answering every frame with `act`.
 fn drive(
-    core: &mut SimCore,
-    mut act: impl FnMut(&mut SimCore, &asor_proto::Frame),
+    core: &mut Core,
+    mut act: impl FnMut(&mut Core, &asor_proto::Frame),
 ) -> asor_proto::Episode {
     let mut now = 1_000 * MS;
     for _ in 0..100_000 {
@@ -47,8 +47,8 @@ fn drive(
 #[test]
 fn an_episode_starts_on_a_new_id_and_not_on_a_repeated_one() {
     let task = TaskSpec::PAPER[0];
-    let mut core = SimCore::new(cfg());
-    assert_eq!(core.advance(0).next, Next::Idle);
+    let mut core = Core::new(cfg());
+    assert_eq!(core.advance(0).next, Wake::Idle);
     assert!(core.start_episode(task, 3, 0).unwrap().is_none());
     assert_eq!(core.episode_id(), Some(3));
     let first = core.advance(0).frame.expect("a frame at step 0");
@@ -79,15 +79,15 @@ fn an_unplaceable_task_is_an_error_once_and_nothing_runs() {
         asor_proto::Shape::Ring,
         asor_proto::Colour::Red,
     );
-    let mut core = SimCore::new(cfg());
+    let mut core = Core::new(cfg());
     assert!(core.start_episode(bad, 1, 0).is_err());
     assert!(core.start_episode(bad, 1, 0).unwrap().is_none());
-    assert_eq!(core.advance(0).next, Next::Idle);
+    assert_eq!(core.advance(0).next, Wake::Idle);
 }
 
 #[test]
 fn serial_bytes_move_the_arm_and_malformed_lines_are_counted() {
-    let mut core = SimCore::new(cfg());
+    let mut core = Core::new(cfg());
     core.start_episode(TaskSpec::PAPER[0], 1, 0).unwrap();
     let f = core.advance(0).frame.unwrap();
     let before = core.sim().unwrap().target();
@@ -111,7 +111,7 @@ fn serial_bytes_move_the_arm_and_malformed_lines_are_counted() {
 
 #[test]
 fn lockstep_waits_for_the_arm_and_counts_a_timeout_as_late() {
-    let mut core = SimCore::new(CoreConfig {
+    let mut core = Core::new(CoreConfig {
         lockstep_timeout_ns: 100 * MS,
         ..cfg()
     });
@@ -120,7 +120,7 @@ fn lockstep_waits_for_the_arm_and_counts_a_timeout_as_late() {
     assert_eq!(f.header.capture_ns, 0);
     // No answer yet: no step, wait until the deadline.
     let a = core.advance(50 * MS);
-    assert_eq!(a.next, Next::At(100 * MS));
+    assert_eq!(a.next, Wake::At(100 * MS));
     assert_eq!(core.sim().unwrap().time(), 0.0);
     // An answer from another episode, or about an older frame, does not count.
     let mut other = answer(&f);
@@ -129,17 +129,17 @@ fn lockstep_waits_for_the_arm_and_counts_a_timeout_as_late() {
     let mut old = answer(&f);
     old.frame_id -= 1;
     assert!(!core.on_arm_state(&old));
-    assert_eq!(core.advance(60 * MS).next, Next::At(100 * MS));
+    assert_eq!(core.advance(60 * MS).next, Wake::At(100 * MS));
     // The right answer releases the frame: the steps to the next frame run.
     assert!(core.on_arm_state(&answer(&f)));
     for _ in 0..5 {
-        assert_eq!(core.advance(70 * MS).next, Next::Now);
+        assert_eq!(core.advance(70 * MS).next, Wake::Now);
     }
     let g = core.advance(70 * MS).frame.expect("the frame of step 5");
     assert_eq!(g.header.frame_id, f.header.frame_id + 1);
     // This one is never answered: the timeout steps anyway and counts it.
-    assert!(matches!(core.advance(80 * MS).next, Next::At(_)));
-    assert_eq!(core.advance(170 * MS + 1).next, Next::Now);
+    assert!(matches!(core.advance(80 * MS).next, Wake::At(_)));
+    assert_eq!(core.advance(170 * MS + 1).next, Wake::Now);
     let e = drive(&mut core, |_, _| {});
     assert_eq!(e.outcome, Outcome::Timeout);
     assert_eq!(e.frames, 4, "steps 0, 5, 10, 15 of 20");
@@ -148,7 +148,7 @@ fn lockstep_waits_for_the_arm_and_counts_a_timeout_as_late() {
 
 #[test]
 fn realtime_paces_steps_at_100_ms() {
-    let mut core = SimCore::new(CoreConfig {
+    let mut core = Core::new(CoreConfig {
         clock: Clock::Realtime,
         ..cfg()
     });
@@ -156,19 +156,19 @@ fn realtime_paces_steps_at_100_ms() {
     assert!(core.advance(0).frame.is_some());
     assert_eq!(
         core.advance(0).next,
-        Next::At(100 * MS),
+        Wake::At(100 * MS),
         "step 0 runs at once"
     );
-    assert_eq!(core.advance(50 * MS).next, Next::At(100 * MS));
+    assert_eq!(core.advance(50 * MS).next, Wake::At(100 * MS));
     assert!(core.sim().unwrap().time() > 0.0);
     let t = core.sim().unwrap().time();
-    assert_eq!(core.advance(100 * MS).next, Next::At(200 * MS));
+    assert_eq!(core.advance(100 * MS).next, Wake::At(200 * MS));
     assert!(core.sim().unwrap().time() > t);
 }
 
 #[test]
 fn an_episode_ends_with_timeout_and_then_idles() {
-    let mut core = SimCore::new(cfg());
+    let mut core = Core::new(cfg());
     core.start_episode(TaskSpec::PAPER[6], 2, 0).unwrap();
     let e = drive(&mut core, |core, f| {
         core.on_arm_state(&answer(f));
@@ -178,20 +178,20 @@ fn an_episode_ends_with_timeout_and_then_idles() {
     assert!((e.seconds - 2.0).abs() < 1e-4);
     assert_eq!((e.frames, e.late_frames), (4, 0));
     assert!(episode_text(&e).contains("timeout"));
-    assert_eq!(core.advance(0).next, Next::Idle);
+    assert_eq!(core.advance(0).next, Wake::Idle);
     // The republished task does not start it again.
     assert!(
         core.start_episode(TaskSpec::PAPER[6], 2, 0)
             .unwrap()
             .is_none()
     );
-    assert_eq!(core.advance(0).next, Next::Idle);
+    assert_eq!(core.advance(0).next, Wake::Idle);
 }
 
 #[test]
 fn the_expert_over_the_serial_line_succeeds() {
     let task = TaskSpec::PAPER[0];
-    let mut core = SimCore::new(CoreConfig {
+    let mut core = Core::new(CoreConfig {
         frame_every: 1,
         max_seconds: 60.0,
         ..cfg()

@@ -2,23 +2,23 @@
 //! stage's masked frame (or the frame, for methods without explicit
 //! attention) → latent z and reconstruction.
 //!
-//! [`Core`] is the pure part (no bus, no clock); [`run`] the shell.
+//! [`Core`] is the pure part (no bus, no clock); its [`Stage`] declaration
+//! is the rest, which [`asor_runtime::serve`] runs.
 
 use std::path::PathBuf;
-use std::sync::Arc;
-use std::time::Duration;
 
 use anyhow::Context;
 use asor_augment::chw_to_rgb;
 use asor_model::{AsorModel, TaskCode, checkpoint};
-use asor_proto::keys::{ATTENTION_MAP, TASK_SPEC, VISION_LATENT, VISION_RECONSTRUCTION};
-use asor_proto::{Attention, Header, Latent, Reconstruction, TaskMsg, Tensor};
+use asor_proto::keys::{self, ATTENTION_MAP, Service, VISION_LATENT, VISION_RECONSTRUCTION};
+use asor_proto::{Attention, Header, Latent, Reconstruction, TaskSpec, Tensor};
 use asor_runtime::{
-    Delivery, Dropped, Node, RuntimeConfig, Shutdown, TaskChange, TaskTracker, Viz, VizArgs,
+    Delivery, Dropped, Node, Now, Ports, Publisher, RuntimeError, ServeArgs, Shutdown, Stage,
+    Subscriber, Viz,
 };
 
-/// The service's name on the bus.
-pub const SERVICE: &str = "vision";
+/// The service's names.
+pub const SERVICE: Service = keys::VISION;
 
 /// Flags of `asor-vision`.
 #[derive(Debug, Clone, clap::Parser)]
@@ -27,12 +27,8 @@ pub const SERVICE: &str = "vision";
     about = "VAE encoder and generator over the attended stream"
 )]
 pub struct Args {
-    /// Zenoh session.
     #[command(flatten)]
-    pub bus: RuntimeConfig,
-    /// Rerun logging.
-    #[command(flatten)]
-    pub viz: VizArgs,
+    pub serve: ServeArgs,
     /// Checkpoint directory (`config.json` + `model.safetensors`).
     #[arg(long)]
     pub checkpoint: PathBuf,
@@ -51,7 +47,6 @@ pub struct Output {
 /// reads the task).
 pub struct Core {
     model: AsorModel,
-    tracker: TaskTracker,
     code: Option<TaskCode>,
     seq: u64,
 }
@@ -61,7 +56,6 @@ impl Core {
     pub fn new(model: AsorModel) -> Core {
         Core {
             model,
-            tracker: TaskTracker::new(),
             code: None,
             seq: 0,
         }
@@ -72,29 +66,16 @@ impl Core {
         self.model.config().size as u32
     }
 
-    /// Takes in a task message.
-    pub fn on_task(&mut self, m: &TaskMsg) -> Result<TaskChange, Dropped> {
-        let change = self.tracker.update(m);
-        if let TaskChange::Started(_, task) = change {
-            self.code = Some(
-                TaskCode::new(task, self.model.device())
-                    .map_err(|e| Dropped::Model(e.to_string()))?,
-            );
-        }
-        Ok(change)
+    /// A new episode's task.
+    pub fn start(&mut self, task: TaskSpec) -> Result<(), Dropped> {
+        let code = TaskCode::new(task, self.model.device());
+        self.code = Some(code.map_err(|e| Dropped::Model(e.to_string()))?);
+        Ok(())
     }
 
-    /// One attention message → latent and reconstruction.
+    /// One attention message of the current episode → latent and reconstruction.
     pub fn on_attention(&mut self, a: &Attention) -> Result<Output, Dropped> {
-        let (Some((episode, _)), Some(code)) = (self.tracker.current(), &self.code) else {
-            return Err(Dropped::NoTask);
-        };
-        if !self.tracker.accepts(&a.header) {
-            return Err(Dropped::OtherEpisode {
-                got: a.header.episode_id,
-                current: episode,
-            });
-        }
+        let code = self.code.as_ref().ok_or(Dropped::NoTask)?;
         let s = self.size();
         if a.masked.shape != [3, s, s] {
             return Err(Dropped::Mismatch(format!(
@@ -110,7 +91,7 @@ impl Core {
             .model
             .vision_step(&input, code)
             .map_err(|e| Dropped::Model(e.to_string()))?;
-        let header = Header::derived(&a.header, SERVICE, self.seq);
+        let header = Header::derived(&a.header, SERVICE.name, self.seq);
         self.seq += 1;
         Ok(Output {
             latent: Latent {
@@ -124,6 +105,58 @@ impl Core {
                 image: Tensor::from_f32(&[3, s, s], &v.reconstruction),
             },
         })
+    }
+}
+
+/// The stage's ports: attention in, latents and reconstructions out.
+pub struct Bus {
+    inputs: Subscriber<Attention>,
+    latents: Publisher<Latent>,
+    recons: Publisher<Reconstruction>,
+}
+
+impl Ports for Bus {
+    type Input = Attention;
+    type Output = Output;
+
+    fn episode(a: &Attention) -> Option<u64> {
+        Some(a.header.episode_id)
+    }
+
+    async fn recv(&mut self) -> Result<Attention, RuntimeError> {
+        self.inputs.recv().await
+    }
+
+    async fn send(&mut self, o: &Output) -> Result<(), RuntimeError> {
+        self.latents.put(&o.latent).await?;
+        self.recons.put(&o.reconstruction).await
+    }
+}
+
+impl Stage for Core {
+    const SERVICE: Service = SERVICE;
+    type Ports = Bus;
+
+    async fn ports(&mut self, node: &Node) -> anyhow::Result<Bus> {
+        Ok(Bus {
+            inputs: node.subscriber(ATTENTION_MAP).await?,
+            latents: node.publisher(VISION_LATENT, Delivery::Reliable).await?,
+            recons: node
+                .publisher(VISION_RECONSTRUCTION, Delivery::Latest)
+                .await?,
+        })
+    }
+
+    fn on_task(&mut self, _: Now, _: u64, task: TaskSpec) -> Result<Option<Output>, Dropped> {
+        self.start(task).map(|()| None)
+    }
+
+    fn on_input(&mut self, _: Now, a: Attention) -> Result<Option<Output>, Dropped> {
+        self.on_attention(&a).map(Some)
+    }
+
+    fn log(&self, viz: &Viz, o: &Output) {
+        log(viz, o, self.size());
     }
 }
 
@@ -153,51 +186,11 @@ fn log(viz: &Viz, o: &Output, s: u32) {
 }
 
 /// Runs the service until `shutdown`.
-pub async fn run(args: Args, mut shutdown: Shutdown) -> anyhow::Result<()> {
+pub async fn run(args: Args, shutdown: Shutdown) -> anyhow::Result<()> {
     let model = checkpoint::load(&args.checkpoint, &candle_core::Device::Cpu)
         .with_context(|| format!("loading the checkpoint {}", args.checkpoint.display()))?;
     tracing::info!(method = %model.config().method, dz = model.config().dz, "checkpoint loaded");
-    let mut core = Core::new(model);
-    let viz = Viz::open(&args.viz, SERVICE)?;
-    let node = Arc::new(Node::open(&args.bus, SERVICE).await?);
-    let inputs = node.subscriber(ATTENTION_MAP).await?;
-    let tasks = node.subscriber(TASK_SPEC).await?;
-    let latents = node.publisher(VISION_LATENT, Delivery::Reliable).await?;
-    let recons = node
-        .publisher(VISION_RECONSTRUCTION, Delivery::Latest)
-        .await?;
-    let health = node
-        .spawn_health(Duration::from_secs(1), shutdown.clone())
-        .await?;
-    let stats = node.stats().clone();
-    let result: anyhow::Result<()> = loop {
-        tokio::select! {
-            () = shutdown.wait() => break Ok(()),
-            t = tasks.recv() => {
-                let t = match t { Ok(t) => t, Err(e) => break Err(e.into()) };
-                match core.on_task(&t) {
-                    Ok(TaskChange::Started(episode, task)) => tracing::info!(episode, %task, "new episode"),
-                    Ok(TaskChange::Same) => {}
-                    Err(d) => d.count(&stats),
-                }
-            }
-            a = inputs.recv() => {
-                let a = match a { Ok(a) => a, Err(e) => break Err(e.into()) };
-                match tokio::task::block_in_place(|| core.on_attention(&a)) {
-                    Ok(o) => {
-                        if let Err(e) = latents.put(&o.latent).await { break Err(e.into()); }
-                        if let Err(e) = recons.put(&o.reconstruction).await { break Err(e.into()); }
-                        log(&viz, &o, core.size());
-                    }
-                    Err(d) => d.count(&stats),
-                }
-            }
-        }
-    };
-    health.abort();
-    viz.flush();
-    node.close_shared().await?;
-    result
+    asor_runtime::serve(Core::new(model), &args.serve, shutdown).await
 }
 
 #[cfg(test)]

@@ -4,24 +4,12 @@ use candle_core::{DType, Device};
 use candle_nn::{VarBuilder, VarMap};
 
 fn model(method: Method) -> AsorModel {
-    let cfg = ModelConfig::tiny(method);
-    let vm = VarMap::new();
-    AsorModel::new(
-        &cfg,
-        VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu),
-        false,
-    )
-    .unwrap()
+    let vb = VarBuilder::from_varmap(&VarMap::new(), DType::F32, &Device::Cpu);
+    AsorModel::new(&ModelConfig::tiny(method), vb, false).unwrap()
 }
 
-fn task(episode: u64) -> TaskMsg {
-    TaskMsg {
-        header: Header {
-            episode_id: episode,
-            ..Header::new("driver")
-        },
-        task: "push the blue ring".parse().unwrap(),
-    }
+fn ring() -> TaskSpec {
+    "push the blue ring".parse().unwrap()
 }
 
 fn attention(episode: u64, s: u32) -> Attention {
@@ -48,7 +36,7 @@ fn latent_and_reconstruction_carry_the_frame() {
             c.on_attention(&attention(1, s)),
             Err(Dropped::NoTask)
         ));
-        c.on_task(&task(1)).unwrap();
+        c.start(ring()).unwrap();
         let o = c.on_attention(&attention(1, s)).unwrap();
         let dz = ModelConfig::tiny(method).dz;
         assert_eq!(o.latent.z.len(), dz);
@@ -61,10 +49,6 @@ fn latent_and_reconstruction_carry_the_frame() {
         // Deterministic: the same input gives the same latent.
         let again = c.on_attention(&attention(1, s)).unwrap();
         assert_eq!(again.latent.mean, o.latent.mean);
-        assert!(matches!(
-            c.on_attention(&attention(2, s)),
-            Err(Dropped::OtherEpisode { .. })
-        ));
     }
 }
 
@@ -72,7 +56,7 @@ fn latent_and_reconstruction_carry_the_frame() {
 fn a_masked_frame_of_the_wrong_shape_is_dropped() {
     let mut c = Core::new(model(Method::AsorEa));
     let s = c.size();
-    c.on_task(&task(1)).unwrap();
+    c.start(ring()).unwrap();
     let mut a = attention(1, s);
     a.masked = Tensor::from_f32(&[3, s / 2, s / 2], &vec![0.0; (3 * s * s / 4) as usize]);
     assert!(matches!(c.on_attention(&a), Err(Dropped::Mismatch(_))));

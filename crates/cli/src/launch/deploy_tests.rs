@@ -3,7 +3,7 @@
 //! units with a small INI check. A file of another kind fails the test, so
 //! nothing lands there unchecked.
 
-use super::profile::{Bin, Profile, SERVICE_BINS};
+use super::profile::{Bin, Profile, service_bins};
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
@@ -120,7 +120,7 @@ fn check_unit(path: &Path, text: &str) -> Result<(), String> {
         .and_then(|n| n.to_str())
         .unwrap_or_default()
         .to_owned();
-    let known: Vec<&str> = SERVICE_BINS.iter().map(|(b, _)| *b).collect();
+    let known: Vec<&str> = service_bins().collect();
     if !known.contains(&name.as_str()) && name != "asor" {
         return Err(format!("ExecStart runs {name:?}, not an asor binary"));
     }
@@ -139,7 +139,7 @@ fn every_deploy_file_parses() {
     let mut all = Vec::new();
     files(&root().join("deploy"), &mut all);
     all.sort();
-    let known: BTreeSet<String> = SERVICE_BINS.iter().map(|(b, _)| (*b).to_owned()).collect();
+    let known: BTreeSet<String> = service_bins().map(str::to_owned).collect();
     let workspace = workspace_service_bins();
     let mut failures = Vec::new();
     let mut profiles = 0;

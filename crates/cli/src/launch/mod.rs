@@ -597,7 +597,7 @@ async fn supervise(
             },
             s = alive_sub.recv_async() => {
                 let Ok(s) = s else { break Err(anyhow::anyhow!("liveliness subscriber closed")) };
-                let Some(name) = status::service_of_alive_key(s.key_expr().as_str()) else { continue };
+                let Some(name) = asor_proto::keys::service_of_alive(s.key_expr().as_str()) else { continue };
                 let name = name.to_owned();
                 let idx = index_of.get(name.as_str()).copied();
                 match s.kind() {
@@ -863,7 +863,7 @@ pub fn status_cmd(a: StatusArgs) -> Result<()> {
         let mut alive = BTreeSet::new();
         while let Ok(r) = replies.recv_async().await {
             if let Ok(s) = r.result()
-                && let Some(name) = status::service_of_alive_key(s.key_expr().as_str())
+                && let Some(name) = asor_proto::keys::service_of_alive(s.key_expr().as_str())
                 && name != me
                 && !name.starts_with("down-")
                 && !name.starts_with("status-")

@@ -29,27 +29,19 @@
 //! `router_connect` on the other). Peers would gossip their loopback
 //! addresses to the other host, so a linked router needs client services.
 
-use asor_proto::keys::Name;
+use asor_proto::keys::{self, Name};
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
 
-/// The pipeline's binaries and the service names they join the bus as.
-pub const SERVICE_BINS: [(&str, &str); 7] = [
-    ("asor-sim", "sim"),
-    ("asor-camera", "camera"),
-    ("asor-augmentor", "augmentor"),
-    ("asor-attention", "attention"),
-    ("asor-vision", "vision"),
-    ("asor-motor", "motor"),
-    ("asor-arm-bridge", "arm"),
-];
-
-/// The service name a pipeline binary joins the bus as.
+/// The service name a pipeline binary joins the bus as (from
+/// [`asor_proto::keys::SERVICES`], where each service's names are defined).
 pub fn service_of_bin(bin: &str) -> Option<&'static str> {
-    SERVICE_BINS
-        .iter()
-        .find(|(b, _)| *b == bin)
-        .map(|(_, s)| *s)
+    keys::SERVICES.iter().find(|s| s.bin == bin).map(|s| s.name)
+}
+
+/// The pipeline's binaries.
+pub fn service_bins() -> impl Iterator<Item = &'static str> {
+    keys::SERVICES.iter().map(|s| s.bin)
 }
 
 /// Why a profile was refused.
@@ -360,7 +352,7 @@ impl Profile {
                         )));
                     }
                     None => {
-                        let known: Vec<&str> = SERVICE_BINS.iter().map(|(b, _)| *b).collect();
+                        let known: Vec<&str> = service_bins().collect();
                         return Err(invalid(format!(
                             "service `{name}`: unknown bin {:?} (known: {}; or give a path with a `/`)",
                             s.bin,

@@ -4,16 +4,6 @@ use asor_proto::Health;
 use std::collections::{BTreeMap, BTreeSet};
 use std::fmt::Write;
 
-/// The service chunk of a liveliness key `asor/@v1/{robot}/{service}/alive`.
-pub fn service_of_alive_key(key: &str) -> Option<&str> {
-    let rest = key
-        .strip_prefix(asor_proto::keys::PREFIX)?
-        .strip_prefix('/')?;
-    let mut parts = rest.split('/');
-    let (_robot, service, alive) = (parts.next()?, parts.next()?, parts.next()?);
-    (alive == "alive" && parts.next().is_none()).then_some(service)
-}
-
 /// The status table: one row per service that is alive or reported health.
 pub fn table(alive: &BTreeSet<String>, health: &BTreeMap<String, Health>) -> String {
     let names: BTreeSet<&String> = alive.iter().chain(health.keys()).collect();
@@ -60,17 +50,6 @@ pub fn table(alive: &BTreeSet<String>, health: &BTreeMap<String, Health>) -> Str
 mod tests {
     use super::*;
     use asor_proto::{Counters, Header};
-
-    #[test]
-    fn parses_liveliness_keys() {
-        assert_eq!(
-            service_of_alive_key("asor/@v1/al5d/motor/alive"),
-            Some("motor")
-        );
-        assert_eq!(service_of_alive_key("asor/@v1/al5d/motor/health"), None);
-        assert_eq!(service_of_alive_key("asor/@v1/al5d/motor/alive/x"), None);
-        assert_eq!(service_of_alive_key("other/al5d/motor/alive"), None);
-    }
 
     #[test]
     fn table_rows_for_alive_and_reporting_services() {

@@ -226,7 +226,7 @@ impl Bus {
         let ours_tx = tx
             .publisher(asor_proto::keys::CAMERA_FRAME, Delivery::Reliable)
             .await?;
-        let raw_key = KeyExpr::try_from("asor/@v1/bench/raw/frame".to_owned())?;
+        let raw_key = KeyExpr::try_from(asor_proto::keys::bench_raw(tx.robot(), "frame"))?;
         let raw_rx = Arc::new(rx.session().declare_subscriber(raw_key.clone()).await?);
         let bus = Bus {
             ours_tx,

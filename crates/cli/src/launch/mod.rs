@@ -23,7 +23,7 @@ use asor_proto::{Header, TaskMsg, TaskSpec};
 use asor_runtime::{Delivery, Mode, Node, RuntimeConfig, Shutdown, VizTarget};
 use children::{ChildHandle, Exited};
 use clap::ValueEnum;
-use profile::{CommonFlags, Profile};
+use profile::{CommonFlags, Profile, ServiceSpec};
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -388,23 +388,24 @@ pub async fn up(args: UpArgs, mut shutdown: Shutdown) -> Result<Option<PathBuf>>
         rerun: rerun.clone(),
         image_every: args.image_every,
     };
-    let plan: Vec<(PathBuf, Vec<String>, PathBuf)> = profile
+    let mut children: Vec<Child<'_>> = profile
         .services
         .iter()
-        .map(|s| {
-            (
-                s.bin.program(&bins),
-                profile::child_args(&common, s),
-                logs.join(format!("{}.log", s.name)),
-            )
+        .map(|s| Child {
+            program: s.bin.program(&bins),
+            argv: profile::child_args(&common, s),
+            log: logs.join(format!("{}.log", s.name)),
+            spec: s,
+            handle: None,
+            generation: 0,
         })
         .collect();
-    for (s, (program, _, _)) in profile.services.iter().zip(&plan) {
-        if !program.is_file() {
+    for c in &children {
+        if !c.program.is_file() {
             bail!(
                 "service `{}`: {} not found (build the services: cargo build --release --workspace)",
-                s.name,
-                program.display()
+                c.spec.name,
+                c.program.display()
             );
         }
     }
@@ -412,7 +413,7 @@ pub async fn up(args: UpArgs, mut shutdown: Shutdown) -> Result<Option<PathBuf>>
     let result = supervise(
         &node,
         &profile,
-        &plan,
+        &mut children,
         task.map(|t| {
             (
                 t,
@@ -483,10 +484,94 @@ struct Outcome {
 
 type DriverResult = Result<(Vec<driver::EpisodeRow>, Vec<u64>)>;
 
+/// One child of the launcher: its command line, its log, and its current start.
+struct Child<'p> {
+    spec: &'p ServiceSpec,
+    program: PathBuf,
+    argv: Vec<String>,
+    log: PathBuf,
+    handle: Option<ChildHandle>,
+    /// Which start is the current one (1 for the first).
+    generation: u32,
+}
+
+impl Child<'_> {
+    /// Starts the child again (service `index` of the profile).
+    fn spawn(&mut self, index: usize, exits: &mpsc::UnboundedSender<Exited>) -> Result<()> {
+        self.generation += 1;
+        let h = children::spawn(
+            index,
+            self.generation,
+            &self.program,
+            &self.argv,
+            &self.log,
+            exits.clone(),
+        )
+        .map_err(|e| anyhow::anyhow!("starting {}: {e}", self.program.display()))?;
+        tracing::info!(service = %self.spec.name, pid = h.pid, start = self.generation, "started");
+        self.handle = Some(h);
+        Ok(())
+    }
+
+    /// Takes in an exit; whether it was the current start's (an older
+    /// start's exit changes nothing).
+    fn exited(&mut self, e: &Exited) -> bool {
+        let current = e.generation == self.generation;
+        if current {
+            self.handle = None;
+        }
+        current
+    }
+
+    /// An error for a child that failed to start, with its log's tail.
+    fn startup_error(&self, why: &str) -> anyhow::Error {
+        anyhow::anyhow!(
+            "service `{}` {why}; its log {} ends:\n{}",
+            self.spec.name,
+            self.log.display(),
+            children::log_tail(&self.log, 15)
+        )
+    }
+}
+
+/// Stops the children in `order`: SIGTERM, then SIGKILL after [`STOP_GRACE`].
+async fn stop_all(
+    kids: &mut [Child<'_>],
+    order: Vec<usize>,
+    exits: &mut mpsc::UnboundedReceiver<Exited>,
+) {
+    for i in order {
+        let Some(h) = kids[i].handle.take() else {
+            continue;
+        };
+        h.terminate();
+        let generation = h.generation;
+        if wait_exit(exits, i, generation, STOP_GRACE, kids).await {
+            tracing::info!(service = %kids[i].spec.name, "stopped");
+            continue;
+        }
+        tracing::warn!(service = %kids[i].spec.name, "did not stop within {} s; killing it", STOP_GRACE.as_secs());
+        h.kill();
+        wait_exit(exits, i, generation, Duration::from_secs(2), kids).await;
+    }
+}
+
+/// The episode driver's state as the supervisor sees it.
+enum Drive {
+    /// The services are not all up yet.
+    Waiting,
+    /// Episodes run.
+    Running(tokio::task::JoinHandle<DriverResult>),
+    /// No episodes were asked for: supervise until stopped.
+    Supervising,
+    /// The episodes are done.
+    Done((Vec<driver::EpisodeRow>, Vec<u64>)),
+}
+
 async fn supervise(
     node: &Arc<Node>,
     profile: &Profile,
-    plan: &[(PathBuf, Vec<String>, PathBuf)],
+    kids: &mut [Child<'_>],
     episodes: Option<(TaskSpec, u64, f64)>,
     shutdown: &mut Shutdown,
 ) -> Result<Outcome> {
@@ -500,25 +585,16 @@ async fn supervise(
         .map_err(|e| anyhow::anyhow!("liveliness subscriber: {e}"))?;
     let down = node.raw_subscriber(keys::launcher_down(robot)).await?;
     let (exit_tx, mut exit_rx) = mpsc::unbounded_channel::<Exited>();
-    let mut sv = Supervisor::new(
-        profile
-            .services
-            .iter()
-            .map(|s| (s.restart, s.ready_timeout)),
-    );
-    let mut handles: Vec<Option<ChildHandle>> = profile.services.iter().map(|_| None).collect();
-    let mut generations = vec![0u32; profile.services.len()];
+    let mut sv = Supervisor::new(kids.iter().map(|c| (c.spec.restart, c.spec.ready_timeout)));
     let mut alive: BTreeSet<String> = BTreeSet::new();
-    let index_of: BTreeMap<&str, usize> = profile
-        .services
+    let index_of: BTreeMap<String, usize> = kids
         .iter()
         .enumerate()
-        .map(|(i, s)| (s.name.as_str(), i))
+        .map(|(i, c)| (c.spec.name.to_string(), i))
         .collect();
     let t0 = Instant::now();
-    let mut driver_task: Option<tokio::task::JoinHandle<DriverResult>> = None;
+    let mut drive = Drive::Waiting;
     let (driver_stop, driver_shutdown) = asor_runtime::shutdown();
-    let mut episode_result = None;
 
     let why: Result<Stopped> = loop {
         let now = Instant::now();
@@ -526,33 +602,23 @@ async fn supervise(
         for action in sv.poll(now) {
             match action {
                 Action::Spawn(i) => {
-                    let s = &profile.services[i];
-                    if !sv.started_up() && alive.contains(s.name.as_str()) {
+                    let name = &kids[i].spec.name;
+                    if !sv.started_up() && alive.contains(name.as_str()) {
                         failed = Some(anyhow::anyhow!(
-                            "a `{}` of robot {robot} is already on the bus (another launcher, or a leftover process?)",
-                            s.name
+                            "a `{name}` of robot {robot} is already on the bus (another launcher, or a leftover process?)"
                         ));
                         break;
                     }
-                    let (program, argv, log) = &plan[i];
-                    generations[i] += 1;
-                    match children::spawn(i, generations[i], program, argv, log, exit_tx.clone()) {
-                        Ok(h) => {
-                            tracing::info!(service = %s.name, pid = h.pid, start = generations[i], "started");
-                            handles[i] = Some(h);
-                            sv.spawned(i, now);
-                        }
-                        Err(e) => {
-                            failed = Some(anyhow::anyhow!("starting {}: {e}", program.display()));
-                            break;
-                        }
+                    if let Err(e) = kids[i].spawn(i, &exit_tx) {
+                        failed = Some(e);
+                        break;
                     }
+                    sv.spawned(i, now);
                 }
                 Action::Fail(i, f) => {
-                    let s = &profile.services[i];
                     let supervisor::Failure::ReadyTimeout(d) = f;
                     let why = format!("was not alive within {:.0} s", d.as_secs_f64());
-                    failed = Some(startup_error(&s.name, &why, &plan[i].2));
+                    failed = Some(kids[i].startup_error(&why));
                     break;
                 }
             }
@@ -560,32 +626,30 @@ async fn supervise(
         if let Some(e) = failed {
             break Err(e);
         }
-        if sv.started_up() && driver_task.is_none() && episode_result.is_none() {
+        if sv.started_up() && matches!(drive, Drive::Waiting) {
             println!(
                 "{} services alive in {:.1} s",
-                profile.services.len(),
+                kids.len(),
                 t0.elapsed().as_secs_f64()
             );
-            match episodes {
-                Some((task, n, max_s)) => {
-                    driver_task = Some(tokio::spawn(drive(
-                        Arc::clone(node),
-                        task,
-                        n,
-                        max_s,
-                        driver_shutdown.clone(),
-                    )));
-                }
+            drive = match episodes {
+                Some((task, n, max_s)) => Drive::Running(tokio::spawn(drive_episodes(
+                    Arc::clone(node),
+                    task,
+                    n,
+                    max_s,
+                    driver_shutdown.clone(),
+                ))),
                 None => {
                     println!("supervising; stop with Ctrl-C or `asor down --robot {robot}`");
-                    // No driver: mark it as never coming.
-                    episode_result = Some(None);
+                    Drive::Supervising
                 }
-            }
+            };
         }
         let deadline = sv
             .next_deadline()
             .unwrap_or_else(|| now + Duration::from_secs(3600));
+        let running = matches!(drive, Drive::Running(_));
         tokio::select! {
             () = shutdown.wait() => break Ok(Stopped::Signal),
             r = down.recv() => match r {
@@ -597,12 +661,12 @@ async fn supervise(
             },
             s = alive_sub.recv_async() => {
                 let Ok(s) = s else { break Err(anyhow::anyhow!("liveliness subscriber closed")) };
-                let Some(name) = asor_proto::keys::service_of_alive(s.key_expr().as_str()) else { continue };
+                let Some(name) = keys::service_of_alive(s.key_expr().as_str()) else { continue };
                 let name = name.to_owned();
-                let idx = index_of.get(name.as_str()).copied();
+                let idx = index_of.get(&name).copied();
                 match s.kind() {
                     SampleKind::Put => {
-                        if let Some(i) = idx && handles[i].is_some() {
+                        if let Some(i) = idx && kids[i].handle.is_some() {
                             if sv.started_up() {
                                 tracing::info!(service = %name, "alive again");
                             } else {
@@ -622,30 +686,32 @@ async fn supervise(
             }
             e = exit_rx.recv() => {
                 let Some(e) = e else { continue };
-                if generations[e.index] != e.generation { continue }
-                handles[e.index] = None;
-                let s = &profile.services[e.index];
+                let kid = &mut kids[e.index];
+                if !kid.exited(&e) { continue }
                 let status = e.status.map_or("unknown status".to_owned(), |s| s.to_string());
+                let (name, log) = (&kid.spec.name, kid.log.display());
                 match sv.exited(e.index, Instant::now()) {
                     Exit::Restart { after, attempt } => tracing::warn!(
-                        service = %s.name, %status, restart = attempt,
-                        in_s = after.as_secs_f64(),
-                        log = %plan[e.index].2.display(),
-                        "exited; restarting"
+                        service = %name, %status, restart = attempt,
+                        in_s = after.as_secs_f64(), %log, "exited; restarting"
                     ),
                     Exit::StayDown => tracing::warn!(
-                        service = %s.name, %status, log = %plan[e.index].2.display(),
+                        service = %name, %status, %log,
                         "exited; not restarted (restart: false)"
                     ),
-                    Exit::Fail => break Err(startup_error(&s.name, &format!("exited during start-up ({status})"), &plan[e.index].2)),
+                    Exit::Fail => break Err(kid.startup_error(&format!("exited during start-up ({status})"))),
                     Exit::Stopping => {}
                 }
             }
-            r = async { driver_task.as_mut().expect("guarded").await }, if driver_task.is_some() => {
-                driver_task = None;
+            r = async {
+                match &mut drive {
+                    Drive::Running(t) => t.await,
+                    _ => unreachable!("guarded by `running`"),
+                }
+            }, if running => {
                 match r {
                     Ok(Ok(v)) => {
-                        episode_result = Some(Some(v));
+                        drive = Drive::Done(v);
                         break Ok(Stopped::EpisodesDone);
                     }
                     Ok(Err(e)) => break Err(e.context("episode driver")),
@@ -658,58 +724,40 @@ async fn supervise(
 
     // Stop: the driver first, then the services, last started first.
     driver_stop.fire();
-    if let Some(t) = driver_task.take()
-        && let Ok(Ok(v)) = t.await
-    {
-        episode_result = Some(Some(v));
-    }
-    for i in sv.stop() {
-        let Some(h) = handles[i].take() else { continue };
-        let name = &profile.services[i].name;
-        h.terminate();
-        let generation = h.generation;
-        let exited = wait_exit(&mut exit_rx, i, generation, STOP_GRACE, &mut handles).await;
-        if !exited {
-            tracing::warn!(service = %name, "did not stop within {} s; killing it", STOP_GRACE.as_secs());
-            h.kill();
-            wait_exit(
-                &mut exit_rx,
-                i,
-                generation,
-                Duration::from_secs(2),
-                &mut handles,
-            )
-            .await;
-        } else {
-            tracing::info!(service = %name, "stopped");
-        }
-    }
+    let drive = match drive {
+        Drive::Running(t) => match t.await {
+            Ok(Ok(v)) => Drive::Done(v),
+            _ => Drive::Waiting,
+        },
+        d => d,
+    };
+    stop_all(kids, sv.stop(), &mut exit_rx).await;
     let why = why?;
     Ok(Outcome {
         why,
-        episodes: episode_result.flatten(),
+        episodes: match drive {
+            Drive::Done(v) => Some(v),
+            _ => None,
+        },
     })
 }
 
-/// Waits up to `t` for the exit of start `generation` of service `i`; other exits
-/// that arrive meanwhile clear their handles.
+/// Waits up to `t` for the exit of start `generation` of child `i`; other
+/// exits that arrive meanwhile are taken in by their children.
 async fn wait_exit(
     rx: &mut mpsc::UnboundedReceiver<Exited>,
     i: usize,
     generation: u32,
     t: Duration,
-    handles: &mut [Option<ChildHandle>],
+    kids: &mut [Child<'_>],
 ) -> bool {
     let deadline = tokio::time::Instant::now() + t;
     loop {
         match tokio::time::timeout_at(deadline, rx.recv()).await {
             Ok(Some(e)) if e.index == i && e.generation == generation => return true,
             Ok(Some(e)) => {
-                if handles[e.index]
-                    .as_ref()
-                    .is_some_and(|h| h.generation == e.generation)
-                {
-                    handles[e.index] = None;
+                if let Some(k) = kids.get_mut(e.index) {
+                    k.exited(&e);
                 }
             }
             Ok(None) | Err(_) => return false,
@@ -717,17 +765,9 @@ async fn wait_exit(
     }
 }
 
-fn startup_error(name: &Name, why: &str, log: &Path) -> anyhow::Error {
-    anyhow::anyhow!(
-        "service `{name}` {why}; its log {} ends:\n{}",
-        log.display(),
-        children::log_tail(log, 15)
-    )
-}
-
 /// The episode driver: episodes 1..=n of `task`, the simulator's reports and
 /// every executed command's latency.
-async fn drive(
+async fn drive_episodes(
     node: Arc<Node>,
     task: TaskSpec,
     n: u64,

@@ -9,4 +9,5 @@ mod learn;
 mod pipeline;
 mod premise;
 mod rrd;
+mod tidy;
 mod twohost;

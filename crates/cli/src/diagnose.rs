@@ -209,7 +209,14 @@ fn argmax(v: &[f32]) -> usize {
         .map_or(0, |(i, _)| i)
 }
 
-fn look(model: &AsorModel, images: &[&RgbImage], tasks: &[TaskSpec]) -> Result<Seen> {
+/// `masked_cls`: the attention classifier reads the masked frame (as the
+/// run trained it, `--att-classify-masked`).
+fn look(
+    model: &AsorModel,
+    masked_cls: bool,
+    images: &[&RgbImage],
+    tasks: &[TaskSpec],
+) -> Result<Seen> {
     let cfg = model.config();
     let s = cfg.size;
     let dev = model.device().clone();
@@ -235,8 +242,12 @@ fn look(model: &AsorModel, images: &[&RgbImage], tasks: &[TaskSpec]) -> Result<S
                 let a = cfg.att_side();
                 let up = resize(&att.mask.reshape((n, a, a))?, s, s)?;
                 let up: Vec<Vec<f32>> = up.reshape((n, s * s))?.to_vec2()?;
-                let sh: Vec<Vec<f32>> = att.shape_logits.to_vec2()?;
-                let co: Vec<Vec<f32>> = att.colour_logits.to_vec2()?;
+                let (sh, co) = match (&model.attention, masked_cls) {
+                    (Some(net), true) => net.classify_masked(&masked, &att.mask, Mode::Eval)?,
+                    _ => (att.shape_logits.clone(), att.colour_logits.clone()),
+                };
+                let sh: Vec<Vec<f32>> = sh.to_vec2()?;
+                let co: Vec<Vec<f32>> = co.to_vec2()?;
                 if let Some(m) = seen.masks.as_mut() {
                     m.extend(up);
                 }
@@ -407,7 +418,7 @@ fn motor_nll(model: &AsorModel, plan: &DiagnosePlan, size: u32) -> Result<MotorF
                 continue;
             }
             let refs: Vec<&RgbImage> = images.iter().collect();
-            let seen = look(model, &refs, &vec![*task; refs.len()])?;
+            let seen = look(model, false, &refs, &vec![*task; refs.len()])?;
             let (_, t17) = task_tensors(&[*task], &dev)?;
             let mut state = model.motor.zero_state(1, &dev)?;
             let mut r = 0;
@@ -464,10 +475,25 @@ fn log_seen(
 
 /// Measures the checkpoint in `ck` (cut-outs for pasted clutter from
 /// `data/cutouts`), writes `out/diagnose.json` and `out/diagnose.rrd`.
+/// Whether the run's plan (`trainer.json` beside the weights, if any) had
+/// the attention classifier read the masked frame.
+fn trained_on_masked_frames(ck: &Path) -> bool {
+    [
+        ck.join("trainer.json"),
+        ck.join("checkpoint").join("trainer.json"),
+    ]
+    .iter()
+    .find_map(|p| fs::read_to_string(p).ok())
+    .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+    .and_then(|v| v["plan"]["att_classify_masked"].as_bool())
+    .unwrap_or(false)
+}
+
 pub fn diagnose(ck: &Path, data: &Path, out: &Path, plan: &DiagnosePlan) -> Result<Diagnosis> {
     let model =
         checkpoint::load(ck, &Device::Cpu).with_context(|| format!("loading {}", ck.display()))?;
     let cfg = model.config().clone();
+    let masked_cls = trained_on_masked_frames(ck);
     let size = cfg.size as u32;
     let s = cfg.size;
     let cutouts = CutoutLibrary::open(data.join("cutouts"))
@@ -489,6 +515,7 @@ pub fn diagnose(ck: &Path, data: &Path, out: &Path, plan: &DiagnosePlan) -> Resu
     }
     let rc_seen = look(
         &model,
+        masked_cls,
         &rc.iter().map(|s| &s.rgb).collect::<Vec<_>>(),
         &rc.iter().map(|s| s.task).collect::<Vec<_>>(),
     )?;
@@ -513,16 +540,19 @@ pub fn diagnose(ck: &Path, data: &Path, out: &Path, plan: &DiagnosePlan) -> Resu
     let tasks: Vec<TaskSpec> = pairs.iter().map(|p| p.clean.task).collect();
     let clean = look(
         &model,
+        masked_cls,
         &pairs.iter().map(|p| &p.clean.rgb).collect::<Vec<_>>(),
         &tasks,
     )?;
     let rendered = look(
         &model,
+        masked_cls,
         &pairs.iter().map(|p| &p.rendered.rgb).collect::<Vec<_>>(),
         &tasks,
     )?;
     let pasted = look(
         &model,
+        masked_cls,
         &pairs.iter().map(|p| &p.pasted).collect::<Vec<_>>(),
         &tasks,
     )?;

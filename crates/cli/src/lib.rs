@@ -213,6 +213,10 @@ struct TrainArgs {
     /// here" (closes the attention network's shortcut through a fixed background).
     #[arg(long)]
     att_negatives: bool,
+    /// The attention classifier reads the masked frame (a second pass of
+    /// its trunk), so it sees only what the mask lets through.
+    #[arg(long)]
+    att_classify_masked: bool,
 }
 
 /// `asor eval`.
@@ -547,6 +551,7 @@ fn train_cmd(a: TrainArgs) -> Result<()> {
             p.att_pretrain = a.att_pretrain;
             p.att_seqs = a.att_seqs;
             p.att_negatives = a.att_negatives;
+            p.att_classify_masked = a.att_classify_masked;
             Some(p)
         }
         // A resume without --data keeps the run's settings; only the step

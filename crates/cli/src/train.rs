@@ -94,6 +94,9 @@ pub struct TrainPlan {
     /// ([`LossOptions::att_negatives`]).
     #[serde(default)]
     pub att_negatives: bool,
+    /// Classify the masked frame ([`LossOptions::att_classify_masked`]).
+    #[serde(default)]
+    pub att_classify_masked: bool,
 }
 
 fn default_motor_batch() -> usize {
@@ -115,6 +118,7 @@ impl TrainPlan {
             mask_grad: self.mask_grad,
             cut_rec_att: self.cut_rec_att,
             att_negatives: self.att_negatives,
+            att_classify_masked: self.att_classify_masked,
         }
     }
 }
@@ -970,5 +974,6 @@ pub fn default_plan(method: Method, preset: &str, data: &Path) -> Result<TrainPl
         att_pretrain: 0,
         att_seqs: 0,
         att_negatives: false,
+        att_classify_masked: false,
     })
 }

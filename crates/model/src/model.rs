@@ -197,6 +197,10 @@ pub struct LossOptions {
     /// code alone and the classifier read the task back from where it is.
     #[serde(default)]
     pub att_negatives: bool,
+    /// Classify the masked frame (a second pass of the attention trunk)
+    /// instead of the full frame's features under the mask.
+    #[serde(default)]
+    pub att_classify_masked: bool,
 }
 
 impl Default for LossOptions {
@@ -208,6 +212,7 @@ impl Default for LossOptions {
             mask_grad: MaskGrad::Exact,
             cut_rec_att: false,
             att_negatives: false,
+            att_classify_masked: false,
         }
     }
 }
@@ -478,6 +483,7 @@ impl AsorModel {
 
         let mut rec_att_cut = None;
         if let (Some(att), Some(masked)) = (&v.attention, &v.masked) {
+            let att = &self.classified(att, masked, opts)?;
             let mut at = attention_terms(cfg, att, masked, &kinds, n, &shape_all, &colour_all)?;
             if opts.att_negatives {
                 at.add_negatives(self.negatives(b, &x_all, &kinds, n, opts)?)?;
@@ -558,6 +564,7 @@ impl AsorModel {
         let a = cfg.att_side();
         let up = resize(&out.mask.reshape((ns * n, a, a))?, s, s)?.unsqueeze(1)?;
         let masked = x_all.broadcast_mul(&up)?;
+        let out = self.classified(&out, &masked, opts)?;
         let at = attention_terms(
             cfg,
             &out,
@@ -580,6 +587,28 @@ impl AsorModel {
             dis: Tensor::zeros((), DType::F32, &self.device)?,
             terms,
         }))
+    }
+
+    /// `out` with the classifier's logits taken from the masked frames
+    /// when the options say so ([`LossOptions::att_classify_masked`]).
+    fn classified(
+        &self,
+        out: &AttentionOut,
+        masked: &Tensor,
+        opts: &LossOptions,
+    ) -> Result<AttentionOut> {
+        let Some(att) = &self.attention else {
+            candle_core::bail!("no attention network");
+        };
+        if !opts.att_classify_masked {
+            return Ok(out.clone());
+        }
+        let (shape_logits, colour_logits) = att.classify_masked(masked, &out.mask, Mode::Train)?;
+        Ok(AttentionOut {
+            mask: out.mask.clone(),
+            shape_logits,
+            colour_logits,
+        })
     }
 
     /// The classification loss of the clean frames (O_D, O_EA) under the
@@ -609,6 +638,14 @@ impl AsorModel {
         let x = Tensor::cat(&clean, 0)?;
         let codes = Tensor::cat(&vec![&b.negative13; clean.len()], 0)?;
         let out = att.fwd_with(&x, &codes, Mode::Train, opts.mask_grad)?;
+        let out = if opts.att_classify_masked {
+            let a = self.cfg.att_side();
+            let s = self.cfg.size;
+            let up = resize(&out.mask.reshape((m, a, a))?, s, s)?.unsqueeze(1)?;
+            self.classified(&out, &x.broadcast_mul(&up)?, opts)?
+        } else {
+            out
+        };
         let none = Tensor::zeros(m, DType::U32, &self.device)?;
         let cls = ((cross_entropy(&out.shape_logits, &none)?
             + cross_entropy(&out.colour_logits, &none)?)?

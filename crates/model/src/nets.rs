@@ -109,6 +109,7 @@ impl Trunk {
 }
 
 /// What the attention network returns.
+#[derive(Clone)]
 pub struct AttentionOut {
     /// The near-binary attention map `[n, a·a]` in [0, 1].
     pub mask: Tensor,
@@ -199,7 +200,7 @@ impl Attention {
         grad: MaskGrad,
     ) -> Result<AttentionOut> {
         let h4 = self.dc4.fwd(&self.trunk.fwd(x, None, mode)?, mode)?;
-        let (n, c4, a, _) = h4.dims4()?;
+        let (n, _, a, _) = h4.dims4()?;
         let f = self.v0_bn.fwd(&self.v0.fwd(&h4)?, mode, Some(SLOPE))?;
         let f = self.v1_bn.fwd(&self.v1.fwd(&f)?, mode, Some(SLOPE))?;
         let f3 = self.v2.fwd(&f)?;
@@ -216,6 +217,17 @@ impl Attention {
             // everywhere, so a closed (or clipped) cell can still open.
             MaskGrad::StraightThrough => (hard.detach() + (&p - p.detach())?)?,
         };
+        let (shape_logits, colour_logits) = self.pooled_logits(&h4, &mask, mode)?;
+        Ok(AttentionOut {
+            mask,
+            shape_logits,
+            colour_logits,
+        })
+    }
+
+    /// The classifier on the features `h4` `[n, c, a, a]` pooled under `mask` `[n, a·a]`.
+    fn pooled_logits(&self, h4: &Tensor, mask: &Tensor, mode: Mode) -> Result<(Tensor, Tensor)> {
+        let (n, c4, a, _) = h4.dims4()?;
         let feat = h4
             .reshape((n, c4, a * a))?
             .matmul(&mask.unsqueeze(2)?)?
@@ -225,11 +237,22 @@ impl Attention {
             mode,
             None,
         )?;
-        Ok(AttentionOut {
-            mask,
-            shape_logits: self.fc5.fwd(&c)?,
-            colour_logits: self.fc6.fwd(&c)?,
-        })
+        Ok((self.fc5.fwd(&c)?, self.fc6.fwd(&c)?))
+    }
+
+    /// Classifier logits from the *masked frame* `[n, 3, s, s]` (a second
+    /// pass of the same trunk), pooled under `mask`: the classifier sees only
+    /// the pixels the mask lets through, so it cannot name an object the
+    /// mask hides (with the full frame's features, every cell's receptive
+    /// field covers the whole 64² image).
+    pub fn classify_masked(
+        &self,
+        masked: &Tensor,
+        mask: &Tensor,
+        mode: Mode,
+    ) -> Result<(Tensor, Tensor)> {
+        let h4 = self.dc4.fwd(&self.trunk.fwd(masked, None, mode)?, mode)?;
+        self.pooled_logits(&h4, mask, mode)
     }
 }
 

@@ -511,6 +511,7 @@ fn the_attention_losses_are_the_joint_losses_attention_terms_and_train_only_it()
         mask_grad: MaskGrad::StraightThrough,
         cut_rec_att: true,
         att_negatives: false,
+        att_classify_masked: false,
     };
     let joint = model.losses(&b, &o).unwrap().scalars().unwrap();
     let alone = model.attention_losses(&b, &o).unwrap().unwrap();
@@ -613,4 +614,50 @@ fn negatives_join_the_classification_mean_and_train_the_attention() {
         let got = get(&on, "att_class").unwrap();
         assert!((got - want).abs() < 1e-5, "joint {joint}: {got} vs {want}");
     }
+}
+
+#[test]
+fn the_masked_frame_classifier_cannot_see_what_the_mask_hides() {
+    let dev = Device::Cpu;
+    let cfg = ModelConfig::tiny(Method::AsorEa);
+    let (vm, model) = checkpoint::trainable(&cfg, None, &dev).unwrap();
+    seed_weights(&vm, 15);
+    let att = model.attention.as_ref().unwrap();
+    let (s, a) = (cfg.size, cfg.att_side());
+    let n = 2;
+    // A mask open on the top-left quarter of the cells only.
+    let mut m = vec![0f32; n * a * a];
+    for i in 0..n {
+        for y in 0..a / 2 {
+            for x in 0..a / 2 {
+                m[i * a * a + y * a + x] = 1.0;
+            }
+        }
+    }
+    let mask = Tensor::from_vec(m, (n, a * a), &dev).unwrap();
+    let up = layers::resize(&mask.reshape((n, a, a)).unwrap(), s, s)
+        .unwrap()
+        .unsqueeze(1)
+        .unwrap();
+    let x1 = Tensor::from_vec(blobs(n, s, 1), (n, 3, s, s), &dev).unwrap();
+    let x2 = Tensor::from_vec(blobs(n, s, 2), (n, 3, s, s), &dev).unwrap();
+    // Same pixels inside the mask, other pixels outside it.
+    let inside = up.broadcast_as(x1.shape()).unwrap();
+    let keep = inside.gt(0.0f32).unwrap();
+    let x2 = keep.where_cond(&x1, &x2).unwrap();
+    let logits = |x: &Tensor| {
+        let masked = x.broadcast_mul(&up).unwrap();
+        let (sh, co) = att.classify_masked(&masked, &mask, Mode::Eval).unwrap();
+        let mut v: Vec<f32> = sh.flatten_all().unwrap().to_vec1().unwrap();
+        v.extend(co.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+        v
+    };
+    let (l1, l2) = (logits(&x1), logits(&x2));
+    // Bit for bit: the masked frames are the same tensors.
+    assert_eq!(l1, l2);
+    // Other pixels inside the mask do change them (the test can fail).
+    let x3 = Tensor::from_vec(blobs(n, s, 3), (n, 3, s, s), &dev).unwrap();
+    let x3 = keep.where_cond(&x3, &x1).unwrap();
+    let l3 = logits(&x3);
+    assert_ne!(l1, l3);
 }

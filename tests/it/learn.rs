@@ -356,6 +356,37 @@ fn diagnose_measures_a_checkpoint_on_held_out_scenes() {
             > 1000
     );
     assert!(out.join("diagnose.md").is_file());
+    // With batch statistics the same scenes give other latents.
+    let out2 = root.join("diag-batch");
+    let o = run(
+        asor(&[
+            "diagnose",
+            "--checkpoint",
+            run_dir.to_str().unwrap(),
+            "--data",
+            data().to_str().unwrap(),
+            "--out",
+            out2.to_str().unwrap(),
+            "--rc-scenes",
+            "6",
+            "--scenes-per-task",
+            "1",
+            "--demos-per-task",
+            "1",
+            "--batch-stats",
+        ]),
+        T,
+    );
+    ok(&o, "diagnose --batch-stats");
+    let md = std::fs::read_to_string(out2.join("diagnose.md")).unwrap();
+    assert!(md.contains("batch statistics"), "{md}");
+    let d2: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out2.join("asor-ea/diagnose.json")).unwrap())
+            .unwrap();
+    assert_ne!(
+        d2["invariance"]["between_frames"], d["invariance"]["between_frames"],
+        "--batch-stats changed nothing"
+    );
 }
 
 #[test]

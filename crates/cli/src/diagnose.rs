@@ -57,6 +57,11 @@ pub struct DiagnosePlan {
     pub demos_per_task: usize,
     /// Examples of each kind logged as pictures.
     pub pictures: usize,
+    /// Run the networks with batch statistics (training-mode batch norm,
+    /// over chunks of up to 32 frames of one kind) instead of the running
+    /// averages, for the attention and invariance figures: tells a
+    /// batch-norm gap between training and run time from an untrained mask.
+    pub batch_stats: bool,
 }
 
 impl Default for DiagnosePlan {
@@ -68,6 +73,7 @@ impl Default for DiagnosePlan {
             frames_per_scene: 3,
             demos_per_task: 3,
             pictures: 6,
+            batch_stats: false,
         }
     }
 }
@@ -209,14 +215,17 @@ fn argmax(v: &[f32]) -> usize {
         .map_or(0, |(i, _)| i)
 }
 
-/// `masked_cls`: the attention classifier reads the masked frame (as the
-/// run trained it, `--att-classify-masked`).
-fn look(
-    model: &AsorModel,
+/// How [`look`] runs the networks.
+#[derive(Debug, Clone, Copy)]
+struct How {
+    /// The attention classifier reads the masked frame (as the run trained
+    /// it, `--att-classify-masked`).
     masked_cls: bool,
-    images: &[&RgbImage],
-    tasks: &[TaskSpec],
-) -> Result<Seen> {
+    /// Batch-norm mode.
+    mode: Mode,
+}
+
+fn look(model: &AsorModel, how: How, images: &[&RgbImage], tasks: &[TaskSpec]) -> Result<Seen> {
     let cfg = model.config();
     let s = cfg.size;
     let dev = model.device().clone();
@@ -237,13 +246,13 @@ fn look(
         let xt = Tensor::from_vec(x, (n, 3, s, s), &dev)?;
         let (t13, _) = task_tensors(tks, &dev)?;
         let zeros = Tensor::zeros((n, cfg.dz), DType::F32, &dev)?;
-        let input = match model.attend(&xt, &t13, Mode::Eval)? {
+        let input = match model.attend(&xt, &t13, how.mode)? {
             Some((att, masked)) => {
                 let a = cfg.att_side();
                 let up = resize(&att.mask.reshape((n, a, a))?, s, s)?;
                 let up: Vec<Vec<f32>> = up.reshape((n, s * s))?.to_vec2()?;
-                let (sh, co) = match (&model.attention, masked_cls) {
-                    (Some(net), true) => net.classify_masked(&masked, &att.mask, Mode::Eval)?,
+                let (sh, co) = match (&model.attention, how.masked_cls) {
+                    (Some(net), true) => net.classify_masked(&masked, &att.mask, how.mode)?,
                     _ => (att.shape_logits.clone(), att.colour_logits.clone()),
                 };
                 let sh: Vec<Vec<f32>> = sh.to_vec2()?;
@@ -261,8 +270,8 @@ fn look(
             }
             None => xt,
         };
-        let e = model.encode(&input, &t13, &zeros, Mode::Eval)?;
-        let g = model.generator.fwd(&e.mean, Mode::Eval)?.narrow(1, 0, 3)?;
+        let e = model.encode(&input, &t13, &zeros, how.mode)?;
+        let g = model.generator.fwd(&e.mean, how.mode)?.narrow(1, 0, 3)?;
         seen.recon
             .extend(g.reshape((n, 3 * s * s))?.to_vec2::<f32>()?);
         seen.z.extend(e.mean.to_vec2::<f32>()?);
@@ -418,7 +427,7 @@ fn motor_nll(model: &AsorModel, plan: &DiagnosePlan, size: u32) -> Result<MotorF
                 continue;
             }
             let refs: Vec<&RgbImage> = images.iter().collect();
-            let seen = look(model, false, &refs, &vec![*task; refs.len()])?;
+            let seen = look(model, EVAL, &refs, &vec![*task; refs.len()])?;
             let (_, t17) = task_tensors(&[*task], &dev)?;
             let mut state = model.motor.zero_state(1, &dev)?;
             let mut r = 0;
@@ -477,6 +486,12 @@ fn log_seen(
 /// `data/cutouts`), writes `out/diagnose.json` and `out/diagnose.rrd`.
 /// Whether the run's plan (`trainer.json` beside the weights, if any) had
 /// the attention classifier read the masked frame.
+/// The networks as at run time (the motor NLL always runs so).
+const EVAL: How = How {
+    masked_cls: false,
+    mode: Mode::Eval,
+};
+
 fn trained_on_masked_frames(ck: &Path) -> bool {
     [
         ck.join("trainer.json"),
@@ -493,7 +508,14 @@ pub fn diagnose(ck: &Path, data: &Path, out: &Path, plan: &DiagnosePlan) -> Resu
     let model =
         checkpoint::load(ck, &Device::Cpu).with_context(|| format!("loading {}", ck.display()))?;
     let cfg = model.config().clone();
-    let masked_cls = trained_on_masked_frames(ck);
+    let how = How {
+        masked_cls: trained_on_masked_frames(ck),
+        mode: if plan.batch_stats {
+            Mode::Train
+        } else {
+            Mode::Eval
+        },
+    };
     let size = cfg.size as u32;
     let s = cfg.size;
     let cutouts = CutoutLibrary::open(data.join("cutouts"))
@@ -515,7 +537,7 @@ pub fn diagnose(ck: &Path, data: &Path, out: &Path, plan: &DiagnosePlan) -> Resu
     }
     let rc_seen = look(
         &model,
-        masked_cls,
+        how,
         &rc.iter().map(|s| &s.rgb).collect::<Vec<_>>(),
         &rc.iter().map(|s| s.task).collect::<Vec<_>>(),
     )?;
@@ -540,19 +562,19 @@ pub fn diagnose(ck: &Path, data: &Path, out: &Path, plan: &DiagnosePlan) -> Resu
     let tasks: Vec<TaskSpec> = pairs.iter().map(|p| p.clean.task).collect();
     let clean = look(
         &model,
-        masked_cls,
+        how,
         &pairs.iter().map(|p| &p.clean.rgb).collect::<Vec<_>>(),
         &tasks,
     )?;
     let rendered = look(
         &model,
-        masked_cls,
+        how,
         &pairs.iter().map(|p| &p.rendered.rgb).collect::<Vec<_>>(),
         &tasks,
     )?;
     let pasted = look(
         &model,
-        masked_cls,
+        how,
         &pairs.iter().map(|p| &p.pasted).collect::<Vec<_>>(),
         &tasks,
     )?;

@@ -122,6 +122,10 @@ enum Command {
         /// Held-out demonstrations per task for the motor NLL.
         #[arg(long, default_value_t = 3)]
         demos_per_task: usize,
+        /// Attention and invariance figures with batch statistics
+        /// (training-mode batch norm) instead of the running averages.
+        #[arg(long)]
+        batch_stats: bool,
     },
     /// Launch the pipeline of a profile: router, services in order, supervision.
     Up(launch::UpArgs),
@@ -485,15 +489,21 @@ pub fn run(args: impl IntoIterator<Item = OsString>) -> Result<()> {
             rc_scenes,
             scenes_per_task,
             demos_per_task,
+            batch_stats,
         } => {
             let plan = diagnose::DiagnosePlan {
                 seed,
                 rc_scenes,
                 scenes_per_task,
                 demos_per_task,
+                batch_stats,
                 ..diagnose::DiagnosePlan::default()
             };
             let mut text = String::new();
+            if batch_stats {
+                text.push_str("(batch statistics: training-mode batch norm over chunks of 32 frames of one kind)\n");
+                print!("{text}");
+            }
             for (i, dir) in checkpoint
                 .split(',')
                 .map(|p| PathBuf::from(p.trim()))

@@ -164,7 +164,15 @@ fn a_resumed_run_equals_an_uninterrupted_one() {
 fn attention_steps_train_only_the_attention_and_resume_exactly() {
     let root = scratch("learn-att-pretrain");
     let mut sched = SCHEDULE.to_vec();
-    sched.extend_from_slice(&["--att-seqs", "2"]);
+    // With every attention option on: the extra passes (negatives, clean
+    // and cluttered; the masked-frame classifier) keep the run resumable.
+    sched.extend_from_slice(&[
+        "--att-seqs",
+        "2",
+        "--att-negatives",
+        "--att-clutter-negatives",
+        "--att-classify-masked",
+    ]);
     let with = |n: &'static str| {
         let mut v = sched.clone();
         v.extend_from_slice(&["--att-pretrain", n]);

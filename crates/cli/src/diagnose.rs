@@ -511,7 +511,7 @@ pub fn diagnose(ck: &Path, data: &Path, out: &Path, plan: &DiagnosePlan) -> Resu
     let how = How {
         masked_cls: trained_on_masked_frames(ck),
         mode: if plan.batch_stats {
-            Mode::Train
+            Mode::Batch
         } else {
             Mode::Eval
         },

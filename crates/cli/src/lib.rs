@@ -217,6 +217,11 @@ struct TrainArgs {
     /// here" (closes the attention network's shortcut through a fixed background).
     #[arg(long)]
     att_negatives: bool,
+    /// Also classify cluttered frames (O_EAC, O_RC) under the code of a
+    /// paper object absent from them as "not here" (closes the shortcut of
+    /// a mask placed by the code over whatever object lies there).
+    #[arg(long)]
+    att_clutter_negatives: bool,
     /// The attention classifier reads the masked frame (a second pass of
     /// its trunk), so it sees only what the mask lets through.
     #[arg(long)]
@@ -561,6 +566,7 @@ fn train_cmd(a: TrainArgs) -> Result<()> {
             p.att_pretrain = a.att_pretrain;
             p.att_seqs = a.att_seqs;
             p.att_negatives = a.att_negatives;
+            p.att_clutter_negatives = a.att_clutter_negatives;
             p.att_classify_masked = a.att_classify_masked;
             Some(p)
         }

@@ -19,7 +19,8 @@ use asor_augment::{Batch, LiveClutter, Preprocess, Sampler, SamplerConfig, Sourc
 use asor_kernels::{AdamW, AdamWState};
 use asor_model::{
     ATT_PREFIX, AsorModel, DIS_PREFIX, LossOptions, MaskGrad, Method, Mode, ModelConfig, Stream,
-    TrainBatch, checkpoint, class_labels, negative_tasks, streams_for, task_tensors,
+    StreamNegatives, TrainBatch, absent_paper_task, checkpoint, class_labels, negative_tasks,
+    streams_for, task_tensors,
 };
 use asor_world::Rng;
 use candle_core::{DType, Device, Tensor, Var};
@@ -94,6 +95,10 @@ pub struct TrainPlan {
     /// ([`LossOptions::att_negatives`]).
     #[serde(default)]
     pub att_negatives: bool,
+    /// Classify cluttered frames under an absent object's code as "not
+    /// here" too ([`LossOptions::att_clutter_negatives`]).
+    #[serde(default)]
+    pub att_clutter_negatives: bool,
     /// Classify the masked frame ([`LossOptions::att_classify_masked`]).
     #[serde(default)]
     pub att_classify_masked: bool,
@@ -118,6 +123,7 @@ impl TrainPlan {
             mask_grad: self.mask_grad,
             cut_rec_att: self.cut_rec_att,
             att_negatives: self.att_negatives,
+            att_clutter_negatives: self.att_clutter_negatives,
             att_classify_masked: self.att_classify_masked,
         }
     }
@@ -151,9 +157,11 @@ pub const CHECKPOINT_DIR: &str = "checkpoint";
 /// A progress callback: (done, total, message).
 pub type Progress<'a> = &'a mut dyn FnMut(u64, u64, &str);
 
-/// The training inputs of a batch as tensors.
+/// The training inputs of a batch as tensors (`sources` for the objects
+/// of its O_RC stills).
 pub fn to_tensors(
     b: &Batch,
+    sources: &Sources,
     cfg: &ModelConfig,
     seqs: usize,
     seed: u64,
@@ -177,6 +185,7 @@ pub fn to_tensors(
     }
     let (task13, task17) = task_tensors(&b.tasks, dev)?;
     let (negative13, _) = task_tensors(&negative_tasks(&b.tasks), dev)?;
+    let clutter_negatives = clutter_negatives(b, sources, &streams, step, dev)?;
     let (shape, colour) = class_labels(&b.tasks, dev)?;
     let joints: Vec<f32> = b.joints.iter().flatten().copied().collect();
     let mut rng = Rng::derive(seed ^ 0x006e_6f69_7365, step);
@@ -187,6 +196,7 @@ pub fn to_tensors(
         images,
         task13,
         negative13,
+        clutter_negatives,
         task17,
         shape,
         colour,
@@ -194,6 +204,56 @@ pub fn to_tensors(
         noise: Tensor::from_vec(noise, (streams.len() * n, cfg.dz), dev)?,
         prior_z: Tensor::from_vec(prior, (n, cfg.dz), dev)?,
     })
+}
+
+/// The objects each element's cluttered frames show — O_EAC: the pasted
+/// target and distractors; O_RC: the still's label (O_EAC's when `rc`
+/// repeats it) — and for each element with an absent paper object, that
+/// object's code, rotating with the element and the step.
+fn clutter_negatives(
+    b: &Batch,
+    sources: &Sources,
+    streams: &[Stream],
+    step: u64,
+    dev: &Device,
+) -> Result<Vec<StreamNegatives>> {
+    let rc_labels = sources.real_clutter().map(|s| s.labels());
+    let mut out = Vec::new();
+    for &stream in streams {
+        if !matches!(stream, Stream::Eac | Stream::Rc) {
+            continue;
+        }
+        let mut rows = Vec::new();
+        let mut tasks = Vec::new();
+        for (i, (task, info)) in b.tasks.iter().zip(&b.info).enumerate() {
+            let mut present = vec![(task.shape, task.colour)];
+            match (stream, info.rc_index, rc_labels) {
+                (Stream::Rc, Some(j), Some(labels)) => {
+                    let l = labels
+                        .get(j)
+                        .with_context(|| format!("O_RC still {j} has no label"))?;
+                    present.extend(l.objects.iter().map(|o| (o.shape, o.colour)));
+                }
+                _ => present.extend(info.eac_layout.items.iter().map(|o| (o.shape, o.colour))),
+            }
+            if let Some(t) = absent_paper_task(*task, &present, i + step as usize) {
+                rows.push(i as u32);
+                tasks.push(t);
+            }
+        }
+        let m = rows.len();
+        let code13 = if m == 0 {
+            Tensor::zeros((0, 13), DType::F32, dev)?
+        } else {
+            task_tensors(&tasks, dev)?.0
+        };
+        out.push(StreamNegatives {
+            stream,
+            rows: Tensor::from_vec(rows, m, dev)?,
+            code13,
+        });
+    }
+    Ok(out)
 }
 
 /// A trainable model: seeded initial weights, or a checkpoint's.
@@ -589,7 +649,15 @@ pub fn train(
             let batch = att_sampler
                 .batch(k)
                 .with_context(|| format!("building attention batch {k}"))?;
-            let tb = to_tensors(&batch, &cfg, att_seqs, att_seed, k, &dev)?;
+            let tb = to_tensors(
+                &batch,
+                att_sampler.sources(),
+                &cfg,
+                att_seqs,
+                att_seed,
+                k,
+                &dev,
+            )?;
             let losses = model
                 .attention_losses(&tb, &plan.loss_options(k))?
                 .context("attention steps need explicit attention")?;
@@ -637,7 +705,15 @@ pub fn train(
         let batch = sampler
             .batch(k)
             .with_context(|| format!("building batch {k}"))?;
-        let tb = to_tensors(&batch, &cfg, plan.seqs, plan.seed, k, &dev)?;
+        let tb = to_tensors(
+            &batch,
+            sampler.sources(),
+            &cfg,
+            plan.seqs,
+            plan.seed,
+            k,
+            &dev,
+        )?;
         let losses = model.losses(&tb, &plan.loss_options(pretrain + k))?;
         let scalars = losses.scalars()?;
         if let Some((name, v)) = scalars.iter().find(|(_, v)| !v.is_finite()) {
@@ -974,6 +1050,7 @@ pub fn default_plan(method: Method, preset: &str, data: &Path) -> Result<TrainPl
         att_pretrain: 0,
         att_seqs: 0,
         att_negatives: false,
+        att_clutter_negatives: false,
         att_classify_masked: false,
     })
 }

@@ -21,8 +21,13 @@ pub const INIT_STD: f64 = 0.02;
 /// updated) or infers (running averages).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Mode {
-    /// Training: batch statistics.
+    /// Training: batch statistics, running averages updated.
     Train,
+    /// Batch statistics, running averages left as they are: for the extra
+    /// passes a training step makes over frames the network never sees at
+    /// run time (the masked frames of the classifier, the negatives), so
+    /// the averages stay those of the run-time input.
+    Batch,
     /// Inference: running statistics, any batch size.
     Eval,
 }
@@ -154,11 +159,13 @@ impl Bn {
     /// batch's (unbiased variance, as Chainer).
     pub fn fwd(&self, x: &Tensor, mode: Mode, act: Option<f64>) -> Result<Tensor> {
         match mode {
-            Mode::Train => {
+            Mode::Train | Mode::Batch => {
                 let (y, batch) = batch_norm_act_stats(x, &self.gamma, &self.beta, BN_EPS, act)?;
-                match batch {
-                    Some(b) => self.update_running_from(&b)?,
-                    None => self.update_running(x)?,
+                if mode == Mode::Train {
+                    match batch {
+                        Some(b) => self.update_running_from(&b)?,
+                        None => self.update_running(x)?,
+                    }
                 }
                 Ok(y)
             }
@@ -431,6 +438,44 @@ mod tests {
         for v in y {
             assert!(v.abs() < 1e-3, "{v}");
         }
+    }
+
+    #[test]
+    fn batch_mode_normalises_like_training_and_leaves_the_averages() {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+        let bn = Bn::new(vb.pp("bn"), 2, true).unwrap();
+        let x = Tensor::from_vec(
+            vec![4f32, 6., -2., -4., 1., 9., -3., 5.],
+            (2, 2, 2, 1),
+            &dev,
+        )
+        .unwrap();
+        let running = |vm: &VarMap| -> Vec<f32> {
+            let data = vm.data().lock().unwrap();
+            let mut v: Vec<f32> = data["bn.running_mean"].as_tensor().to_vec1().unwrap();
+            v.extend(data["bn.running_var"].as_tensor().to_vec1::<f32>().unwrap());
+            v
+        };
+        let before = running(&vm);
+        let yb: Vec<f32> = bn
+            .fwd(&x, Mode::Batch, Some(SLOPE))
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert_eq!(running(&vm), before, "Mode::Batch moved the averages");
+        let yt: Vec<f32> = bn
+            .fwd(&x, Mode::Train, Some(SLOPE))
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert_eq!(yb, yt, "the same batch statistics");
+        assert_ne!(running(&vm), before, "Mode::Train moves them");
     }
 
     #[test]

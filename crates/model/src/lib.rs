@@ -22,13 +22,13 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
 
-use asor_proto::TaskSpec;
+use asor_proto::{Colour, Shape, TaskSpec};
 
 pub use config::{Method, ModelConfig};
 pub use layers::Mode;
 pub use model::{
-    ATT_PREFIX, AsorModel, DIS_PREFIX, LossOptions, Losses, Stream, TrainBatch, Vision,
-    streams_for, weights,
+    ATT_PREFIX, AsorModel, DIS_PREFIX, LossOptions, Losses, Stream, StreamNegatives, TrainBatch,
+    Vision, streams_for, weights,
 };
 pub use nets::MaskGrad;
 pub use runner::{AttentionStep, Runner, StepOutput, TaskCode, VisionStep};
@@ -97,15 +97,7 @@ pub fn class_labels(tasks: &[TaskSpec], dev: &Device) -> Result<(Tensor, Tensor)
 /// ones the positives use too, so the attention network cannot tell a
 /// negative from the code alone.
 pub fn negative_tasks(tasks: &[TaskSpec]) -> Vec<TaskSpec> {
-    let mut objects: Vec<TaskSpec> = Vec::new();
-    for t in TaskSpec::PAPER {
-        if !objects
-            .iter()
-            .any(|o| o.shape == t.shape && o.colour == t.colour)
-        {
-            objects.push(t);
-        }
-    }
+    let objects = paper_objects();
     tasks
         .iter()
         .enumerate()
@@ -118,6 +110,41 @@ pub fn negative_tasks(tasks: &[TaskSpec]) -> Vec<TaskSpec> {
             TaskSpec::new(t.action, o.shape, o.colour)
         })
         .collect()
+}
+
+/// The distinct objects of the paper tasks, in [`TaskSpec::PAPER`] order.
+fn paper_objects() -> Vec<TaskSpec> {
+    let mut objects: Vec<TaskSpec> = Vec::new();
+    for t in TaskSpec::PAPER {
+        if !objects
+            .iter()
+            .any(|o| o.shape == t.shape && o.colour == t.colour)
+        {
+            objects.push(t);
+        }
+    }
+    objects
+}
+
+/// A task naming a paper object that is *not* among `present` (the objects
+/// a cluttered frame shows, the target among them) — the `i`-th such
+/// object, rotating — or `None` when the frame holds every paper object.
+/// Unlike [`negative_tasks`] it may share the target's shape or colour: a
+/// frame with a red bowl, asked for a red plate, must answer "not here".
+pub fn absent_paper_task(
+    task: TaskSpec,
+    present: &[(Shape, Colour)],
+    i: usize,
+) -> Option<TaskSpec> {
+    let absent: Vec<TaskSpec> = paper_objects()
+        .into_iter()
+        .filter(|o| (o.shape, o.colour) != (task.shape, task.colour))
+        .filter(|o| !present.contains(&(o.shape, o.colour)))
+        .collect();
+    (!absent.is_empty()).then(|| {
+        let o = absent[i % absent.len()];
+        TaskSpec::new(task.action, o.shape, o.colour)
+    })
 }
 
 #[cfg(test)]

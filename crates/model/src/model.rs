@@ -76,6 +76,10 @@ pub struct TrainBatch {
     /// Shape + colour one-hot `[n, 13]` of an object absent from the clean
     /// frames (O_D, O_EA) of each element ([`crate::negative_tasks`]).
     pub negative13: Tensor,
+    /// Per cluttered stream (O_EAC, O_RC): the elements whose frame lacks
+    /// some paper object, and that object's code
+    /// ([`LossOptions::att_clutter_negatives`]); empty when not drawn.
+    pub clutter_negatives: Vec<StreamNegatives>,
     /// Action + shape + colour one-hot `[n, 17]`.
     pub task17: Tensor,
     /// Target shape class `[n]` u32, 1..=8 (0 is "fake").
@@ -88,6 +92,18 @@ pub struct TrainBatch {
     pub noise: Tensor,
     /// Latents drawn from the prior for `L_noise` `[n, dz]`.
     pub prior_z: Tensor,
+}
+
+/// Negatives in one cluttered stream: under the code of an object that is
+/// not in the frame, the classifier must answer class 0 — so a mask placed
+/// by the code alone, over whatever object happens to lie there, is wrong.
+pub struct StreamNegatives {
+    /// The stream.
+    pub stream: Stream,
+    /// The elements that have an absent paper object, `[m]` u32.
+    pub rows: Tensor,
+    /// Shape + colour one-hot `[m, 13]` of that object.
+    pub code13: Tensor,
 }
 
 /// The scalar losses of one step (detached values for logging are read
@@ -197,6 +213,12 @@ pub struct LossOptions {
     /// code alone and the classifier read the task back from where it is.
     #[serde(default)]
     pub att_negatives: bool,
+    /// Also classify the cluttered frames (O_EAC, O_RC) under the code of
+    /// a paper object absent from them as class 0 ([`TrainBatch::clutter_negatives`]):
+    /// clean negatives alone leave "whatever object the code's cell shows"
+    /// right on cluttered frames.
+    #[serde(default)]
+    pub att_clutter_negatives: bool,
     /// Classify the masked frame (a second pass of the attention trunk)
     /// instead of the full frame's features under the mask.
     #[serde(default)]
@@ -212,6 +234,7 @@ impl Default for LossOptions {
             mask_grad: MaskGrad::Exact,
             cut_rec_att: false,
             att_negatives: false,
+            att_clutter_negatives: false,
             att_classify_masked: false,
         }
     }
@@ -485,7 +508,7 @@ impl AsorModel {
         if let (Some(att), Some(masked)) = (&v.attention, &v.masked) {
             let att = &self.classified(att, masked, opts)?;
             let mut at = attention_terms(cfg, att, masked, &kinds, n, &shape_all, &colour_all)?;
-            if opts.att_negatives {
+            if opts.att_negatives || opts.att_clutter_negatives {
                 at.add_negatives(self.negatives(b, &x_all, &kinds, n, opts)?)?;
             }
             let rec_att_full = v.generated.narrow(1, 3, 3)?;
@@ -550,20 +573,17 @@ impl AsorModel {
     /// so only its variables get a gradient. `None` without explicit
     /// attention.
     pub fn attention_losses(&self, b: &TrainBatch, opts: &LossOptions) -> Result<Option<Losses>> {
-        let Some(att) = &self.attention else {
-            return Ok(None);
-        };
         let cfg = &self.cfg;
         let kinds: Vec<Stream> = b.images.iter().map(|(k, _)| *k).collect();
         let ns = kinds.len();
         let n = b.images[0].1.dim(0)?;
         let x_all = Tensor::cat(&b.images.iter().map(|(_, t)| t).collect::<Vec<_>>(), 0)?;
         let rep = |t: &Tensor| Tensor::cat(&vec![t; ns], 0);
-        let out = att.fwd_with(&x_all, &rep(&b.task13)?, Mode::Train, opts.mask_grad)?;
-        let (_, _, s, _) = x_all.dims4()?;
-        let a = cfg.att_side();
-        let up = resize(&out.mask.reshape((ns * n, a, a))?, s, s)?.unsqueeze(1)?;
-        let masked = x_all.broadcast_mul(&up)?;
+        let Some((out, masked)) =
+            self.attend_with(&x_all, &rep(&b.task13)?, Mode::Train, opts.mask_grad)?
+        else {
+            return Ok(None);
+        };
         let out = self.classified(&out, &masked, opts)?;
         let at = attention_terms(
             cfg,
@@ -575,7 +595,7 @@ impl AsorModel {
             &rep(&b.colour)?,
         )?;
         let mut at = at;
-        if opts.att_negatives {
+        if opts.att_negatives || opts.att_clutter_negatives {
             at.add_negatives(self.negatives(b, &x_all, &kinds, n, opts)?)?;
         }
         let net = at.weighted(opts)?;
@@ -603,7 +623,9 @@ impl AsorModel {
         if !opts.att_classify_masked {
             return Ok(out.clone());
         }
-        let (shape_logits, colour_logits) = att.classify_masked(masked, &out.mask, Mode::Train)?;
+        // Batch statistics of the masked frames, but the running averages
+        // stay those of the full frames the network sees at run time.
+        let (shape_logits, colour_logits) = att.classify_masked(masked, &out.mask, Mode::Batch)?;
         Ok(AttentionOut {
             mask: out.mask.clone(),
             shape_logits,
@@ -611,9 +633,12 @@ impl AsorModel {
         })
     }
 
-    /// The classification loss of the clean frames (O_D, O_EA) under the
-    /// absent objects' codes, against class 0, and how many frames it
-    /// averages (`None` without those streams).
+    /// The classification loss of the negatives against class 0 — the
+    /// clean frames (O_D, O_EA) under the absent objects' codes
+    /// ([`LossOptions::att_negatives`]), the cluttered ones (O_EAC, O_RC)
+    /// under theirs ([`LossOptions::att_clutter_negatives`]) — and how many
+    /// frames it averages (`None` without any). One pass with batch
+    /// statistics that leaves the running averages alone.
     fn negatives(
         &self,
         b: &TrainBatch,
@@ -622,30 +647,33 @@ impl AsorModel {
         n: usize,
         opts: &LossOptions,
     ) -> Result<Option<(Tensor, usize)>> {
-        let Some(att) = &self.attention else {
-            return Ok(None);
-        };
-        let clean: Vec<Tensor> = kinds
-            .iter()
-            .enumerate()
-            .filter(|(_, k)| matches!(k, Stream::D | Stream::Ea))
-            .map(|(i, _)| x_all.narrow(0, i * n, n))
-            .collect::<Result<_>>()?;
-        if clean.is_empty() {
+        let mut xs = Vec::new();
+        let mut codes = Vec::new();
+        for (i, k) in kinds.iter().enumerate() {
+            if opts.att_negatives && matches!(k, Stream::D | Stream::Ea) {
+                xs.push(x_all.narrow(0, i * n, n)?);
+                codes.push(b.negative13.clone());
+            }
+            if !opts.att_clutter_negatives {
+                continue;
+            }
+            for neg in b.clutter_negatives.iter().filter(|g| g.stream == *k) {
+                if neg.rows.dim(0)? > 0 {
+                    xs.push(x_all.narrow(0, i * n, n)?.index_select(&neg.rows, 0)?);
+                    codes.push(neg.code13.clone());
+                }
+            }
+        }
+        if xs.is_empty() {
             return Ok(None);
         }
-        let m = clean.len() * n;
-        let x = Tensor::cat(&clean, 0)?;
-        let codes = Tensor::cat(&vec![&b.negative13; clean.len()], 0)?;
-        let out = att.fwd_with(&x, &codes, Mode::Train, opts.mask_grad)?;
-        let out = if opts.att_classify_masked {
-            let a = self.cfg.att_side();
-            let s = self.cfg.size;
-            let up = resize(&out.mask.reshape((m, a, a))?, s, s)?.unsqueeze(1)?;
-            self.classified(&out, &x.broadcast_mul(&up)?, opts)?
-        } else {
-            out
+        let x = Tensor::cat(&xs, 0)?;
+        let m = x.dim(0)?;
+        let codes = Tensor::cat(&codes, 0)?;
+        let Some((out, masked)) = self.attend_with(&x, &codes, Mode::Batch, opts.mask_grad)? else {
+            return Ok(None);
         };
+        let out = self.classified(&out, &masked, opts)?;
         let none = Tensor::zeros(m, DType::U32, &self.device)?;
         let cls = ((cross_entropy(&out.shape_logits, &none)?
             + cross_entropy(&out.colour_logits, &none)?)?

@@ -71,10 +71,31 @@ fn batch(cfg: &ModelConfig, seqs: usize, seed: u64) -> TrainBatch {
         .map(|v| 0.5 + 0.2 * v)
         .collect();
     let (negative13, _) = task_tensors(&negative_tasks(&tasks), &dev).unwrap();
+    // O_EAC negatives on elements 0 and 2, O_RC on element 1.
+    let neg = |rows: Vec<u32>| {
+        let m = rows.len();
+        let t: Vec<TaskSpec> = rows
+            .iter()
+            .map(|&r| TaskSpec::PAPER[(r as usize + 3) % 10])
+            .collect();
+        StreamNegatives {
+            stream: Stream::Eac,
+            rows: Tensor::from_vec(rows, m, &dev).unwrap(),
+            code13: task_tensors(&t, &dev).unwrap().0,
+        }
+    };
+    let clutter_negatives = vec![
+        neg(vec![0, 2]),
+        StreamNegatives {
+            stream: Stream::Rc,
+            ..neg(vec![1])
+        },
+    ];
     TrainBatch {
         images,
         task13: t13,
         negative13,
+        clutter_negatives,
         task17: t17,
         shape,
         colour,
@@ -511,6 +532,7 @@ fn the_attention_losses_are_the_joint_losses_attention_terms_and_train_only_it()
         mask_grad: MaskGrad::StraightThrough,
         cut_rec_att: true,
         att_negatives: false,
+        att_clutter_negatives: false,
         att_classify_masked: false,
     };
     let joint = model.losses(&b, &o).unwrap().scalars().unwrap();
@@ -613,7 +635,117 @@ fn negatives_join_the_classification_mean_and_train_the_attention() {
         let want = (5.0 * get(&off, "att_class").unwrap() + 2.0 * neg) / 7.0;
         let got = get(&on, "att_class").unwrap();
         assert!((got - want).abs() < 1e-5, "joint {joint}: {got} vs {want}");
+        // The cluttered negatives: 3 more frames (2 O_EAC, 1 O_RC).
+        let n = b.task13.dim(0).unwrap() as f64;
+        let clutter = LossOptions {
+            att_clutter_negatives: true,
+            ..base
+        };
+        let on = run(&clutter);
+        let neg = get(&on, "att_negatives").unwrap();
+        let want = (5.0 * n * get(&off, "att_class").unwrap() + 3.0 * neg) / (5.0 * n + 3.0);
+        let got = get(&on, "att_class").unwrap();
+        assert!((got - want).abs() < 1e-5, "joint {joint}: {got} vs {want}");
     }
+}
+
+#[test]
+fn clutter_negatives_train_the_attention_and_leave_the_running_averages() {
+    let dev = Device::Cpu;
+    let cfg = ModelConfig::tiny(Method::AsorEa);
+    let (vm, model) = checkpoint::trainable(&cfg, None, &dev).unwrap();
+    seed_weights(&vm, 17);
+    let b = batch(&cfg, 2, 18);
+    let opts = LossOptions {
+        mask_grad: MaskGrad::StraightThrough,
+        att_clutter_negatives: true,
+        att_classify_masked: true,
+        ..LossOptions::default()
+    };
+    let running = |vm: &VarMap| -> Vec<Vec<f32>> {
+        let data = vm.data().lock().unwrap();
+        let mut keys: Vec<&String> = data.keys().filter(|k| k.contains("running_")).collect();
+        keys.sort();
+        keys.iter()
+            .map(|k| {
+                data[*k]
+                    .as_tensor()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1()
+                    .unwrap()
+            })
+            .collect()
+    };
+    // The main pass alone moves the averages; the extra passes (masked
+    // frames, negatives) must not move them further.
+    let plain = LossOptions {
+        mask_grad: MaskGrad::StraightThrough,
+        ..LossOptions::default()
+    };
+    let before = running(&vm);
+    model.attention_losses(&b, &plain).unwrap().unwrap();
+    let after_plain = running(&vm);
+    assert_ne!(before, after_plain);
+    // Reset the averages, then the full step must land on the same ones.
+    {
+        let data = vm.data().lock().unwrap();
+        let mut keys: Vec<&String> = data.keys().filter(|k| k.contains("running_")).collect();
+        keys.sort();
+        for (k, v) in keys.iter().zip(&before) {
+            let t = Tensor::from_vec(v.clone(), data[*k].as_tensor().shape(), &dev).unwrap();
+            data[*k].set(&t).unwrap();
+        }
+    }
+    let losses = model.attention_losses(&b, &opts).unwrap().unwrap();
+    assert_eq!(
+        running(&vm),
+        after_plain,
+        "the extra passes moved the averages"
+    );
+    let neg = losses
+        .terms
+        .iter()
+        .find(|(n, _)| *n == "att_negatives")
+        .map(|(_, t)| t.clone())
+        .expect("a negatives term");
+    let vars: Vec<Var> = vm
+        .data()
+        .lock()
+        .unwrap()
+        .iter()
+        .filter(|(k, _)| k.starts_with(ATT_PREFIX) && !k.contains("running_"))
+        .map(|(_, v)| v.clone())
+        .collect();
+    let grads = neg.backward().unwrap();
+    let reached = vars
+        .iter()
+        .filter(|v| grads.get(v.as_tensor()).is_some())
+        .count();
+    assert!(
+        reached > 4,
+        "the negatives reach {reached} attention tensors"
+    );
+}
+
+#[test]
+fn an_absent_paper_task_is_absent_from_the_frame() {
+    let t = TaskSpec::PAPER[0];
+    let other = TaskSpec::PAPER[2];
+    let present = vec![(t.shape, t.colour), (other.shape, other.colour)];
+    let mut seen = std::collections::HashSet::new();
+    for i in 0..20 {
+        let a = absent_paper_task(t, &present, i).unwrap();
+        assert!(!present.contains(&(a.shape, a.colour)), "{a} is present");
+        assert_eq!(a.action, t.action);
+        seen.insert((a.shape, a.colour));
+    }
+    assert!(seen.len() >= 2, "the negatives rotate: {seen:?}");
+    let all: Vec<_> = TaskSpec::PAPER
+        .iter()
+        .map(|p| (p.shape, p.colour))
+        .collect();
+    assert!(absent_paper_task(t, &all, 0).is_none());
 }
 
 #[test]

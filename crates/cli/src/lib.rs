@@ -1,14 +1,13 @@
 //! The `asor` command line: recording simulated datasets, viewing them in
 //! Rerun, checking the expert, importing the authors' data, and measuring the
-//! pasted-versus-rendered gap ASOR relies on; launching the distributed
-//! pipeline (`launch`).
+//! pasted-versus-rendered gap ASOR relies on; the distributed pipeline's
+//! commands are dispatched to `asor_launch`.
 
 pub mod diagnose;
 pub mod evaluate;
 pub mod expert_check;
 pub mod frames;
 pub mod inspect;
-pub mod launch;
 pub mod policy;
 pub mod premise;
 pub mod record;
@@ -17,6 +16,7 @@ pub mod train;
 
 use anyhow::{Context, Result, bail};
 use asor_proto::TaskSpec;
+use asor_launch as launch;
 use asor_world::Clutter;
 use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};

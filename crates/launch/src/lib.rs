@@ -1,5 +1,5 @@
 //! The pipeline launcher: `asor up`, `asor down`, `asor status`,
-//! `asor task` and `asor demo`.
+//! `asor task` and `asor demo` (the `asor` command dispatches to it).
 //!
 //! `asor up PROFILE` hosts the Zenoh router in-process (unless the profile
 //! names none), starts the profile's services one after the other (each once
@@ -239,12 +239,25 @@ fn unix_ns() -> u64 {
         .unwrap_or(0)
 }
 
+/// One task sentence, of an object the simulator has.
 fn parse_task(s: &str) -> Result<TaskSpec> {
-    let tasks = crate::parse_tasks(s)?;
-    match tasks[..] {
-        [t] => Ok(t),
-        _ => bail!("give one task, not {}", tasks.len()),
+    let parts: Vec<&str> = s
+        .split(',')
+        .map(str::trim)
+        .filter(|t| !t.is_empty())
+        .collect();
+    let [one] = parts[..] else {
+        bail!("give one task, not {}", parts.len());
+    };
+    let t: TaskSpec = one.parse().with_context(|| format!("{one:?}"))?;
+    if asor_world::ObjectKind::find(t.shape, t.colour).is_none() {
+        bail!(
+            "there is no {} {} in the object set",
+            t.colour.name(),
+            t.shape.name()
+        );
     }
+    Ok(t)
 }
 
 fn bin_dir(args: &UpArgs) -> Result<PathBuf> {
@@ -282,7 +295,7 @@ pub fn prepare_profile(args: &UpArgs) -> Result<Profile> {
         ("max-seconds", args.max_seconds.map(|s| s.to_string())),
     ];
     if let Some(c) = &args.clutter {
-        crate::parse_clutter(c)?;
+        c.parse::<asor_world::Clutter>().context("--clutter")?;
     }
     // The simulator is whatever joins the bus as `sim` (a stand-in in tests).
     match p.service_named("sim") {

@@ -95,6 +95,17 @@ pub struct AttentionFigures {
     pub distractors_outside: f64,
     /// Share of all pixels inside the open mask.
     pub open_share: f64,
+    /// Mean mask value over the target's pixels (the up-sampled mask as the
+    /// masked frame uses it, not thresholded: cells next to an open one
+    /// let part of their pixels through).
+    #[serde(default)]
+    pub target_weight: f64,
+    /// Mean mask value over the distractors' pixels.
+    #[serde(default)]
+    pub distractor_weight: f64,
+    /// Mean mask value over all pixels.
+    #[serde(default)]
+    pub mean_weight: f64,
 }
 
 /// Latent invariance figures.
@@ -150,14 +161,17 @@ impl Diagnosis {
         let mut s = format!("{} ({})\n", self.method, self.checkpoint);
         let att = |name: &str, a: &Option<AttentionFigures>| match a {
             Some(a) => format!(
-                "  attention on {name:<12} {:>4} frames: shape {:5.1} %, colour {:5.1} %, both {:5.1} %; target inside mask {:5.1} %, distractors outside {:5.1} %, open {:5.1} %\n",
+                "  attention on {name:<12} {:>4} frames: shape {:5.1} %, colour {:5.1} %, both {:5.1} %; target inside mask {:5.1} %, distractors outside {:5.1} %, open {:5.1} %; mean mask on target {:.3}, on distractors {:.3}, overall {:.3}\n",
                 a.frames,
                 100.0 * a.shape_accuracy,
                 100.0 * a.colour_accuracy,
                 100.0 * a.both_accuracy,
                 100.0 * a.target_inside,
                 100.0 * a.distractors_outside,
-                100.0 * a.open_share
+                100.0 * a.open_share,
+                a.target_weight,
+                a.distractor_weight,
+                a.mean_weight
             ),
             None => format!("  attention on {name:<12} (no attention network)\n"),
         };
@@ -251,8 +265,13 @@ fn look(model: &AsorModel, how: How, images: &[&RgbImage], tasks: &[TaskSpec]) -
                 let a = cfg.att_side();
                 let up = resize(&att.mask.reshape((n, a, a))?, s, s)?;
                 let up: Vec<Vec<f32>> = up.reshape((n, s * s))?.to_vec2()?;
-                let (sh, co) = match (&model.attention, how.masked_cls) {
-                    (Some(net), true) => net.classify_masked(&masked, &att.mask, how.mode)?,
+                let local = match &model.attention {
+                    Some(net) => net.classify_local(&xt, &att.mask, how.mode)?,
+                    None => None,
+                };
+                let (sh, co) = match (local, &model.attention, how.masked_cls) {
+                    (Some(l), _, _) => l,
+                    (None, Some(net), true) => net.classify_masked(&masked, &att.mask, how.mode)?,
                     _ => (att.shape_logits.clone(), att.colour_logits.clone()),
                 };
                 let sh: Vec<Vec<f32>> = sh.to_vec2()?;
@@ -287,6 +306,7 @@ fn attention_figures(shots: &[&Shot], seen: &Seen) -> Option<AttentionFigures> {
     };
     let (mut t_in, mut t_n, mut d_out, mut d_n, mut open, mut all) =
         (0f64, 0f64, 0f64, 0f64, 0f64, 0f64);
+    let (mut t_w, mut d_w, mut all_w) = (0f64, 0f64, 0f64);
     for ((shot, mask), &(sh, co)) in shots.iter().zip(masks).zip(classes) {
         let shape_ok = sh == shot.task.shape.index() + 1;
         let colour_ok = co == shot.task.colour.index() + 1;
@@ -297,12 +317,15 @@ fn attention_figures(shots: &[&Shot], seen: &Seen) -> Option<AttentionFigures> {
             let inside = m > 0.5;
             open += f64::from(u8::from(inside));
             all += 1.0;
+            all_w += f64::from(m);
             if id == shot.target_id {
                 t_in += f64::from(u8::from(inside));
                 t_n += 1.0;
+                t_w += f64::from(m);
             } else if id >= OBJECT_ID0 && id != asor_world::render::NO_ID {
                 d_out += f64::from(u8::from(!inside));
                 d_n += 1.0;
+                d_w += f64::from(m);
             }
         }
     }
@@ -313,6 +336,9 @@ fn attention_figures(shots: &[&Shot], seen: &Seen) -> Option<AttentionFigures> {
     f.target_inside = t_in / t_n.max(1.0);
     f.distractors_outside = d_out / d_n.max(1.0);
     f.open_share = open / all.max(1.0);
+    f.target_weight = t_w / t_n.max(1.0);
+    f.distractor_weight = d_w / d_n.max(1.0);
+    f.mean_weight = all_w / all.max(1.0);
     Some(f)
 }
 
@@ -482,16 +508,54 @@ fn log_seen(
     Ok(())
 }
 
-/// Measures the checkpoint in `ck` (cut-outs for pasted clutter from
-/// `data/cutouts`), writes `out/diagnose.json` and `out/diagnose.rrd`.
-/// Whether the run's plan (`trainer.json` beside the weights, if any) had
-/// the attention classifier read the masked frame.
+/// One picture of what the networks saw: frame | mask | masked frame |
+/// reconstruction, side by side, 4× (nearest), as `dir/{name}.png`.
+fn save_sheet(
+    dir: &Path,
+    name: &str,
+    input: &RgbImage,
+    seen: &Seen,
+    i: usize,
+    s: usize,
+) -> Result<()> {
+    let mut panels = vec![input.clone()];
+    let from_chw = |v: &[f32]| RgbImage::from_raw(s as u32, s as u32, chw_to_rgb(v, s));
+    if let (Some(m), Some(x)) = (&seen.masks, &seen.masked) {
+        let grey: Vec<u8> = m[i]
+            .iter()
+            .flat_map(|v| [(v.clamp(0.0, 1.0) * 255.0) as u8; 3])
+            .collect();
+        panels.extend(RgbImage::from_raw(s as u32, s as u32, grey));
+        panels.extend(from_chw(&x[i]));
+    }
+    panels.extend(from_chw(&seen.recon[i]));
+    let k = 4;
+    let (w, h) = (input.width(), input.height());
+    let mut sheet = RgbImage::new(w * k * panels.len() as u32, h * k);
+    for (p, im) in panels.iter().enumerate() {
+        for (x, y, px) in im.enumerate_pixels() {
+            for dy in 0..k {
+                for dx in 0..k {
+                    sheet.put_pixel((p as u32 * w + x) * k + dx, y * k + dy, *px);
+                }
+            }
+        }
+    }
+    fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let file = dir.join(format!("{name}.png"));
+    sheet
+        .save(&file)
+        .with_context(|| format!("writing {}", file.display()))
+}
+
 /// The networks as at run time (the motor NLL always runs so).
 const EVAL: How = How {
     masked_cls: false,
     mode: Mode::Eval,
 };
 
+/// Whether the run's plan (`trainer.json` beside the weights, if any) had
+/// the attention classifier read the masked frame.
 fn trained_on_masked_frames(ck: &Path) -> bool {
     [
         ck.join("trainer.json"),
@@ -504,6 +568,9 @@ fn trained_on_masked_frames(ck: &Path) -> bool {
     .unwrap_or(false)
 }
 
+/// Measures the checkpoint in `ck` (cut-outs for pasted clutter from
+/// `data/cutouts`), writes `out/diagnose.json`, `out/diagnose.rrd` and
+/// picture sheets under `out/pictures/`.
 pub fn diagnose(ck: &Path, data: &Path, out: &Path, plan: &DiagnosePlan) -> Result<Diagnosis> {
     let model =
         checkpoint::load(ck, &Device::Cpu).with_context(|| format!("loading {}", ck.display()))?;
@@ -526,6 +593,7 @@ pub fn diagnose(ck: &Path, data: &Path, out: &Path, plan: &DiagnosePlan) -> Resu
         .save(out.join("diagnose.rrd"))
         .context("opening diagnose.rrd")?;
 
+    let pics = out.join("pictures");
     // Attention on held-out O_RC scenes.
     let mut rng = Rng::derive(plan.seed, 0x7263);
     let mut rc = Vec::new();
@@ -545,6 +613,7 @@ pub fn diagnose(ck: &Path, data: &Path, out: &Path, plan: &DiagnosePlan) -> Resu
     for (i, shot) in rc.iter().enumerate().take(plan.pictures) {
         rec.set_time_sequence("example", i as i64);
         log_seen(&rec, "diagnose/rc", &shot.rgb, &rc_seen, i, s)?;
+        save_sheet(&pics, &format!("rc-{i}"), &shot.rgb, &rc_seen, i, s)?;
     }
 
     // Invariance on the evaluation's scenes.
@@ -590,30 +659,14 @@ pub fn diagnose(ck: &Path, data: &Path, out: &Path, plan: &DiagnosePlan) -> Resu
         .enumerate()
     {
         rec.set_time_sequence("example", k as i64);
-        log_seen(
-            &rec,
-            "diagnose/pair/clean",
-            &pairs[i].clean.rgb,
-            &clean,
-            i,
-            s,
-        )?;
-        log_seen(
-            &rec,
-            "diagnose/pair/rendered",
-            &pairs[i].rendered.rgb,
-            &rendered,
-            i,
-            s,
-        )?;
-        log_seen(
-            &rec,
-            "diagnose/pair/pasted",
-            &pairs[i].pasted,
-            &pasted,
-            i,
-            s,
-        )?;
+        for (kind, input, seen) in [
+            ("clean", &pairs[i].clean.rgb, &clean),
+            ("rendered", &pairs[i].rendered.rgb, &rendered),
+            ("pasted", &pairs[i].pasted, &pasted),
+        ] {
+            log_seen(&rec, &format!("diagnose/pair/{kind}"), input, seen, i, s)?;
+            save_sheet(&pics, &format!("{kind}-{k}"), input, seen, i, s)?;
+        }
     }
 
     let motor = motor_nll(&model, plan, size)?;

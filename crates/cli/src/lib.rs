@@ -15,8 +15,8 @@ pub mod rrd;
 pub mod train;
 
 use anyhow::{Context, Result, bail};
-use asor_proto::TaskSpec;
 use asor_launch as launch;
+use asor_proto::TaskSpec;
 use asor_world::Clutter;
 use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -226,6 +226,11 @@ struct TrainArgs {
     /// its trunk), so it sees only what the mask lets through.
     #[arg(long)]
     att_classify_masked: bool,
+    /// The attention classifier reads a mask-weighted mean of local
+    /// features of the frame (new `att.local.*` networks), so neither the
+    /// mask's place nor its size can tell it the answer.
+    #[arg(long)]
+    att_classify_local: bool,
 }
 
 /// `asor eval`.
@@ -568,6 +573,7 @@ fn train_cmd(a: TrainArgs) -> Result<()> {
             p.att_negatives = a.att_negatives;
             p.att_clutter_negatives = a.att_clutter_negatives;
             p.att_classify_masked = a.att_classify_masked;
+            p.model.local_classifier = a.att_classify_local;
             Some(p)
         }
         // A resume without --data keeps the run's settings; only the step

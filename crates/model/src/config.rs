@@ -109,6 +109,15 @@ pub struct ModelConfig {
     pub step_size: usize,
     /// Attention threshold t of `relu(sigmoid(·) − t)` (0.5).
     pub attention_threshold: f64,
+    /// The attention classifier reads a mask-weighted *mean* of local
+    /// features (a shallow stack of three stride-2 convolutions, 15-pixel
+    /// receptive field, on the full frame) instead of the attention trunk's
+    /// features: what it learns can only come from the pixels the mask
+    /// opens, not from where the mask is or how large (with the trunk's
+    /// frame-wide receptive field, or the masked frame, the mask's own
+    /// shape carries the answer). Training only; run time never classifies.
+    #[serde(default)]
+    pub local_classifier: bool,
 }
 
 impl ModelConfig {
@@ -125,6 +134,7 @@ impl ModelConfig {
             seq_len: 4,
             step_size: 5,
             attention_threshold: 0.5,
+            local_classifier: false,
         }
     }
 
@@ -141,6 +151,7 @@ impl ModelConfig {
             seq_len: 4,
             step_size: 5,
             attention_threshold: 0.5,
+            local_classifier: false,
         }
     }
 
@@ -156,6 +167,7 @@ impl ModelConfig {
             seq_len: 3,
             step_size: 5,
             attention_threshold: 0.5,
+            local_classifier: false,
         }
     }
 

@@ -506,7 +506,7 @@ impl AsorModel {
 
         let mut rec_att_cut = None;
         if let (Some(att), Some(masked)) = (&v.attention, &v.masked) {
-            let att = &self.classified(att, masked, opts)?;
+            let att = &self.classified(att, &x_all, masked, opts, Mode::Train)?;
             let mut at = attention_terms(cfg, att, masked, &kinds, n, &shape_all, &colour_all)?;
             if opts.att_negatives || opts.att_clutter_negatives {
                 at.add_negatives(self.negatives(b, &x_all, &kinds, n, opts)?)?;
@@ -584,7 +584,7 @@ impl AsorModel {
         else {
             return Ok(None);
         };
-        let out = self.classified(&out, &masked, opts)?;
+        let out = self.classified(&out, &x_all, &masked, opts, Mode::Train)?;
         let at = attention_terms(
             cfg,
             &out,
@@ -609,27 +609,35 @@ impl AsorModel {
         }))
     }
 
-    /// `out` with the classifier's logits taken from the masked frames
-    /// when the options say so ([`LossOptions::att_classify_masked`]).
+    /// `out` with the classifier's logits taken, in this order, from the
+    /// local features of the frames `x` when the network has that
+    /// classifier ([`ModelConfig::local_classifier`]; `mode` is the pass's),
+    /// from the masked frames when the options say so
+    /// ([`LossOptions::att_classify_masked`]), else as they are.
     fn classified(
         &self,
         out: &AttentionOut,
+        x: &Tensor,
         masked: &Tensor,
         opts: &LossOptions,
+        mode: Mode,
     ) -> Result<AttentionOut> {
         let Some(att) = &self.attention else {
             candle_core::bail!("no attention network");
         };
-        if !opts.att_classify_masked {
-            return Ok(out.clone());
-        }
-        // Batch statistics of the masked frames, but the running averages
-        // stay those of the full frames the network sees at run time.
-        let (shape_logits, colour_logits) = att.classify_masked(masked, &out.mask, Mode::Batch)?;
+        let logits = match att.classify_local(x, &out.mask, mode)? {
+            Some(l) => l,
+            // Batch statistics of the masked frames, but the running
+            // averages stay those of the full frames seen at run time.
+            None if opts.att_classify_masked => {
+                att.classify_masked(masked, &out.mask, Mode::Batch)?
+            }
+            None => return Ok(out.clone()),
+        };
         Ok(AttentionOut {
             mask: out.mask.clone(),
-            shape_logits,
-            colour_logits,
+            shape_logits: logits.0,
+            colour_logits: logits.1,
         })
     }
 
@@ -673,7 +681,7 @@ impl AsorModel {
         let Some((out, masked)) = self.attend_with(&x, &codes, Mode::Batch, opts.mask_grad)? else {
             return Ok(None);
         };
-        let out = self.classified(&out, &masked, opts)?;
+        let out = self.classified(&out, &x, &masked, opts, Mode::Batch)?;
         let none = Tensor::zeros(m, DType::U32, &self.device)?;
         let cls = ((cross_entropy(&out.shape_logits, &none)?
             + cross_entropy(&out.colour_logits, &none)?)?

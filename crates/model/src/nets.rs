@@ -155,6 +155,54 @@ pub struct Attention {
     fc5: Lin,
     fc6: Lin,
     threshold: f64,
+    local: Option<LocalClassifier>,
+}
+
+/// The attention classifier on local features ([`ModelConfig::local_classifier`]).
+struct LocalClassifier {
+    c1: Cbl,
+    c2: Cbl,
+    c3: Cbl,
+    cls0: Lin,
+    cls_bn: Bn,
+    fc5: Lin,
+    fc6: Lin,
+}
+
+impl LocalClassifier {
+    fn new(vb: VarBuilder, cfg: &ModelConfig) -> Result<LocalClassifier> {
+        let w = cfg.width;
+        Ok(LocalClassifier {
+            c1: Cbl::new(vb.pp("c1"), 3, 2 * w, 3, 2, 1)?,
+            c2: Cbl::new(vb.pp("c2"), 2 * w, 4 * w, 3, 2, 1)?,
+            c3: Cbl::new(vb.pp("c3"), 4 * w, 4 * w, 3, 2, 1)?,
+            cls0: Lin::new(vb.pp("fc_cls0"), 4 * w, 4 * w, false)?,
+            cls_bn: Bn::new(vb.pp("fc_cls0_bn"), 4 * w, true)?,
+            fc5: Lin::new(vb.pp("fc5"), 4 * w, SHAPE_CLASSES, true)?,
+            fc6: Lin::new(vb.pp("fc6"), 4 * w, COLOUR_CLASSES, true)?,
+        })
+    }
+
+    /// Logits of the mask-weighted mean of the local features of `x`
+    /// `[n, 3, s, s]` under `mask` `[n, a·a]` (a = s/8).
+    fn fwd(&self, x: &Tensor, mask: &Tensor, mode: Mode) -> Result<(Tensor, Tensor)> {
+        let h = self
+            .c3
+            .fwd(&self.c2.fwd(&self.c1.fwd(x, mode)?, mode)?, mode)?;
+        let (n, c, a, _) = h.dims4()?;
+        let sum = h
+            .reshape((n, c, a * a))?
+            .matmul(&mask.unsqueeze(2)?)?
+            .squeeze(2)?;
+        let weight = (mask.sum_keepdim(1)? + 1e-3)?;
+        let feat = sum.broadcast_div(&weight)?;
+        let c = self.cls_bn.fwd(
+            &asor_kernels::leaky_relu(&self.cls0.fwd(&feat)?, SLOPE)?,
+            mode,
+            None,
+        )?;
+        Ok((self.fc5.fwd(&c)?, self.fc6.fwd(&c)?))
+    }
 }
 
 impl Attention {
@@ -181,7 +229,31 @@ impl Attention {
             fc5: Lin::new(vb.pp("fc5"), 4 * w, SHAPE_CLASSES, true)?,
             fc6: Lin::new(vb.pp("fc6"), 4 * w, COLOUR_CLASSES, true)?,
             threshold: cfg.attention_threshold,
+            local: if cfg.local_classifier {
+                Some(LocalClassifier::new(vb.pp("local"), cfg)?)
+            } else {
+                None
+            },
         })
+    }
+
+    /// Whether the classifier reads local features ([`ModelConfig::local_classifier`]).
+    pub fn has_local_classifier(&self) -> bool {
+        self.local.is_some()
+    }
+
+    /// The local-feature classifier's logits for the frames `x` `[n, 3, s, s]`
+    /// under `mask` `[n, a·a]` (`None` without one).
+    pub fn classify_local(
+        &self,
+        x: &Tensor,
+        mask: &Tensor,
+        mode: Mode,
+    ) -> Result<Option<(Tensor, Tensor)>> {
+        self.local
+            .as_ref()
+            .map(|l| l.fwd(x, mask, mode))
+            .transpose()
     }
 
     /// Attention map and classifier logits for images `[n, 3, s, s]` and

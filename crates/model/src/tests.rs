@@ -793,3 +793,54 @@ fn the_masked_frame_classifier_cannot_see_what_the_mask_hides() {
     let l3 = logits(&x3);
     assert_ne!(l1, l3);
 }
+
+#[test]
+fn the_local_classifier_reads_only_near_the_open_cells_and_not_the_masks_size() {
+    let dev = Device::Cpu;
+    let mut cfg = ModelConfig::tiny(Method::AsorEa);
+    cfg.local_classifier = true;
+    let (vm, model) = checkpoint::trainable(&cfg, None, &dev).unwrap();
+    seed_weights(&vm, 19);
+    let att = model.attention.as_ref().unwrap();
+    assert!(att.has_local_classifier());
+    let (s, a) = (cfg.size, cfg.att_side());
+    // One open cell, the top-left one; its features see pixels [0, 8)².
+    let mut m = vec![0f32; a * a];
+    m[0] = 1.0;
+    let mask = Tensor::from_vec(m.clone(), (1, a * a), &dev).unwrap();
+    let x = blobs(1, s, 21);
+    let logits = |x: &[f32], mask: &Tensor| {
+        let t = Tensor::from_vec(x.to_vec(), (1, 3, s, s), &dev).unwrap();
+        let (sh, co) = att.classify_local(&t, mask, Mode::Eval).unwrap().unwrap();
+        let mut v: Vec<f32> = sh.flatten_all().unwrap().to_vec1().unwrap();
+        v.extend(co.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+        v
+    };
+    let base = logits(&x, &mask);
+    let edit = |x0: usize, y0: usize| {
+        let mut y = x.clone();
+        for c in 0..3 {
+            for py in y0..y0 + 4 {
+                for px in x0..x0 + 4 {
+                    y[(c * s + py) * s + px] = 0.9;
+                }
+            }
+        }
+        y
+    };
+    assert_eq!(
+        logits(&edit(s - 8, s - 8), &mask),
+        base,
+        "a far pixel leaked in"
+    );
+    assert_ne!(
+        logits(&edit(2, 2), &mask),
+        base,
+        "the open cell is not read"
+    );
+    // A mean, not a sum: half the weight, the same answer (up to the 1e-3).
+    let half = Tensor::from_vec(m.iter().map(|v| v * 0.5).collect(), (1, a * a), &dev).unwrap();
+    for (p, q) in logits(&x, &half).iter().zip(&base) {
+        assert!((p - q).abs() < 1e-2 * (1.0 + q.abs()), "{p} vs {q}");
+    }
+}

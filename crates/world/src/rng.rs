@@ -1,6 +1,8 @@
-//! A small deterministic random number generator (xoshiro256** seeded by
-//! splitmix64). Written here rather than taken from a crate so that a seed
-//! means the same scene in every future version of the simulator.
+//! The project's one source of randomness: a small deterministic generator
+//! (xoshiro256** seeded by splitmix64) and splitmix64 itself, the stream of
+//! the renderer's sensor noise. Written here rather than taken from a crate
+//! so that a seed means the same scene in every future version of the
+//! simulator.
 
 /// Deterministic pseudo-random stream.
 #[derive(Debug, Clone)]
@@ -8,33 +10,63 @@ pub struct Rng {
     s: [u64; 4],
 }
 
-fn splitmix(state: &mut u64) -> u64 {
-    *state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    let mut z = *state;
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
+/// splitmix64 as a stream: the seeder of [`Rng`], and on its own the
+/// renderer's sensor noise, where one add and three multiplies per 64 bits
+/// is what a frame's worth of deviates can afford.
+#[derive(Debug, Clone)]
+pub struct SplitMix(u64);
+
+impl SplitMix {
+    /// A stream from a seed.
+    pub fn new(seed: u64) -> SplitMix {
+        SplitMix(seed)
+    }
+
+    /// Next 64 random bits.
+    #[inline]
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+
+    /// Two standard-normal deviates, approximated as sums of four uniform bytes
+    /// each (Irwin–Hall): exact mean and variance, tails cut at ±3.45σ. Box–
+    /// Muller would need a log, a root and a sine per pair, which costs more
+    /// than the rest of a 64×64 frame.
+    #[inline]
+    pub fn normal_pair(&mut self) -> (f32, f32) {
+        const LANES: u64 = 0x00ff_00ff_00ff_00ff;
+        let v = self.next_u64();
+        // Four 16-bit lanes, each the sum of two bytes.
+        let s = (v & LANES) + ((v >> 8) & LANES);
+        let a = (s & 0xffff) + ((s >> 16) & 0xffff);
+        let b = ((s >> 32) & 0xffff) + (s >> 48);
+        // Mean 4·127.5; variance 4·(256² − 1)/12.
+        const MEAN: f32 = 510.0;
+        const INV_STD: f32 = 1.0 / 147.804_6;
+        // Through i32: the sums fit, and signed conversion is one
+        // instruction where an unsigned 64-bit one is a branchy sequence.
+        let (a, b) = (a as i32 as f32, b as i32 as f32);
+        ((a - MEAN) * INV_STD, (b - MEAN) * INV_STD)
+    }
 }
 
 impl Rng {
     /// A stream from a seed.
     pub fn new(seed: u64) -> Rng {
-        let mut st = seed;
+        let mut st = SplitMix::new(seed);
         Rng {
-            s: [
-                splitmix(&mut st),
-                splitmix(&mut st),
-                splitmix(&mut st),
-                splitmix(&mut st),
-            ],
+            s: [st.next_u64(), st.next_u64(), st.next_u64(), st.next_u64()],
         }
     }
 
     /// An independent stream derived from `seed` and a purpose tag, so that
     /// adding draws in one part of the simulator never shifts another.
     pub fn derive(seed: u64, tag: u64) -> Rng {
-        let mut st = seed ^ tag.wrapping_mul(0xD6E8_FEB8_6659_FD93);
-        Rng::new(splitmix(&mut st))
+        Rng::new(SplitMix::new(seed ^ tag.wrapping_mul(0xD6E8_FEB8_6659_FD93)).next_u64())
     }
 
     /// Next 64 random bits.
@@ -114,5 +146,23 @@ mod tests {
         assert!(counts.iter().all(|&c| c > 800), "{counts:?}");
         assert!((sum / 4000.0f32).abs() < 0.1);
         assert_ne!(Rng::derive(1, 2).next_u64(), Rng::derive(1, 3).next_u64());
+    }
+
+    #[test]
+    fn noise_has_unit_variance_and_zero_mean() {
+        let mut r = SplitMix::new(42);
+        let (mut s, mut s2) = (0.0f64, 0.0f64);
+        let n = 200_000;
+        for _ in 0..n / 2 {
+            let (a, b) = r.normal_pair();
+            for x in [a, b] {
+                s += x as f64;
+                s2 += (x as f64) * (x as f64);
+            }
+        }
+        let mean = s / n as f64;
+        let var = s2 / n as f64 - mean * mean;
+        assert!(mean.abs() < 0.01, "mean {mean}");
+        assert!((var - 1.0).abs() < 0.02, "var {var}");
     }
 }

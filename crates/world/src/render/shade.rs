@@ -1,4 +1,4 @@
-//! Surface patterns, lighting, sRGB encoding and sensor noise.
+//! Surface patterns, lighting and sRGB encoding.
 //!
 //! Everything here is plain arithmetic on its inputs (no libm transcendental
 //! calls in the per-pixel paths), which keeps it fast and the output
@@ -277,45 +277,6 @@ pub(crate) fn encode(v: f32) -> f32 {
     }
 }
 
-// ---------------------------------------------------------------------------
-// Sensor noise
-
-/// splitmix64: a tiny, well-mixed generator whose stream depends only on the seed.
-#[derive(Debug, Clone)]
-pub(crate) struct SplitMix(pub u64);
-
-impl SplitMix {
-    #[inline]
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
-    }
-
-    /// Two standard-normal deviates, approximated as sums of four uniform bytes
-    /// each (Irwin–Hall): exact mean and variance, tails cut at ±3.45σ. Box–
-    /// Muller would need a log, a root and a sine per pair, which costs more
-    /// than the rest of a 64×64 frame.
-    #[inline]
-    pub fn normal_pair(&mut self) -> (f32, f32) {
-        const LANES: u64 = 0x00ff_00ff_00ff_00ff;
-        let v = self.next_u64();
-        // Four 16-bit lanes, each the sum of two bytes.
-        let s = (v & LANES) + ((v >> 8) & LANES);
-        let a = (s & 0xffff) + ((s >> 16) & 0xffff);
-        let b = ((s >> 32) & 0xffff) + (s >> 48);
-        // Mean 4·127.5; variance 4·(256² − 1)/12.
-        const MEAN: f32 = 510.0;
-        const INV_STD: f32 = 1.0 / 147.804_6;
-        // Through i32: the sums fit, and signed conversion is one
-        // instruction where an unsigned 64-bit one is a branchy sequence.
-        let (a, b) = (a as i32 as f32, b as i32 as f32);
-        ((a - MEAN) * INV_STD, (b - MEAN) * INV_STD)
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -335,24 +296,6 @@ mod tests {
         assert_eq!(encode(f32::NAN), 0.0);
         assert_eq!(encode(-1.0), 0.0);
         assert!((encode(7.0) - 255.0).abs() < 1e-3);
-    }
-
-    #[test]
-    fn noise_has_unit_variance_and_zero_mean() {
-        let mut r = SplitMix(42);
-        let (mut s, mut s2) = (0.0f64, 0.0f64);
-        let n = 200_000;
-        for _ in 0..n / 2 {
-            let (a, b) = r.normal_pair();
-            for x in [a, b] {
-                s += x as f64;
-                s2 += (x as f64) * (x as f64);
-            }
-        }
-        let mean = s / n as f64;
-        let var = s2 / n as f64 - mean * mean;
-        assert!(mean.abs() < 0.01, "mean {mean}");
-        assert!((var - 1.0).abs() < 0.02, "var {var}");
     }
 
     #[test]

@@ -1,5 +1,6 @@
 //! Renderer tests: each pins one promised property and fails without it.
 
+use super::shade::encode;
 use super::*;
 
 const RED: Material = Material {

@@ -231,6 +231,13 @@ struct TrainArgs {
     /// mask's place nor its size can tell it the answer.
     #[arg(long)]
     att_classify_local: bool,
+    /// With --att-classify-local: sum the features under the mask (the
+    /// authors' pooling) instead of averaging them.
+    #[arg(long)]
+    att_local_sum: bool,
+    /// Factor on the attention L1 term (the authors' weight is 1×).
+    #[arg(long, default_value_t = 1.0)]
+    att_l1_scale: f64,
 }
 
 /// `asor eval`.
@@ -574,6 +581,11 @@ fn train_cmd(a: TrainArgs) -> Result<()> {
             p.att_clutter_negatives = a.att_clutter_negatives;
             p.att_classify_masked = a.att_classify_masked;
             p.model.local_classifier = a.att_classify_local;
+            p.model.local_sum_pooling = a.att_local_sum;
+            if a.att_local_sum && !a.att_classify_local {
+                bail!("--att-local-sum needs --att-classify-local");
+            }
+            p.att_l1_scale = a.att_l1_scale;
             Some(p)
         }
         // A resume without --data keeps the run's settings; only the step

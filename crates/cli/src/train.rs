@@ -99,9 +99,16 @@ pub struct TrainPlan {
     /// here" too ([`LossOptions::att_clutter_negatives`]).
     #[serde(default)]
     pub att_clutter_negatives: bool,
+    /// Factor on the attention L1 term ([`LossOptions::att_l1_scale`]).
+    #[serde(default = "one")]
+    pub att_l1_scale: f64,
     /// Classify the masked frame ([`LossOptions::att_classify_masked`]).
     #[serde(default)]
     pub att_classify_masked: bool,
+}
+
+fn one() -> f64 {
+    1.0
 }
 
 fn default_motor_batch() -> usize {
@@ -120,6 +127,7 @@ impl TrainPlan {
         };
         LossOptions {
             mask_terms,
+            att_l1_scale: self.att_l1_scale,
             mask_grad: self.mask_grad,
             cut_rec_att: self.cut_rec_att,
             att_negatives: self.att_negatives,
@@ -1051,6 +1059,7 @@ pub fn default_plan(method: Method, preset: &str, data: &Path) -> Result<TrainPl
         att_seqs: 0,
         att_negatives: false,
         att_clutter_negatives: false,
+        att_l1_scale: 1.0,
         att_classify_masked: false,
     })
 }

@@ -118,6 +118,11 @@ pub struct ModelConfig {
     /// shape carries the answer). Training only; run time never classifies.
     #[serde(default)]
     pub local_classifier: bool,
+    /// The local classifier *sums* the features under the mask (the
+    /// authors' `p_f = Σ p_i φ_i`) instead of averaging them: opening a
+    /// cell then adds its content instead of diluting the rest.
+    #[serde(default)]
+    pub local_sum_pooling: bool,
 }
 
 impl ModelConfig {
@@ -135,6 +140,7 @@ impl ModelConfig {
             step_size: 5,
             attention_threshold: 0.5,
             local_classifier: false,
+            local_sum_pooling: false,
         }
     }
 
@@ -152,6 +158,7 @@ impl ModelConfig {
             step_size: 5,
             attention_threshold: 0.5,
             local_classifier: false,
+            local_sum_pooling: false,
         }
     }
 
@@ -168,6 +175,7 @@ impl ModelConfig {
             step_size: 5,
             attention_threshold: 0.5,
             local_classifier: false,
+            local_sum_pooling: false,
         }
     }
 

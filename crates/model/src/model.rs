@@ -202,6 +202,9 @@ pub struct LossOptions {
     /// trainer's warm-up ramps it from 0 (classification and reconstruction
     /// only) to 1.
     pub mask_terms: f64,
+    /// Factor on the attention L1 term on top of the authors' weight (1).
+    #[serde(default = "one")]
+    pub att_l1_scale: f64,
     /// The gradient through the attention mask.
     pub mask_grad: MaskGrad,
     /// Keep the masked-frame reconstruction term out of the attention
@@ -231,6 +234,7 @@ impl Default for LossOptions {
     fn default() -> LossOptions {
         LossOptions {
             mask_terms: 1.0,
+            att_l1_scale: 1.0,
             mask_grad: MaskGrad::Exact,
             cut_rec_att: false,
             att_negatives: false,
@@ -238,6 +242,10 @@ impl Default for LossOptions {
             att_classify_masked: false,
         }
     }
+}
+
+fn one() -> f64 {
+    1.0
 }
 
 /// The networks of one method.
@@ -723,9 +731,9 @@ impl AttentionTerms {
         Ok(())
     }
 
-    /// `cls + mask_terms · (2 · l1 + 10 · sim)`.
+    /// `cls + mask_terms · (2 · l1_scale · l1 + 10 · sim)`.
     fn weighted(&self, opts: &LossOptions) -> Result<Tensor> {
-        let mut t = ((&self.l1 * (weights::ATT_L1 * opts.mask_terms))?
+        let mut t = ((&self.l1 * (weights::ATT_L1 * opts.att_l1_scale * opts.mask_terms))?
             + (&self.cls * weights::ATT_CLASS)?)?;
         if let Some(sim) = &self.sim {
             t = (t + (sim * (weights::ATT_SIMILARITY * opts.mask_terms))?)?;

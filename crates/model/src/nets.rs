@@ -167,6 +167,7 @@ struct LocalClassifier {
     cls_bn: Bn,
     fc5: Lin,
     fc6: Lin,
+    sum: bool,
 }
 
 impl LocalClassifier {
@@ -180,10 +181,11 @@ impl LocalClassifier {
             cls_bn: Bn::new(vb.pp("fc_cls0_bn"), 4 * w, true)?,
             fc5: Lin::new(vb.pp("fc5"), 4 * w, SHAPE_CLASSES, true)?,
             fc6: Lin::new(vb.pp("fc6"), 4 * w, COLOUR_CLASSES, true)?,
+            sum: cfg.local_sum_pooling,
         })
     }
 
-    /// Logits of the mask-weighted mean of the local features of `x`
+    /// Logits of the mask-weighted mean (or sum) of the local features of `x`
     /// `[n, 3, s, s]` under `mask` `[n, a·a]` (a = s/8).
     fn fwd(&self, x: &Tensor, mask: &Tensor, mode: Mode) -> Result<(Tensor, Tensor)> {
         let h = self
@@ -194,8 +196,11 @@ impl LocalClassifier {
             .reshape((n, c, a * a))?
             .matmul(&mask.unsqueeze(2)?)?
             .squeeze(2)?;
-        let weight = (mask.sum_keepdim(1)? + 1e-3)?;
-        let feat = sum.broadcast_div(&weight)?;
+        let feat = if self.sum {
+            sum
+        } else {
+            sum.broadcast_div(&(mask.sum_keepdim(1)? + 1e-3)?)?
+        };
         let c = self.cls_bn.fwd(
             &asor_kernels::leaky_relu(&self.cls0.fwd(&feat)?, SLOPE)?,
             mode,

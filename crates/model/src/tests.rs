@@ -529,6 +529,7 @@ fn the_attention_losses_are_the_joint_losses_attention_terms_and_train_only_it()
     let b = batch(&cfg, 2, 12);
     let o = LossOptions {
         mask_terms: 0.5,
+        att_l1_scale: 1.0,
         mask_grad: MaskGrad::StraightThrough,
         cut_rec_att: true,
         att_negatives: false,

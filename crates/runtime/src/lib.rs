@@ -106,14 +106,6 @@ impl Stats {
             .insert(name.to_owned(), value);
     }
 
-    /// Removes a service-specific counter (a condition that ended).
-    pub fn remove_extra(&self, name: &str) {
-        self.extra
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .remove(name);
-    }
-
     /// The service-specific counters.
     pub fn extra(&self) -> Vec<(String, u64)> {
         self.extra
@@ -197,11 +189,6 @@ impl Node {
     /// The Zenoh session, for what this crate does not wrap (queries, liveliness watches).
     pub fn session(&self) -> &zenoh::Session {
         &self.session
-    }
-
-    /// The origin this node's typed messages carry (its session's id).
-    pub fn origin(&self) -> asor_proto::Origin {
-        pubsub::origin_of(&self.session)
     }
 
     /// A header from this service with sequence number `seq`.

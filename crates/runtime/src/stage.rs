@@ -49,10 +49,6 @@ pub enum Dropped {
     /// A command refused as unsafe (the stage reports its own counters).
     #[error("unsafe: {0}")]
     Unsafe(String),
-    /// Refused while the stage holds (the arm bridge with two motors): the
-    /// stage counts it and logs the hold once, not every input.
-    #[error("held: {0}")]
-    Held(String),
 }
 
 impl Dropped {
@@ -69,7 +65,6 @@ impl Dropped {
                 Stats::add(&stats.dropped_unsafe, 1);
                 tracing::warn!(reason = %self, "input dropped");
             }
-            Dropped::Held(_) => tracing::debug!(reason = %self, "input dropped"),
             Dropped::Mismatch(_) | Dropped::Model(_) => {
                 Stats::add(&stats.dropped_malformed, 1);
                 tracing::warn!(reason = %self, "input dropped");
@@ -120,8 +115,7 @@ pub type Out<S> = <<S as Stage>::Ports as Ports>::Output;
 pub trait Stage: Send {
     /// Who the stage is on the bus.
     const SERVICE: Service;
-    /// Whether the stage follows `task/spec` (every pipeline stage does; the
-    /// arm bridge to know which episode's commands to run).
+    /// Whether the stage follows `task/spec` (every stage but the arm bridge).
     const FOLLOWS_TASKS: bool = true;
     /// Whether a waiting task message goes before a waiting input (so the
     /// first frame of an episode finds its task). The simulator takes its

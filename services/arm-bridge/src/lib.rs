@@ -3,24 +3,18 @@
 //! line `arm/ssc32` (`--backend sim`); the arm state (`arm/state`) after
 //! every command and on a 100 ms tick, with the watchdog's state.
 //!
-//! Only a fresh command of the current episode, in sequence, from the one
-//! motor publishing is executed ([`gate`]); each channel moves within its
-//! speed limit over time ([`asor_ssc32::SpeedBudget`]).
-//!
 //! The pure core is [`Core`]; its [`Stage`] declaration is the rest, which
 //! [`asor_runtime::serve`] runs.
 
 mod core;
-pub mod gate;
 #[cfg(test)]
 mod tests;
 
-pub use crate::core::{Core, Latencies, LatencySummary, Rejected, Report, joints_from_pulses};
-pub use crate::gate::{Gate, GateCounters, Refused, SourceHold};
+pub use crate::core::{Core, Latencies, LatencySummary, Report, joints_from_pulses};
 
 use anyhow::Context as _;
 use asor_proto::keys::{self, Service};
-use asor_proto::{ArmState, MotorCommand, Origin};
+use asor_proto::{ArmState, MotorCommand};
 use asor_runtime::{
     Delivery, Node, Now, Ports, Publisher, RawPublisher, RuntimeError, ServeArgs, Shutdown, Stage,
     Stats, Subscriber, Viz,
@@ -143,37 +137,13 @@ impl Line {
     }
 }
 
-/// The extra counter that names a hold for a second motor publisher while
-/// it lasts (its value: publishers seen within the watchdog time); `asor
-/// status` shows it among the bridge's extras.
-pub const SOURCE_HOLD_EXTRA: &str = "hold:second_motor_publishing";
-
-fn report_counters(stats: &Stats, c: &BridgeCounters, g: &GateCounters, hold: Option<SourceHold>) {
+fn report_counters(stats: &Stats, c: &BridgeCounters) {
     let s = |a: &std::sync::atomic::AtomicU64, v| a.store(v, Ordering::Relaxed);
     s(
         &stats.dropped_unsafe,
-        c.dropped_unsafe + c.dropped_nonfinite + c.dropped_malformed + g.dropped_no_origin,
-    );
-    s(
-        &stats.dropped_stale,
-        g.dropped_no_episode + g.dropped_other_episode + g.dropped_stale + g.dropped_replayed,
+        c.dropped_unsafe + c.dropped_nonfinite + c.dropped_malformed,
     );
     s(&stats.clamped, c.clamped);
-    match hold {
-        Some(h) => stats.set_extra(SOURCE_HOLD_EXTRA, h.sources as u64),
-        None => stats.remove_extra(SOURCE_HOLD_EXTRA),
-    }
-    for (name, v) in [
-        ("dropped_no_origin", g.dropped_no_origin),
-        ("dropped_no_episode", g.dropped_no_episode),
-        ("dropped_other_episode", g.dropped_other_episode),
-        ("dropped_stale_capture", g.dropped_stale),
-        ("dropped_replayed", g.dropped_replayed),
-        ("dropped_second_motor", g.dropped_second_source),
-        ("second_motor_holds", g.source_holds),
-    ] {
-        stats.set_extra(name, v);
-    }
     for (name, v) in [
         ("executed", c.executed),
         ("dropped_nonfinite", c.dropped_nonfinite),
@@ -212,8 +182,8 @@ pub struct ArmBridge {
 
 /// One input of the bridge.
 pub enum Input {
-    /// A motor command and its publisher's origin.
-    Command(MotorCommand, Option<Origin>),
+    /// A motor command.
+    Command(MotorCommand),
     /// The state report and watchdog tick.
     Tick,
 }
@@ -231,15 +201,13 @@ impl Ports for Bus {
     type Input = Input;
     type Output = ArmState;
 
-    // The core's gate refuses commands of other episodes itself, and counts
-    // them with its other refusals.
     fn episode(_: &Input) -> Option<u64> {
         None
     }
 
     async fn recv(&mut self) -> Result<Input, RuntimeError> {
         tokio::select! {
-            m = self.commands.recv_from() => m.map(|(m, o)| Input::Command(m, o)),
+            m = self.commands.recv() => m.map(Input::Command),
             _ = self.tick.tick() => Ok(Input::Tick),
         }
     }
@@ -253,7 +221,8 @@ impl Ports for Bus {
 
 impl Stage for ArmBridge {
     const SERVICE: Service = SERVICE;
-    // The task says which episode's commands the gate lets through.
+    // The bridge executes whatever safe command comes, of any episode.
+    const FOLLOWS_TASKS: bool = false;
     type Ports = Bus;
 
     async fn ports(&mut self, node: &Node) -> anyhow::Result<Bus> {
@@ -278,29 +247,18 @@ impl Stage for ArmBridge {
         })
     }
 
-    fn on_task(
-        &mut self,
-        _now: Now,
-        episode: u64,
-        _task: asor_proto::TaskSpec,
-    ) -> Result<Option<ArmState>, asor_runtime::Dropped> {
-        self.core.set_episode(episode);
-        Ok(None)
-    }
-
     fn on_input(&mut self, now: Now, i: Input) -> Result<Option<ArmState>, asor_runtime::Dropped> {
-        let was_held = self.core.source_hold().is_some();
         let report = match i {
-            Input::Command(m, origin) => {
-                let r = self.core.command(now.since_start, now.wall_ns, origin, &m);
-                self.log_source_hold(was_held, origin);
-                r.map_err(|e| rejected(&m, origin, e))?
-            }
-            Input::Tick => {
-                let r = self.core.tick(now.since_start);
-                self.log_source_hold(was_held, None);
-                r
-            }
+            Input::Command(m) => self
+                .core
+                .command(now.since_start, now.wall_ns, &m)
+                .map_err(|e| {
+                    asor_runtime::Dropped::Unsafe(format!(
+                        "command of frame {}: {e}",
+                        m.header.frame_id
+                    ))
+                })?,
+            Input::Tick => self.core.tick(now.since_start),
         };
         if let Some(e) = &report.write_error {
             tracing::warn!(error = %e, "write to the arm failed");
@@ -319,12 +277,7 @@ impl Stage for ArmBridge {
     }
 
     fn report(&self, stats: &Stats) {
-        report_counters(
-            stats,
-            &self.core.counters(),
-            &self.core.gate_counters(),
-            self.core.source_hold(),
-        );
+        report_counters(stats, &self.core.counters());
     }
 
     fn finish(&mut self) -> anyhow::Result<()> {
@@ -337,40 +290,6 @@ impl Stage for ArmBridge {
             "capture-to-command latency"
         );
         write_summary(&self.run_dir, &summary)
-    }
-}
-
-impl ArmBridge {
-    fn log_source_hold(&self, was_held: bool, origin: Option<Origin>) {
-        match (was_held, self.core.source_hold()) {
-            (false, Some(h)) => tracing::warn!(
-                publishers = h.sources,
-                new = %origin.map_or("-".into(), |o| o.to_string()),
-                "a second motor is publishing: holding the arm until one alone \
-                 has published for the watchdog time"
-            ),
-            (true, None) => tracing::warn!("one motor publishing again: the hold ends"),
-            _ => {}
-        }
-    }
-}
-
-/// A refused command as the shell counts and logs it.
-fn rejected(m: &MotorCommand, origin: Option<Origin>, e: Rejected) -> asor_runtime::Dropped {
-    use asor_runtime::Dropped as D;
-    let what = || {
-        format!(
-            "command seq {} of frame {} from {}: {e}",
-            m.header.seq,
-            m.header.frame_id,
-            origin.map_or("-".into(), |o| o.to_string())
-        )
-    };
-    match e {
-        Rejected::Gate(Refused::NoEpisode) => D::NoTask,
-        Rejected::Gate(Refused::OtherEpisode { got, current }) => D::OtherEpisode { got, current },
-        Rejected::Gate(Refused::SecondSource { .. }) => D::Held(what()),
-        Rejected::Gate(_) | Rejected::Row(_) => D::Unsafe(what()),
     }
 }
 

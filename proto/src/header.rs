@@ -72,3 +72,42 @@ impl Header {
         })
     }
 }
+
+/// Who published a message: the publishing session's id, 16 bytes (Zenoh's
+/// session id, unique per process run).
+///
+/// It travels beside the message, not in it: the runtime's typed publisher
+/// attaches it to every sample (a Zenoh attachment of exactly [`Origin::LEN`]
+/// bytes) and its subscriber hands it to the stage with the message, so two
+/// processes publishing on one key are told apart, and a restarted process
+/// is a new origin. The layout of the messages is unchanged by it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct Origin(pub [u8; Origin::LEN]);
+
+impl Origin {
+    /// Length of an origin on the wire.
+    pub const LEN: usize = 16;
+
+    /// The origin in an attachment: exactly [`Origin::LEN`] bytes.
+    pub fn from_bytes(b: &[u8]) -> Result<Origin, DecodeError> {
+        let a: [u8; Origin::LEN] = b.try_into().map_err(|_| DecodeError::BadValue {
+            what: "origin length",
+            value: b.len().min(u32::MAX as usize) as u32,
+        })?;
+        Ok(Origin(a))
+    }
+}
+
+impl std::fmt::Display for Origin {
+    /// Lower-case hex, most significant byte first (as Zenoh prints its ids).
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let s = self.0.iter().rposition(|&b| b != 0).map_or(0, |i| i + 1);
+        if s == 0 {
+            return write!(f, "0");
+        }
+        for b in self.0[..s].iter().rev() {
+            write!(f, "{b:02x}")?;
+        }
+        Ok(())
+    }
+}

@@ -37,7 +37,7 @@ pub use attention::Attention;
 pub use camera::Frame;
 pub use codec::{DecodeError, Kind, Message, decode, encode, peek};
 pub use episode::{Episode, Outcome};
-pub use header::Header;
+pub use header::{Header, Origin};
 pub use health::{Counters, Health};
 pub use motor::MotorCommand;
 pub use task::{Action, Colour, ParseTaskError, Shape, TaskMsg, TaskSpec};

@@ -1,6 +1,7 @@
 //! One integration-test binary for the whole system: real `asor` processes,
 //! real files, deadlines instead of sleeps.
 
+mod armgate;
 mod cli;
 mod crash;
 mod expert;

@@ -104,6 +104,50 @@ fn clock_reads(path: &str, text: &str) -> Vec<String> {
     )
 }
 
+/// Draws of randomness that bypass `asor_world::Rng`: candle's generator
+/// (which cannot be seeded), the `rand` family, the standard library's
+/// hasher seeds.
+const RANDOM: [&str; 10] = [
+    "Tensor::rand(",
+    "Tensor::randn(",
+    ".rand_like(",
+    ".randn_like(",
+    "Init::Randn",
+    "Init::Uniform",
+    "rand::",
+    "thread_rng",
+    "RandomState::new",
+    "getrandom",
+];
+
+/// The files that may draw from candle's generator, and why.
+const RANDOM_ALLOWED: [(&str, &str); 1] = [(
+    "crates/model/src/layers.rs",
+    "the initialisers of a fresh VarMap, which the trainer redraws from the run's seed",
+)];
+
+/// Randomness outside `asor_world::Rng` (and the files of [`RANDOM_ALLOWED`]).
+fn randomness(path: &str, text: &str) -> Vec<String> {
+    if RANDOM_ALLOWED.iter().any(|(p, _)| *p == path) || path == "tests/it/tidy.rs" {
+        return Vec::new();
+    }
+    // A needle that starts a name must not end another one (`operand::`).
+    let starts_a_name = |c: &str, n: &str| {
+        c.match_indices(n).any(|(i, _)| {
+            !n.starts_with(|ch: char| ch.is_alphanumeric())
+                || !c[..i]
+                    .chars()
+                    .next_back()
+                    .is_some_and(|ch| ch.is_alphanumeric() || ch == '_')
+        })
+    };
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| code(l).is_some_and(|c| RANDOM.iter().any(|n| starts_a_name(c, n))))
+        .map(|(i, l)| format!("{path}:{}: {}", i + 1, l.trim()))
+        .collect()
+}
+
 fn check(what: &str, f: fn(&str, &str) -> Vec<String>) {
     let bad: Vec<String> = sources().iter().flat_map(|(p, t)| f(p, t)).collect();
     assert!(bad.is_empty(), "{what}:\n{}", bad.join("\n"));
@@ -117,6 +161,11 @@ fn no_key_string_outside_proto_keys() {
 #[test]
 fn no_unsafe_outside_the_gemm_wrapper() {
     check("unsafe outside the allowed files", unsafe_code);
+}
+
+#[test]
+fn no_randomness_outside_the_world_rng() {
+    check("randomness outside asor_world::Rng", randomness);
 }
 
 #[test]
@@ -342,6 +391,19 @@ fn a_clock_read_in_a_core_or_the_world_is_caught() {
     assert_eq!(clock_reads("crates/world/src/sim.rs", src).len(), 1);
     assert!(clock_reads("crates/runtime/src/clock.rs", src).is_empty());
     assert!(clock_reads("services/arm-bridge/src/tests.rs", src).is_empty());
+}
+
+#[test]
+fn randomness_outside_the_world_rng_is_caught() {
+    let src = "fn f() {\n    // Tensor::randn( in a comment is fine\n    let x = Tensor::randn(0f32, 1f32, 8, &dev)?;\n}\n";
+    assert_eq!(randomness("crates/kernels/examples/p.rs", src).len(), 1);
+    assert_eq!(
+        randomness("crates/x/src/lib.rs", "let r = rand::thread_rng();").len(),
+        1
+    );
+    assert!(randomness("crates/model/src/layers.rs", "Init::Randn { mean, stdev }").is_empty());
+    assert!(randomness("crates/x/src/lib.rs", "let o = operand::new();").is_empty());
+    assert!(randomness("crates/x/src/lib.rs", "let mut r = Rng::new(seed);").is_empty());
 }
 
 #[test]

@@ -5,6 +5,16 @@ use std::time::Instant;
 
 use candle_core::{Device, Result, Tensor, Var};
 
+/// Values spread over `[-1, 1)` (the golden-ratio sequence): timing inputs
+/// drawn from no generator.
+fn filled(shape: &[usize], dev: &Device) -> Result<Tensor> {
+    let n: usize = shape.iter().product();
+    let v: Vec<f32> = (0..n)
+        .map(|i| (2.0 * (i as f64 * 0.618_033_988_749_895).fract() - 1.0) as f32)
+        .collect();
+    Tensor::from_vec(v, shape, dev)
+}
+
 fn main() -> Result<()> {
     let dev = Device::Cpu;
     for shape in [
@@ -15,10 +25,10 @@ fn main() -> Result<()> {
         vec![40, 32, 32, 32],
     ] {
         let c = shape[1];
-        let x = Var::from_tensor(&Tensor::randn(0f32, 1f32, shape.as_slice(), &dev)?)?;
+        let x = Var::from_tensor(&filled(shape.as_slice(), &dev)?)?;
         let g = Var::from_tensor(&Tensor::ones(c, candle_core::DType::F32, &dev)?)?;
         let b = Var::from_tensor(&Tensor::zeros(c, candle_core::DType::F32, &dev)?)?;
-        let r = Tensor::randn(0f32, 1f32, shape.as_slice(), &dev)?;
+        let r = filled(shape.as_slice(), &dev)?;
         let mut best = (f64::INFINITY, f64::INFINITY);
         asor_kernels::cpu::profile::report();
         for _ in 0..5 {

@@ -14,6 +14,7 @@
 //! Zenoh needs a multi-thread tokio runtime (it panics on a current-thread
 //! one): `#[tokio::main]` and `#[tokio::test(flavor = "multi_thread")]`.
 
+mod checkpoint;
 mod clock;
 pub mod config;
 pub mod episode;
@@ -25,6 +26,7 @@ pub mod viz;
 #[cfg(test)]
 mod tests;
 
+pub use checkpoint::CheckpointArgs;
 pub use clock::{Clock, Now, wall_ns};
 pub use config::{Mode, RuntimeConfig};
 pub use episode::{TaskChange, TaskTracker};
@@ -104,6 +106,14 @@ impl Stats {
             .lock()
             .unwrap_or_else(|p| p.into_inner())
             .insert(name.to_owned(), value);
+    }
+
+    /// Removes a service-specific counter (a condition that ended).
+    pub fn remove_extra(&self, name: &str) {
+        self.extra
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .remove(name);
     }
 
     /// The service-specific counters.
@@ -189,6 +199,11 @@ impl Node {
     /// The Zenoh session, for what this crate does not wrap (queries, liveliness watches).
     pub fn session(&self) -> &zenoh::Session {
         &self.session
+    }
+
+    /// The origin this node's typed messages carry (its session's id).
+    pub fn origin(&self) -> asor_proto::Origin {
+        pubsub::origin_of(&self.session)
     }
 
     /// A header from this service with sequence number `seq`.

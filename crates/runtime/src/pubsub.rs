@@ -2,7 +2,7 @@
 
 use crate::{RuntimeError, Stats, zerr};
 use asor_proto::keys::Key;
-use asor_proto::{Message, decode, encode};
+use asor_proto::{Message, Origin, decode, encode};
 use std::marker::PhantomData;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -20,9 +20,16 @@ pub enum Delivery {
     Latest,
 }
 
-/// Publishes messages of type `M` on one key.
+/// The origin of a session's samples: its Zenoh id.
+pub(crate) fn origin_of(session: &zenoh::Session) -> Origin {
+    Origin(session.zid().to_le_bytes())
+}
+
+/// Publishes messages of type `M` on one key; every sample carries the
+/// session's [`Origin`] as its attachment.
 pub struct Publisher<M> {
     inner: zenoh::pubsub::Publisher<'static>,
+    origin: Origin,
     stats: Arc<Stats>,
     seq: AtomicU64,
     _m: PhantomData<fn(M)>,
@@ -55,6 +62,7 @@ impl<M: Message> Publisher<M> {
         };
         Ok(Publisher {
             inner: b.await.map_err(zerr)?,
+            origin: origin_of(session),
             stats,
             seq: AtomicU64::new(0),
             _m: PhantomData,
@@ -71,9 +79,13 @@ impl<M: Message> Publisher<M> {
         self.seq.fetch_add(1, Ordering::Relaxed)
     }
 
-    /// Encodes and publishes one message.
+    /// Encodes and publishes one message, with the session's [`Origin`].
     pub async fn put(&self, m: &M) -> Result<(), RuntimeError> {
-        self.inner.put(encode(m)).await.map_err(zerr)?;
+        self.inner
+            .put(encode(m))
+            .attachment(self.origin.0)
+            .await
+            .map_err(zerr)?;
         Stats::add(&self.stats.published, 1);
         Ok(())
     }
@@ -81,7 +93,16 @@ impl<M: Message> Publisher<M> {
     /// Publishes bytes that are not a valid message (tests of the receivers).
     #[doc(hidden)]
     pub async fn put_raw(&self, bytes: Vec<u8>) -> Result<(), RuntimeError> {
-        self.inner.put(bytes).await.map_err(zerr)
+        self.inner
+            .put(bytes)
+            .attachment(self.origin.0)
+            .await
+            .map_err(zerr)
+    }
+
+    /// The origin its samples carry.
+    pub fn origin(&self) -> Origin {
+        self.origin
     }
 
     /// Whether any subscriber matches this publisher now (to wait for one
@@ -141,6 +162,13 @@ impl<M: Message> Subscriber<M> {
     /// The next message that decodes; malformed payloads are dropped and
     /// counted on the way. Errors only when the session closes.
     pub async fn recv(&self) -> Result<M, RuntimeError> {
+        self.recv_from().await.map(|(m, _)| m)
+    }
+
+    /// The next message that decodes, with the [`Origin`] of its publisher:
+    /// `None` when the sample carries no attachment or one that is not an
+    /// origin (a publisher outside the runtime).
+    pub async fn recv_from(&self) -> Result<(M, Option<Origin>), RuntimeError> {
         loop {
             let s = self
                 .inner
@@ -149,7 +177,10 @@ impl<M: Message> Subscriber<M> {
                 .map_err(|_| RuntimeError::Closed)?;
             let bytes = s.payload().to_bytes();
             if let Some(m) = decode_counted(&self.stats, s.key_expr().as_str(), &bytes) {
-                return Ok(m);
+                let origin = s
+                    .attachment()
+                    .and_then(|a| Origin::from_bytes(&a.to_bytes()).ok());
+                return Ok((m, origin));
             }
         }
     }

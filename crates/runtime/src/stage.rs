@@ -49,6 +49,10 @@ pub enum Dropped {
     /// A command refused as unsafe (the stage reports its own counters).
     #[error("unsafe: {0}")]
     Unsafe(String),
+    /// Refused while the stage holds (the arm bridge with two motors): the
+    /// stage counts it and logs the hold once, not every input.
+    #[error("held: {0}")]
+    Held(String),
 }
 
 impl Dropped {
@@ -65,6 +69,7 @@ impl Dropped {
                 Stats::add(&stats.dropped_unsafe, 1);
                 tracing::warn!(reason = %self, "input dropped");
             }
+            Dropped::Held(_) => tracing::debug!(reason = %self, "input dropped"),
             Dropped::Mismatch(_) | Dropped::Model(_) => {
                 Stats::add(&stats.dropped_malformed, 1);
                 tracing::warn!(reason = %self, "input dropped");
@@ -115,7 +120,8 @@ pub type Out<S> = <<S as Stage>::Ports as Ports>::Output;
 pub trait Stage: Send {
     /// Who the stage is on the bus.
     const SERVICE: Service;
-    /// Whether the stage follows `task/spec` (every stage but the arm bridge).
+    /// Whether the stage follows `task/spec` (every pipeline stage does; the
+    /// arm bridge to know which episode's commands to run).
     const FOLLOWS_TASKS: bool = true;
     /// Whether a waiting task message goes before a waiting input (so the
     /// first frame of an episode finds its task). The simulator takes its
@@ -227,15 +233,22 @@ where
     }
 }
 
-/// The `main` of every service: tracing, its flags, a multi-thread runtime
-/// (Zenoh panics on a current-thread one), then `run` until SIGINT or SIGTERM.
-pub fn main<A, F>(run: impl FnOnce(A, Shutdown) -> F) -> anyhow::Result<()>
+/// The `main` of every service: tracing, its flags `A` under its binary's
+/// name and `about` line, a multi-thread runtime (Zenoh panics on a
+/// current-thread one), then `run` until SIGINT or SIGTERM.
+pub fn main<A, F>(
+    service: Service,
+    about: &'static str,
+    run: impl FnOnce(A, Shutdown) -> F,
+) -> anyhow::Result<()>
 where
-    A: clap::Parser,
+    A: clap::Args + clap::FromArgMatches,
     F: Future<Output = anyhow::Result<()>>,
 {
     crate::init_tracing();
-    let args = A::parse();
+    // `about` last: the flags' doc comment would otherwise stand in for it.
+    let cmd = A::augment_args(clap::Command::new(service.bin)).about(about);
+    let args = A::from_arg_matches(&cmd.get_matches()).unwrap_or_else(|e| e.exit());
     tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()

@@ -375,39 +375,13 @@ struct Echo {
     tasks: u64,
 }
 
-struct EchoBus {
-    frames: Subscriber<Frame>,
-    out: Publisher<Frame>,
-}
-
-impl Ports for EchoBus {
-    type Input = Frame;
-    type Output = Frame;
-
-    fn episode(f: &Frame) -> Option<u64> {
-        Some(f.header.episode_id)
-    }
-
-    async fn recv(&mut self) -> Result<Frame, RuntimeError> {
-        self.frames.recv().await
-    }
-
-    async fn send(&mut self, f: &Frame) -> Result<(), RuntimeError> {
-        self.out.put(f).await
-    }
-}
-
 impl Stage for Echo {
     const SERVICE: keys::Service = keys::AUGMENTOR;
-    type Ports = EchoBus;
+    type Ports = Pipe<Frame, Frame>;
 
-    async fn ports(&mut self, node: &Node) -> anyhow::Result<EchoBus> {
-        Ok(EchoBus {
-            frames: node.subscriber(keys::CAMERA_FRAME).await?,
-            out: node
-                .publisher(keys::AUGMENTOR_FRAME, Delivery::Reliable)
-                .await?,
-        })
+    async fn ports(&mut self, node: &Node) -> anyhow::Result<Self::Ports> {
+        let (input, output) = (keys::CAMERA_FRAME, keys::AUGMENTOR_FRAME);
+        Ok(Pipe::every(node, input, output, Delivery::Reliable).await?)
     }
 
     fn on_task(&mut self, _: Now, _: u64, _: TaskSpec) -> Result<Option<Frame>, Dropped> {

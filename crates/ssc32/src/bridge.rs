@@ -1,7 +1,7 @@
 //! The arm bridge's core: command rows in, SSC-32 bytes out, through one
 //! [`ByteSink`]. The serial port and the simulator differ only in the sink.
 
-use crate::limits::{self, CHANNELS, Calibration, Limited, RowError};
+use crate::limits::{self, ArmClock, CHANNELS, Calibration, Limited, RowError, SpeedBudget};
 use crate::protocol::{GroupMove, INIT_PULSES, INIT_SPEEDS, ServoTarget};
 use crate::sink::ByteSink;
 use crate::watchdog::{self, Watchdog, WatchdogAction, WatchdogEvent, WatchdogState};
@@ -14,13 +14,18 @@ use std::time::Duration;
 pub struct BridgeConfig {
     /// Offsets added on the wire ([`Calibration::AUTHORS`] on the real arm).
     pub calibration: Calibration,
-    /// `T` of every move in ms (the authors use 400).
+    /// `T` of every move in ms (the authors use 400); also one step of the
+    /// speed budget, the most one command may move a channel after a pause.
     pub move_time_ms: u16,
     /// Hold the arm when no valid command arrives for this long.
     #[serde(with = "millis")]
     pub watchdog_timeout: Duration,
-    /// Speed limits by channel in µs/s.
+    /// Speed limits by channel in µs/s, over time: see [`SpeedBudget`].
     pub max_speed: [u32; CHANNELS],
+    /// Whose time the speed budget counts: the wall clock (a real arm) or
+    /// executed moves (the lockstep simulator).
+    #[serde(default)]
+    pub arm_clock: ArmClock,
 }
 
 impl Default for BridgeConfig {
@@ -30,6 +35,7 @@ impl Default for BridgeConfig {
             move_time_ms: 400,
             watchdog_timeout: watchdog::DEFAULT_TIMEOUT,
             max_speed: limits::MAX_SPEED,
+            arm_clock: ArmClock::Wall,
         }
     }
 }
@@ -58,11 +64,11 @@ pub struct BridgeCounters {
     pub dropped_nonfinite: u64,
     /// Rows dropped for a wrong length.
     pub dropped_malformed: u64,
-    /// Rows dropped because every channel was out of its safe range.
+    /// Rows dropped because every joint (channels 0..4) was out of its safe range.
     pub dropped_unsafe: u64,
     /// Channel requests refused as out of range (that channel kept its target).
     pub refused_channels: u64,
-    /// Commands cut to a speed limit.
+    /// Commands cut to a channel's speed budget.
     pub clamped: u64,
     /// Watchdog holds.
     pub holds: u64,
@@ -76,8 +82,8 @@ pub enum Dropped {
     /// The row is malformed or non-finite.
     #[error(transparent)]
     Row(#[from] RowError),
-    /// Every channel is out of its safe range.
-    #[error("every channel out of its safe range")]
+    /// Every joint (channels 0..4) is out of its safe range.
+    #[error("every joint out of its safe range")]
     Unsafe,
 }
 
@@ -92,11 +98,15 @@ pub struct Executed {
     pub resumed: bool,
 }
 
+/// The arm's joints, channels 0..4 (channel 5 is the gripper).
+const JOINTS: usize = 5;
+
 /// The pure core: limits, watchdog and formatting, no I/O.
 #[derive(Debug, Clone)]
 pub struct Bridge {
     cfg: BridgeConfig,
     target: [u16; CHANNELS],
+    budget: SpeedBudget,
     watchdog: Watchdog,
     counters: BridgeCounters,
 }
@@ -106,6 +116,7 @@ impl Bridge {
     pub fn new(cfg: BridgeConfig) -> Bridge {
         Bridge {
             watchdog: Watchdog::new(cfg.watchdog_timeout),
+            budget: SpeedBudget::new(cfg.max_speed, cfg.move_time_ms),
             cfg,
             target: INIT_PULSES,
             counters: BridgeCounters::default(),
@@ -120,6 +131,11 @@ impl Bridge {
     /// The current servo targets (before calibration).
     pub fn target(&self) -> [u16; CHANNELS] {
         self.target
+    }
+
+    /// Each channel's speed budget.
+    pub fn budget(&self) -> &SpeedBudget {
+        &self.budget
     }
 
     /// The watchdog's state.
@@ -170,22 +186,29 @@ impl Bridge {
     }
 
     /// Handles a request already in pulses (before calibration).
+    ///
+    /// Channels out of their safe range keep their targets; a request whose
+    /// five joints are all out of range is dropped whole (its gripper bit
+    /// alone is not a command), does not feed the watchdog and spends no
+    /// budget. The rest moves within each channel's [`SpeedBudget`].
     pub fn command_pulses(
         &mut self,
         now: Duration,
         request: [u16; CHANNELS],
     ) -> Result<Executed, Dropped> {
-        let limited = limits::limit(
-            self.target,
-            request,
-            self.cfg.move_time_ms,
-            &self.cfg.max_speed,
-        );
-        if limited.refused as usize == CHANNELS {
+        match self.cfg.arm_clock {
+            ArmClock::Wall => self.budget.refill(now),
+            ArmClock::Moves => self
+                .budget
+                .advance(Duration::from_millis(u64::from(self.cfg.move_time_ms))),
+        }
+        let limited = limits::limit(self.target, request, self.budget.allowed());
+        if (0..JOINTS).all(|ch| !limits::is_safe(ch, request[ch])) {
             self.counters.dropped_unsafe += 1;
-            self.counters.refused_channels += CHANNELS as u64;
+            self.counters.refused_channels += u64::from(limited.refused);
             return Err(Dropped::Unsafe);
         }
+        self.budget.spend(self.target, limited.pulses);
         self.counters.refused_channels += u64::from(limited.refused);
         if limited.clamped > 0 {
             self.counters.clamped += 1;

@@ -2,8 +2,9 @@
 //!
 //! - [`protocol`]: command strings (`#<ch>P<pulse>…T<ms>\r`), their strict
 //!   parser and a line decoder for byte streams, the authors' init string.
-//! - [`limits`]: channels, safe ranges, speed limits, calibration offsets and
-//!   the authors' command row → pulses.
+//! - [`limits`]: channels, safe ranges, speed limits over time
+//!   ([`SpeedBudget`]), calibration offsets and the authors' command row →
+//!   pulses.
 //! - [`watchdog`]: the pure hold-on-silence state machine.
 //! - [`bridge`]: the arm bridge's core ([`Bridge`]) and its writer over a
 //!   [`ByteSink`] ([`Arm`]).
@@ -22,7 +23,9 @@ pub mod watchdog;
 mod tests;
 
 pub use bridge::{Arm, ArmError, Bridge, BridgeConfig, BridgeCounters, Dropped, Executed};
-pub use limits::{CHANNELS, Calibration, MAX_SPEED, SAFE_RANGE, pulses_from_row};
+pub use limits::{
+    ArmClock, CHANNELS, Calibration, MAX_SPEED, SAFE_RANGE, SpeedBudget, pulses_from_row,
+};
 pub use protocol::{GroupMove, INIT, LineDecoder, ParseError, Received, Receiver, ServoTarget};
 pub use sink::{BAUD, ByteSink, FnSink, SerialSink};
 pub use watchdog::{Watchdog, WatchdogAction, WatchdogEvent, WatchdogState};

@@ -140,17 +140,16 @@ pub struct Limited {
     pub clamped: u8,
 }
 
-/// Applies the safe ranges and speed limits to a request, from the previous
-/// targets `prev`, for a move lasting `time_ms`.
+/// Applies the safe ranges and per-channel step limits to a request, from
+/// the previous targets `prev`.
 ///
 /// A channel out of range keeps its previous target, as the simulator and
 /// the authors' driver do. A channel in range moves toward the request by at
-/// most `max_speed · time_ms / 1000` µs.
+/// most `max_step[ch]` µs (what its [`SpeedBudget`] allows now).
 pub fn limit(
     prev: [u16; CHANNELS],
     request: [u16; CHANNELS],
-    time_ms: u16,
-    max_speed: &[u32; CHANNELS],
+    max_step: [u32; CHANNELS],
 ) -> Limited {
     let mut out = prev;
     let (mut refused, mut clamped) = (0, 0);
@@ -159,7 +158,7 @@ pub fn limit(
             refused += 1;
             continue;
         }
-        let max_step = (u64::from(max_speed[ch]) * u64::from(time_ms) / 1000) as i64;
+        let max_step = i64::from(max_step[ch]);
         let step = i64::from(request[ch]) - i64::from(prev[ch]);
         let cut = step.clamp(-max_step, max_step);
         if cut != step {
@@ -171,5 +170,89 @@ pub fn limit(
         pulses: out,
         refused,
         clamped,
+    }
+}
+
+/// Whose time the speed budget counts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ArmClock {
+    /// The monotonic clock: a real arm moves in real time.
+    #[default]
+    Wall,
+    /// One move of `move_time_ms` per executed command: the lockstep
+    /// simulator advances its world by one frame per command it answers,
+    /// however long that took in real time, so its arm's time is counted
+    /// in moves.
+    Moves,
+}
+
+/// Budget units per µs: a budget is kept in µs · 10⁻⁹ so that a speed in
+/// µs/s times an interval in ns is exact.
+const UNITS_PER_US: u64 = 1_000_000_000;
+
+/// Speed over time, not per command: each channel's allowance of movement.
+///
+/// The allowance refills at the channel's speed limit and holds at most one
+/// step (`max_speed · step_ms`, the move a single command may make after a
+/// pause); every executed move spends what it moved. So over any interval
+/// `d`, a channel's target moves at most `max_speed · d + one step`, however
+/// many commands arrive in it. Integer arithmetic throughout; a time earlier
+/// than the last refill (a clock step back) counts as no time passed.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SpeedBudget {
+    max_speed: [u32; CHANNELS],
+    cap: [u64; CHANNELS],
+    left: [u64; CHANNELS],
+    at: Option<std::time::Duration>,
+}
+
+impl SpeedBudget {
+    /// A full budget: `max_speed` in µs/s, one step of `step_ms`.
+    pub fn new(max_speed: [u32; CHANNELS], step_ms: u16) -> SpeedBudget {
+        let cap = max_speed.map(|v| u64::from(v) * u64::from(step_ms) * (UNITS_PER_US / 1000));
+        SpeedBudget {
+            max_speed,
+            cap,
+            left: cap,
+            at: None,
+        }
+    }
+
+    /// Refills every channel for the time since the last refill.
+    pub fn refill(&mut self, now: std::time::Duration) {
+        let Some(at) = self.at else {
+            self.at = Some(now);
+            return;
+        };
+        if now <= at {
+            return;
+        }
+        self.advance(now - at);
+        self.at = Some(now);
+    }
+
+    /// Refills every channel for `dt` of the arm's time, whatever the
+    /// clock says ([`ArmClock::Moves`]).
+    pub fn advance(&mut self, dt: std::time::Duration) {
+        let dt = dt.as_nanos();
+        for ch in 0..CHANNELS {
+            let add = u128::from(self.max_speed[ch]) * dt;
+            let room = u128::from(self.cap[ch] - self.left[ch]);
+            self.left[ch] += add.min(room) as u64;
+        }
+    }
+
+    /// What each channel may move now, in whole µs.
+    pub fn allowed(&self) -> [u32; CHANNELS] {
+        self.left.map(|l| (l / UNITS_PER_US) as u32)
+    }
+
+    /// Spends the moves from `prev` to `next` (each within [`SpeedBudget::allowed`]).
+    pub fn spend(&mut self, prev: [u16; CHANNELS], next: [u16; CHANNELS]) {
+        for ch in 0..CHANNELS {
+            let moved = u64::from(prev[ch].abs_diff(next[ch])) * UNITS_PER_US;
+            self.left[ch] = self.left[ch].saturating_sub(moved);
+        }
     }
 }

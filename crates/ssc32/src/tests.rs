@@ -227,17 +227,18 @@ fn out_of_range_channels_keep_their_target_and_speed_is_limited() {
     assert_eq!(b.target()[1], 1600);
     let c = b.counters();
     assert_eq!((c.refused_channels, c.clamped, c.executed), (1, 1, 1));
-    // Five joints out of range: the gripper alone moves (a row cannot ask
-    // for an unsafe gripper pulse).
-    let e = b
-        .command(ms(50), &[5.0, 0.1, 0.1, 0.1, 0.1, 0.1, 0.0])
-        .unwrap();
-    assert_eq!(e.limited.refused, 5);
-    // Every channel out of range: dropped, nothing sent, watchdog not fed.
+    // Every joint out of range: dropped whole, though a row cannot ask for
+    // an unsafe gripper pulse (its gripper bit alone is not a command).
     let before = b.target();
+    assert_eq!(
+        b.command(ms(50), &[5.0, 0.1, 0.1, 0.1, 0.1, 0.1, 0.0]),
+        Err(Dropped::Unsafe)
+    );
+    // Every channel out of range: dropped, nothing sent.
     assert_eq!(b.command_pulses(ms(100), [0; 6]), Err(Dropped::Unsafe));
     assert_eq!(b.target(), before);
-    assert_eq!(b.counters().dropped_unsafe, 1);
+    assert_eq!(b.counters().dropped_unsafe, 2);
+    assert_eq!(b.counters().executed, 1);
     // A request equal to the target sends nothing.
     let t = b.target();
     let e = b.command_pulses(ms(200), t).unwrap();
@@ -382,15 +383,147 @@ fn the_serial_sink_writes_exact_bytes_to_a_pseudo_terminal() {
 
 #[test]
 fn limit_is_symmetric_and_stays_in_range() {
-    let max = limits::MAX_SPEED;
-    let l = limits::limit(INIT_PULSES, [600, 600, 600, 600, 600, 600], 400, &max);
+    let budget = SpeedBudget::new(MAX_SPEED, 400);
+    let max = budget.allowed();
+    assert_eq!(
+        max,
+        MAX_SPEED.map(|v| v * 400 / 1000),
+        "a full budget is one step"
+    );
+    let l = limits::limit(INIT_PULSES, [600, 600, 600, 600, 600, 600], max);
     for ch in 0..CHANNELS {
         let step = i32::from(INIT_PULSES[ch]) - i32::from(l.pulses[ch]);
-        assert!(step >= 0 && step as u32 <= max[ch] * 400 / 1000);
+        assert!(step >= 0 && step as u32 <= max[ch]);
         assert!(limits::is_safe(ch, l.pulses[ch]));
     }
-    let l0 = limits::limit(INIT_PULSES, [2400; 6], 0, &max);
-    assert_eq!(l0.pulses, INIT_PULSES, "T = 0 moves nothing");
+    let l0 = limits::limit(INIT_PULSES, [2400; 6], [0; CHANNELS]);
+    assert_eq!(l0.pulses, INIT_PULSES, "no budget moves nothing");
+    assert_eq!(SpeedBudget::new(MAX_SPEED, 0).allowed(), [0; CHANNELS]);
+}
+
+/// Today's motor at 10 Hz is the slow case; a flood is the one that matters.
+#[test]
+fn a_flood_of_commands_moves_no_faster_than_the_speed_limit() {
+    let mut b = Bridge::new(BridgeConfig::default());
+    let start = b.target();
+    // 100 commands in 10 ms, each asking the base for its far end.
+    for i in 0..100u64 {
+        b.command_pulses(
+            Duration::from_micros(100 * i),
+            [2400, 1600, 1400, 1500, 1450, 1600],
+        )
+        .unwrap();
+    }
+    let moved = u32::from(b.target()[0] - start[0]);
+    // One step (1145 · 0.4 = 458 µs) plus 1145 µs/s over 9.9 ms.
+    assert!(moved <= 458 + 12, "the base moved {moved} µs in 10 ms");
+    assert!(moved >= 458, "a full budget is spent at once: {moved}");
+    // A step back of the clock refills nothing; time forward does.
+    let t = b.target()[0];
+    b.command_pulses(ms(5), [2400, 1600, 1400, 1500, 1450, 1600])
+        .unwrap();
+    assert_eq!(b.target()[0], t, "no time passed, no budget");
+    b.command_pulses(ms(110), [2400, 1600, 1400, 1500, 1450, 1600])
+        .unwrap();
+    assert_eq!(b.target()[0], t + 114, "1145 µs/s over 100 ms");
+}
+
+/// The lockstep simulator's clock: each executed command is one move of
+/// the arm's time, whatever the wall clock did between them, and no more.
+#[test]
+fn with_the_moves_clock_each_command_may_move_one_step_and_no_more() {
+    let cfg = BridgeConfig {
+        arm_clock: ArmClock::Moves,
+        ..BridgeConfig::default()
+    };
+    let mut b = Bridge::new(cfg);
+    let mut to = |t: Duration, base: u16| {
+        b.command_pulses(t, [base, 1600, 1400, 1500, 1450, 1600])
+            .unwrap();
+        b.target()[0]
+    };
+    // One step is 1145 µs/s · 0.4 s = 458 µs; the base starts at 1500.
+    assert_eq!(to(ms(7), 2400), 1958, "one step");
+    assert_eq!(to(ms(7), 600), 1500, "another step at the same instant");
+    assert_eq!(
+        to(Duration::from_secs(60), 600),
+        1042,
+        "one step after a pause"
+    );
+}
+
+/// The property, over random command timings and requests: over any
+/// interval `d` between two commands (or from before the first), every
+/// channel's target moves at most `max_speed · d + one step`.
+#[test]
+fn over_any_interval_a_target_moves_at_most_speed_times_interval_plus_one_step() {
+    for seed in 0..20u64 {
+        let mut rng = asor_world::Rng::new(seed);
+        let cfg = BridgeConfig::default();
+        // One step, max_speed · move_time, in µs · 10⁻⁹ (not rounded).
+        let step_units =
+            |ch: usize| u128::from(cfg.max_speed[ch]) * u128::from(cfg.move_time_ms) * 1_000_000;
+        let mut b = Bridge::new(cfg.clone());
+        // (time in ns, targets) after every executed command.
+        let mut t_ns = rng.int_inclusive(0, 1_000_000_000) as u64;
+        let mut seen = vec![(t_ns, b.target())];
+        for _ in 0..400 {
+            // Bursts (0-1 ms apart), the motor's 100 ms, and pauses.
+            t_ns += match rng.below(3) {
+                0 => rng.int_inclusive(0, 1_000_000),
+                1 => rng.int_inclusive(50_000_000, 150_000_000),
+                _ => rng.int_inclusive(0, 2_000_000_000),
+            } as u64;
+            let mut req = [0u16; CHANNELS];
+            for (ch, r) in req.iter_mut().enumerate() {
+                let (lo, _, hi) = SAFE_RANGE[ch];
+                // Now and then out of range (that channel keeps its target).
+                *r = rng.int_inclusive(i64::from(lo) - 100, i64::from(hi) + 100) as u16;
+            }
+            if b.command_pulses(Duration::from_nanos(t_ns), req).is_ok() {
+                seen.push((t_ns, b.target()));
+            }
+        }
+        assert!(seen.len() > 300, "seed {seed}: too few executed");
+        for i in 0..seen.len() {
+            for j in i + 1..seen.len() {
+                let (ti, pi) = seen[i];
+                let (tj, pj) = seen[j];
+                for ch in 0..CHANNELS {
+                    let moved = u128::from(pi[ch].abs_diff(pj[ch]));
+                    let bound_units =
+                        u128::from(cfg.max_speed[ch]) * u128::from(tj - ti) + step_units(ch);
+                    assert!(
+                        moved * 1_000_000_000 <= bound_units,
+                        "seed {seed}, channel {ch}: {moved} µs in {} ns",
+                        tj - ti
+                    );
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn a_row_whose_joints_are_all_refused_does_not_feed_the_watchdog() {
+    let mut arm = Arm::new(BridgeConfig::default(), Vec::new());
+    arm.init().unwrap();
+    arm.command(ms(0), &row([1550, 1600, 1400, 1500, 1450], 1.0))
+        .unwrap();
+    let n = arm.sink().len();
+    let target = arm.bridge.target();
+    for t in (100..=600).step_by(100) {
+        // Joints far out of range, a valid gripper flag.
+        assert!(matches!(
+            arm.command(ms(t), &[0.0, 5.0, 0.1, 0.1, 5.0, 0.1, 0.0]),
+            Err(ArmError::Dropped(Dropped::Unsafe))
+        ));
+        let a = arm.tick(ms(t));
+        assert_eq!(a == WatchdogAction::Hold, t == 600, "at {t} ms");
+    }
+    assert_eq!(arm.sink().len(), n, "nothing written for them");
+    assert_eq!(arm.bridge.target(), target);
+    assert_eq!(arm.bridge.counters().dropped_unsafe, 6);
 }
 
 #[test]

@@ -1,10 +1,12 @@
 //! The arm bridge's service core: motor commands and ticks in, SSC-32
 //! bytes to a [`ByteSink`] and [`ArmState`]s out, latencies kept. No zenoh
 //! and no clock reads: the shell passes a monotonic `now` (for the
-//! watchdog) and the wall time in ns since the Unix epoch (for latency).
+//! watchdog and the speed budget), the wall time in ns since the Unix epoch
+//! (for freshness and latency) and each command's [`Origin`] in.
 
 use crate::SERVICE;
-use asor_proto::{ArmState, Header, MotorCommand, WatchdogState};
+use crate::gate::{Gate, GateCounters, Refused, SourceHold};
+use asor_proto::{ArmState, Header, MotorCommand, Origin, WatchdogState};
 use asor_ssc32::{
     Bridge, BridgeConfig, BridgeCounters, ByteSink, Dropped, GroupMove, WatchdogAction,
 };
@@ -95,9 +97,29 @@ pub struct Report {
     pub write_error: Option<std::io::Error>,
 }
 
+/// Why a command was not executed: the gate refused it, or the bridge
+/// dropped its row. Either way nothing was written.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Rejected {
+    /// Not fresh, not of this episode, replayed, or a second publisher's.
+    Gate(Refused),
+    /// Malformed, non-finite or wholly unsafe.
+    Row(Dropped),
+}
+
+impl std::fmt::Display for Rejected {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Rejected::Gate(r) => r.fmt(f),
+            Rejected::Row(d) => d.fmt(f),
+        }
+    }
+}
+
 /// The arm bridge without its I/O.
 #[derive(Debug)]
 pub struct Core<S> {
+    gate: Gate,
     bridge: Bridge,
     sink: S,
     last: Header,
@@ -110,6 +132,7 @@ impl<S: ByteSink> Core<S> {
     /// A bridge writing to `sink`; call [`Core::init`] first.
     pub fn new(cfg: BridgeConfig, sink: S) -> Core<S> {
         Core {
+            gate: Gate::new(cfg.watchdog_timeout),
             bridge: Bridge::new(cfg),
             sink,
             last: Header::new(SERVICE.name),
@@ -139,6 +162,21 @@ impl<S: ByteSink> Core<S> {
         self.bridge.counters()
     }
 
+    /// The gate's counters.
+    pub fn gate_counters(&self) -> GateCounters {
+        self.gate.counters()
+    }
+
+    /// The hold for a second motor publisher, if one is on.
+    pub fn source_hold(&self) -> Option<SourceHold> {
+        self.gate.hold()
+    }
+
+    /// A new episode (or task): commands of other episodes are refused.
+    pub fn set_episode(&mut self, episode: u64) {
+        self.gate.set_episode(episode);
+    }
+
     /// The latencies measured so far.
     pub fn latencies(&self) -> &Latencies {
         &self.latencies
@@ -159,22 +197,27 @@ impl<S: ByteSink> Core<S> {
             header,
             pulses,
             joints: joints_from_pulses(pulses),
-            held: watchdog != WatchdogState::Running,
+            held: watchdog != WatchdogState::Running || self.gate.hold().is_some(),
             watchdog,
             latency_ns,
         }
     }
 
-    /// Executes one command at monotonic `now`, received at wall time
-    /// `wall_ns`. A malformed, non-finite or wholly unsafe row is dropped
-    /// (counted, nothing written, no state).
+    /// Executes one command from `origin` at monotonic `now`, received at
+    /// wall time `wall_ns`, if the [`Gate`] lets it through. A refused
+    /// command, or a malformed, non-finite or wholly unsafe row, is dropped:
+    /// counted, nothing written, no state, the watchdog not fed.
     pub fn command(
         &mut self,
         now: Duration,
         wall_ns: u64,
+        origin: Option<Origin>,
         cmd: &MotorCommand,
-    ) -> Result<Report, Dropped> {
-        let e = self.bridge.command(now, &cmd.row)?;
+    ) -> Result<Report, Rejected> {
+        self.gate
+            .admit(now, wall_ns, origin, &cmd.header)
+            .map_err(Rejected::Gate)?;
+        let e = self.bridge.command(now, &cmd.row).map_err(Rejected::Row)?;
         let write_error = if e.wire.is_empty() {
             None
         } else {
@@ -195,6 +238,7 @@ impl<S: ByteSink> Core<S> {
     /// targets are sent again (every channel, the configured move time), so
     /// the servos settle where the last safe command put them.
     pub fn tick(&mut self, now: Duration) -> Report {
+        self.gate.tick(now);
         let action = self.bridge.tick(now);
         let held = action == WatchdogAction::Hold;
         let write_error = if held {

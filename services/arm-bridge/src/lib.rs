@@ -3,23 +3,29 @@
 //! line `arm/ssc32` (`--backend sim`); the arm state (`arm/state`) after
 //! every command and on a 100 ms tick, with the watchdog's state.
 //!
+//! Only a fresh command of the current episode, in sequence, from the one
+//! motor publishing is executed ([`gate`]); each channel moves within its
+//! speed limit over time ([`asor_ssc32::SpeedBudget`]).
+//!
 //! The pure core is [`Core`]; its [`Stage`] declaration is the rest, which
 //! [`asor_runtime::serve`] runs.
 
 mod core;
+pub mod gate;
 #[cfg(test)]
 mod tests;
 
-pub use crate::core::{Core, Latencies, LatencySummary, Report, joints_from_pulses};
+pub use crate::core::{Core, Latencies, LatencySummary, Rejected, Report, joints_from_pulses};
+pub use crate::gate::{Gate, GateCounters, Refused, SourceHold};
 
 use anyhow::Context as _;
 use asor_proto::keys::{self, Service};
-use asor_proto::{ArmState, MotorCommand};
+use asor_proto::{ArmState, MotorCommand, Origin};
 use asor_runtime::{
     Delivery, Node, Now, Ports, Publisher, RawPublisher, RuntimeError, ServeArgs, Shutdown, Stage,
     Stats, Subscriber, Viz,
 };
-use asor_ssc32::{BridgeConfig, BridgeCounters, ByteSink, Calibration, SerialSink};
+use asor_ssc32::{ArmClock, BridgeConfig, BridgeCounters, ByteSink, Calibration, SerialSink};
 use std::path::PathBuf;
 use std::sync::atomic::Ordering;
 use std::sync::{Arc, Mutex};
@@ -27,6 +33,8 @@ use std::time::Duration;
 
 /// The service's names.
 pub const SERVICE: Service = keys::ARM;
+/// What `--help` says the binary does.
+pub const ABOUT: &str = "Motor commands to the AL5D's SSC-32 (or the simulator's line)";
 
 /// Period of the state report and watchdog tick.
 pub const TICK: Duration = Duration::from_millis(100);
@@ -49,6 +57,16 @@ pub enum CalibrationArg {
     None,
     /// The authors' offsets of their arm.
     Authors,
+}
+
+/// Whose time the speed budget counts ([`asor_ssc32::ArmClock`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, clap::ValueEnum)]
+pub enum ArmClockArg {
+    /// The monotonic clock.
+    #[default]
+    Wall,
+    /// One move per executed command.
+    Moves,
 }
 
 /// Flags of `asor-arm-bridge`.
@@ -76,6 +94,12 @@ pub struct Args {
     /// Servo offsets on the wire.
     #[arg(long, value_enum, default_value = "none")]
     pub calibration: CalibrationArg,
+    /// Whose time the speed limits count: `wall` for a real arm (and the
+    /// simulator in real time), `moves` (one `--move-time-ms` per executed
+    /// command) for the lockstep simulator, whose world moves one frame per
+    /// command however fast it runs.
+    #[arg(long, value_enum, default_value = "wall")]
+    pub arm_clock: ArmClockArg,
     #[command(flatten)]
     pub serve: ServeArgs,
 }
@@ -90,6 +114,10 @@ impl Args {
             },
             move_time_ms: self.move_time_ms,
             watchdog_timeout: Duration::from_millis(self.watchdog_ms),
+            arm_clock: match self.arm_clock {
+                ArmClockArg::Wall => ArmClock::Wall,
+                ArmClockArg::Moves => ArmClock::Moves,
+            },
             ..BridgeConfig::default()
         }
     }
@@ -137,13 +165,37 @@ impl Line {
     }
 }
 
-fn report_counters(stats: &Stats, c: &BridgeCounters) {
+/// The extra counter that names a hold for a second motor publisher while
+/// it lasts (its value: publishers seen within the watchdog time); `asor
+/// status` shows it among the bridge's extras.
+pub const SOURCE_HOLD_EXTRA: &str = "hold:second_motor_publishing";
+
+fn report_counters(stats: &Stats, c: &BridgeCounters, g: &GateCounters, hold: Option<SourceHold>) {
     let s = |a: &std::sync::atomic::AtomicU64, v| a.store(v, Ordering::Relaxed);
     s(
         &stats.dropped_unsafe,
-        c.dropped_unsafe + c.dropped_nonfinite + c.dropped_malformed,
+        c.dropped_unsafe + c.dropped_nonfinite + c.dropped_malformed + g.dropped_no_origin,
+    );
+    s(
+        &stats.dropped_stale,
+        g.dropped_no_episode + g.dropped_other_episode + g.dropped_stale + g.dropped_replayed,
     );
     s(&stats.clamped, c.clamped);
+    match hold {
+        Some(h) => stats.set_extra(SOURCE_HOLD_EXTRA, h.sources as u64),
+        None => stats.remove_extra(SOURCE_HOLD_EXTRA),
+    }
+    for (name, v) in [
+        ("dropped_no_origin", g.dropped_no_origin),
+        ("dropped_no_episode", g.dropped_no_episode),
+        ("dropped_other_episode", g.dropped_other_episode),
+        ("dropped_stale_capture", g.dropped_stale),
+        ("dropped_replayed", g.dropped_replayed),
+        ("dropped_second_motor", g.dropped_second_source),
+        ("second_motor_holds", g.source_holds),
+    ] {
+        stats.set_extra(name, v);
+    }
     for (name, v) in [
         ("executed", c.executed),
         ("dropped_nonfinite", c.dropped_nonfinite),
@@ -182,8 +234,8 @@ pub struct ArmBridge {
 
 /// One input of the bridge.
 pub enum Input {
-    /// A motor command.
-    Command(MotorCommand),
+    /// A motor command and its publisher's origin.
+    Command(MotorCommand, Option<Origin>),
     /// The state report and watchdog tick.
     Tick,
 }
@@ -201,13 +253,15 @@ impl Ports for Bus {
     type Input = Input;
     type Output = ArmState;
 
+    // The core's gate refuses commands of other episodes itself, and counts
+    // them with its other refusals.
     fn episode(_: &Input) -> Option<u64> {
         None
     }
 
     async fn recv(&mut self) -> Result<Input, RuntimeError> {
         tokio::select! {
-            m = self.commands.recv() => m.map(Input::Command),
+            m = self.commands.recv_from() => m.map(|(m, o)| Input::Command(m, o)),
             _ = self.tick.tick() => Ok(Input::Tick),
         }
     }
@@ -221,8 +275,7 @@ impl Ports for Bus {
 
 impl Stage for ArmBridge {
     const SERVICE: Service = SERVICE;
-    // The bridge executes whatever safe command comes, of any episode.
-    const FOLLOWS_TASKS: bool = false;
+    // The task says which episode's commands the gate lets through.
     type Ports = Bus;
 
     async fn ports(&mut self, node: &Node) -> anyhow::Result<Bus> {
@@ -247,18 +300,29 @@ impl Stage for ArmBridge {
         })
     }
 
+    fn on_task(
+        &mut self,
+        _now: Now,
+        episode: u64,
+        _task: asor_proto::TaskSpec,
+    ) -> Result<Option<ArmState>, asor_runtime::Dropped> {
+        self.core.set_episode(episode);
+        Ok(None)
+    }
+
     fn on_input(&mut self, now: Now, i: Input) -> Result<Option<ArmState>, asor_runtime::Dropped> {
+        let was_held = self.core.source_hold().is_some();
         let report = match i {
-            Input::Command(m) => self
-                .core
-                .command(now.since_start, now.wall_ns, &m)
-                .map_err(|e| {
-                    asor_runtime::Dropped::Unsafe(format!(
-                        "command of frame {}: {e}",
-                        m.header.frame_id
-                    ))
-                })?,
-            Input::Tick => self.core.tick(now.since_start),
+            Input::Command(m, origin) => {
+                let r = self.core.command(now.since_start, now.wall_ns, origin, &m);
+                self.log_source_hold(was_held, origin);
+                r.map_err(|e| rejected(&m, origin, e))?
+            }
+            Input::Tick => {
+                let r = self.core.tick(now.since_start);
+                self.log_source_hold(was_held, None);
+                r
+            }
         };
         if let Some(e) = &report.write_error {
             tracing::warn!(error = %e, "write to the arm failed");
@@ -277,7 +341,12 @@ impl Stage for ArmBridge {
     }
 
     fn report(&self, stats: &Stats) {
-        report_counters(stats, &self.core.counters());
+        report_counters(
+            stats,
+            &self.core.counters(),
+            &self.core.gate_counters(),
+            self.core.source_hold(),
+        );
     }
 
     fn finish(&mut self) -> anyhow::Result<()> {
@@ -290,6 +359,40 @@ impl Stage for ArmBridge {
             "capture-to-command latency"
         );
         write_summary(&self.run_dir, &summary)
+    }
+}
+
+impl ArmBridge {
+    fn log_source_hold(&self, was_held: bool, origin: Option<Origin>) {
+        match (was_held, self.core.source_hold()) {
+            (false, Some(h)) => tracing::warn!(
+                publishers = h.sources,
+                new = %origin.map_or("-".into(), |o| o.to_string()),
+                "a second motor is publishing: holding the arm until one alone \
+                 has published for the watchdog time"
+            ),
+            (true, None) => tracing::warn!("one motor publishing again: the hold ends"),
+            _ => {}
+        }
+    }
+}
+
+/// A refused command as the shell counts and logs it.
+fn rejected(m: &MotorCommand, origin: Option<Origin>, e: Rejected) -> asor_runtime::Dropped {
+    use asor_runtime::Dropped as D;
+    let what = || {
+        format!(
+            "command seq {} of frame {} from {}: {e}",
+            m.header.seq,
+            m.header.frame_id,
+            origin.map_or("-".into(), |o| o.to_string())
+        )
+    };
+    match e {
+        Rejected::Gate(Refused::NoEpisode) => D::NoTask,
+        Rejected::Gate(Refused::OtherEpisode { got, current }) => D::OtherEpisode { got, current },
+        Rejected::Gate(Refused::SecondSource { .. }) => D::Held(what()),
+        Rejected::Gate(_) | Rejected::Row(_) => D::Unsafe(what()),
     }
 }
 

@@ -1,14 +1,24 @@
 use crate::*;
-use asor_proto::{Header, MotorCommand, WatchdogState};
+use asor_proto::{Header, MotorCommand, Origin, WatchdogState};
 use asor_ssc32::{GroupMove, LineDecoder};
 use std::io::Read;
 use std::time::Duration;
 
 const MS: Duration = Duration::from_millis(1);
+const MS_NS: u64 = 1_000_000;
 
+fn ms(n: u64) -> Duration {
+    Duration::from_millis(n)
+}
+/// The motor of the tests, and a second one.
+const A: Option<Origin> = Some(Origin([1; 16]));
+const B: Option<Origin> = Some(Origin([2; 16]));
+
+/// A command of episode 4 answering frame `frame_id`, with sequence number `frame_id`.
 fn cmd(frame_id: u64, capture_ns: u64, row: [f32; 7]) -> MotorCommand {
     MotorCommand {
         header: Header {
+            seq: frame_id,
             frame_id,
             capture_ns,
             episode_id: 4,
@@ -16,6 +26,15 @@ fn cmd(frame_id: u64, capture_ns: u64, row: [f32; 7]) -> MotorCommand {
         },
         row,
     }
+}
+
+/// A core in episode 4 after its init line, with an empty sink.
+fn core() -> Core<Vec<u8>> {
+    let mut core = Core::new(BridgeConfig::default(), Vec::new());
+    core.init().unwrap();
+    core.sink_mut().clear();
+    core.set_episode(4);
+    core
 }
 
 /// The authors' init pose as a row, nudged on the base.
@@ -43,8 +62,9 @@ fn a_command_is_written_measured_and_reported() {
     core.init().unwrap();
     assert_eq!(core.sink().as_slice(), asor_ssc32::INIT.as_bytes());
     core.sink_mut().clear();
+    core.set_episode(4);
     let r = core
-        .command(10 * MS, 5_000_000 + 1_000, &cmd(7, 1_000, row(0.76)))
+        .command(10 * MS, 5_000_000 + 1_000, A, &cmd(7, 1_000, row(0.76)))
         .unwrap();
     let s = r.state;
     assert_eq!((s.header.frame_id, s.header.episode_id), (7, 4));
@@ -67,13 +87,14 @@ fn a_command_is_written_measured_and_reported() {
 
 #[test]
 fn a_nan_row_is_dropped_and_nothing_is_written() {
-    let mut core = Core::new(BridgeConfig::default(), Vec::new());
-    core.init().unwrap();
-    core.sink_mut().clear();
+    let mut core = core();
     let mut bad = row(0.76);
     bad[3] = f32::NAN;
-    assert!(core.command(MS, 0, &cmd(1, 0, bad)).is_err());
-    assert!(core.command(MS, 0, &cmd(1, 0, [f32::INFINITY; 7])).is_err());
+    assert!(core.command(MS, 0, A, &cmd(1, 0, bad)).is_err());
+    assert!(
+        core.command(MS, 0, A, &cmd(2, 0, [f32::INFINITY; 7]))
+            .is_err()
+    );
     assert!(core.sink().is_empty());
     assert_eq!(core.counters().dropped_nonfinite, 2);
     assert_eq!(core.latencies().summary().frames, 0);
@@ -82,9 +103,8 @@ fn a_nan_row_is_dropped_and_nothing_is_written() {
 
 #[test]
 fn the_watchdog_holds_and_resends_the_targets() {
-    let mut core = Core::new(BridgeConfig::default(), Vec::new());
-    core.init().unwrap();
-    core.command(Duration::ZERO, 0, &cmd(3, 0, row(0.76)))
+    let mut core = core();
+    core.command(Duration::ZERO, 0, A, &cmd(3, 0, row(0.76)))
         .unwrap();
     core.sink_mut().clear();
     let r = core.tick(100 * MS);
@@ -159,10 +179,11 @@ fn the_ssc32_backend_writes_group_moves_to_a_pseudo_terminal() {
         sink,
     );
     core.init().unwrap();
+    core.set_episode(4);
     let mut nan = row(0.76);
     nan[0] = f32::NAN;
-    assert!(core.command(MS, 0, &cmd(1, 0, nan)).is_err());
-    core.command(2 * MS, 0, &cmd(2, 0, row(0.76))).unwrap();
+    assert!(core.command(MS, 0, A, &cmd(1, 0, nan)).is_err());
+    core.command(2 * MS, 0, A, &cmd(2, 0, row(0.76))).unwrap();
     let lines = read_lines(&mut board, 3);
     assert_eq!(
         lines.len(),
@@ -181,4 +202,209 @@ fn the_ssc32_backend_writes_group_moves_to_a_pseudo_terminal() {
         .collect();
     assert_eq!(moved, [(0, 1570), (5, 1000)]);
     assert_eq!(lines[1].time_ms, Some(400));
+}
+
+/// The watchdog trips at `at` (nothing fed it since its last command).
+fn holds_at(core: &mut Core<Vec<u8>>, at: Duration) -> bool {
+    core.tick(at).held
+}
+
+#[test]
+fn a_replayed_command_is_dropped_counted_and_does_not_feed_the_watchdog() {
+    let mut core = core();
+    core.command(Duration::ZERO, 0, A, &cmd(5, 0, row(0.76)))
+        .unwrap();
+    core.sink_mut().clear();
+    for (t, seq) in [(100u64, 5u64), (200, 3), (300, 0)] {
+        let r = core.command(ms(t), t * MS_NS, A, &cmd(seq, t * MS_NS, row(0.8)));
+        assert_eq!(
+            r.unwrap_err(),
+            Rejected::Gate(Refused::Replayed { seq, last: 5 }),
+            "seq {seq}"
+        );
+    }
+    assert!(core.sink().is_empty(), "a replayed command wrote bytes");
+    assert_eq!(core.bridge().target()[0], 1520);
+    assert!(holds_at(&mut core, ms(501)), "replays fed the watchdog");
+    let g = core.gate_counters();
+    assert_eq!(g.dropped_replayed, 3);
+    assert_eq!(core.counters().executed, 1);
+    // Gaps are fine: the next greater number runs.
+    let r = core.command(ms(600), 600 * MS_NS, A, &cmd(9, 600 * MS_NS, row(0.78)));
+    assert!(r.is_ok(), "{r:?}");
+}
+
+#[test]
+fn a_stale_or_future_command_is_dropped_and_does_not_feed_the_watchdog() {
+    let mut core = core();
+    let wall = 10_000 * MS_NS;
+    core.command(
+        Duration::ZERO,
+        wall,
+        A,
+        &cmd(1, wall - 499 * MS_NS, row(0.76)),
+    )
+    .unwrap();
+    core.sink_mut().clear();
+    let old = core.command(ms(100), wall, A, &cmd(2, wall - 501 * MS_NS, row(0.8)));
+    assert!(
+        matches!(
+            old,
+            Err(Rejected::Gate(Refused::Stale {
+                age_ms: 501,
+                limit_ms: 500
+            }))
+        ),
+        "{old:?}"
+    );
+    let ahead = core.command(ms(200), wall, A, &cmd(3, wall + 600 * MS_NS, row(0.8)));
+    assert!(
+        matches!(
+            ahead,
+            Err(Rejected::Gate(Refused::Stale { age_ms: -600, .. }))
+        ),
+        "{ahead:?}"
+    );
+    let zero = core.command(ms(300), wall, A, &cmd(4, 0, row(0.8)));
+    assert!(matches!(zero, Err(Rejected::Gate(Refused::Stale { .. }))));
+    assert!(core.sink().is_empty());
+    assert!(holds_at(&mut core, ms(501)));
+    assert_eq!(core.gate_counters().dropped_stale, 3);
+    // A stale command's number is not taken: the same number, fresh, runs.
+    let r = core.command(ms(600), wall, A, &cmd(2, wall, row(0.8)));
+    assert!(r.is_ok(), "{r:?}");
+}
+
+#[test]
+fn only_commands_of_the_current_episode_run() {
+    let mut core = Core::new(BridgeConfig::default(), Vec::new());
+    core.init().unwrap();
+    core.sink_mut().clear();
+    let mut c = cmd(1, 0, row(0.76));
+    assert_eq!(
+        core.command(Duration::ZERO, 0, A, &c).unwrap_err(),
+        Rejected::Gate(Refused::NoEpisode)
+    );
+    core.set_episode(5);
+    c.header.seq = 2;
+    assert_eq!(
+        core.command(MS, 0, A, &c).unwrap_err(),
+        Rejected::Gate(Refused::OtherEpisode { got: 4, current: 5 })
+    );
+    assert!(core.sink().is_empty());
+    assert_eq!(core.bridge().watchdog(), asor_ssc32::WatchdogState::Waiting);
+    c.header.episode_id = 5;
+    c.header.seq = 3;
+    assert!(core.command(ms(2), 0, A, &c).is_ok());
+    // The next episode: the last one's commands stop.
+    core.set_episode(6);
+    c.header.seq = 4;
+    assert!(core.command(ms(3), 0, A, &c).is_err());
+    let g = core.gate_counters();
+    assert_eq!((g.dropped_no_episode, g.dropped_other_episode), (1, 2));
+}
+
+#[test]
+fn a_command_without_an_origin_is_refused() {
+    let mut core = core();
+    assert_eq!(
+        core.command(Duration::ZERO, 0, None, &cmd(1, 0, row(0.76)))
+            .unwrap_err(),
+        Rejected::Gate(Refused::NoOrigin)
+    );
+    assert!(core.sink().is_empty());
+    assert_eq!(core.gate_counters().dropped_no_origin, 1);
+}
+
+#[test]
+fn a_second_motor_holds_the_arm_until_one_alone_publishes_for_the_watchdog_time() {
+    let mut core = core();
+    let at = |t: u64| (ms(t), t * MS_NS);
+    let send = |core: &mut Core<Vec<u8>>, ms: u64, o, seq, base| {
+        let (now, wall) = at(ms);
+        core.command(now, wall, o, &cmd(seq, wall, row(base)))
+    };
+    assert!(send(&mut core, 0, A, 1, 0.76).is_ok());
+    assert!(send(&mut core, 100, A, 2, 0.77).is_ok());
+    let target = core.bridge().target();
+    core.sink_mut().clear();
+    // B joins at 150 ms: its command and every one after it are refused.
+    assert_eq!(
+        send(&mut core, 150, B, 1, 0.9).unwrap_err(),
+        Rejected::Gate(Refused::SecondSource { sources: 2 })
+    );
+    let hold = core.source_hold().expect("a hold");
+    assert_eq!((hold.since, hold.sources), (ms(150), 2));
+    let r = core.tick(ms(160));
+    assert!(r.state.held, "the arm state says it holds");
+    assert_eq!(r.state.watchdog, WatchdogState::Running);
+    // Both go on until 400 ms, then B stops; A goes on alone.
+    for (seq, t) in (3..).zip((200..=1000).step_by(100)) {
+        core.tick(ms(t));
+        let r = send(&mut core, t, A, seq, 0.78);
+        // B's last command came at 450 ms: A is alone from 950 ms on.
+        assert_eq!(r.is_ok(), t >= 1000, "A's command at {t} ms: {r:?}");
+        if t <= 400 {
+            assert!(send(&mut core, t + 50, B, seq, 0.9).is_err());
+        }
+    }
+    assert!(core.source_hold().is_none());
+    // Nothing moved during the hold but the watchdog's re-sent targets.
+    let lines: Vec<GroupMove> = LineDecoder::new()
+        .push(core.sink())
+        .into_iter()
+        .map(|l| l.unwrap())
+        .collect();
+    assert_eq!(lines.len(), 2, "{lines:?}");
+    assert_eq!(lines[0].apply([0; 6]), target, "the watchdog's hold line");
+    assert_eq!(
+        lines[1].targets[0].pulse, 1560,
+        "A's first command after the hold"
+    );
+    let g = core.gate_counters();
+    assert_eq!((g.source_holds, g.dropped_second_source), (1, 1 + 3 + 8));
+    assert_eq!(core.counters().holds, 1, "the watchdog held too, unfed");
+}
+
+#[test]
+fn a_source_hold_ends_on_a_tick_once_every_motor_is_silent() {
+    let mut core = core();
+    core.command(Duration::ZERO, 0, A, &cmd(1, 0, row(0.76)))
+        .unwrap();
+    assert!(
+        core.command(ms(10), 10 * MS_NS, B, &cmd(1, 10 * MS_NS, row(0.8)))
+            .is_err()
+    );
+    assert!(core.tick(ms(400)).state.held);
+    assert!(core.source_hold().is_some(), "both seen within 500 ms");
+    // At 505 ms only B was seen in the last 500 ms.
+    core.tick(ms(505));
+    assert!(core.source_hold().is_none());
+    // B alone now: its next command runs.
+    let r = core.command(ms(600), 600 * MS_NS, B, &cmd(2, 600 * MS_NS, row(0.8)));
+    assert!(r.is_ok(), "{r:?}");
+}
+
+#[test]
+fn the_gate_remembers_a_bounded_number_of_publishers() {
+    let mut g = Gate::new(ms(500));
+    g.set_episode(4);
+    let h = |seq| Header {
+        seq,
+        episode_id: 4,
+        ..Header::new("motor")
+    };
+    // A hundred publishers, one at a time: each alone, each runs.
+    for i in 0..100u8 {
+        let r = g.admit(ms(u64::from(i) * 1000), 0, Some(Origin([i; 16])), &h(1));
+        assert!(r.is_ok(), "{i}: {r:?}");
+    }
+    // A hundred at once: one hold, and at most MAX_SOURCES remembered.
+    for i in 0..100u8 {
+        let t = ms(200_000 + u64::from(i));
+        let r = g.admit(t, 0, Some(Origin([i; 16])), &h(2));
+        assert_eq!(r.is_ok(), i == 0, "{i}: {r:?}");
+    }
+    assert_eq!(g.counters().source_holds, 1);
+    assert_eq!(g.hold().unwrap().sources, gate::MAX_SOURCES);
 }

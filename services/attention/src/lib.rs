@@ -7,29 +7,16 @@
 //! [`Core`] is the pure part (no bus, no clock); its [`Stage`] declaration
 //! is the rest, which [`asor_runtime::serve`] runs.
 
-use std::path::PathBuf;
-
-use anyhow::Context;
 use asor_augment::{Preprocess, chw_to_rgb};
 use asor_model::{AsorModel, TaskCode, checkpoint};
 use asor_proto::keys::{self, ATTENTION_MAP, AUGMENTOR_FRAME, Service};
 use asor_proto::{Attention, Frame, Header, TaskSpec, Tensor};
-use asor_runtime::{Delivery, Dropped, Node, Now, Pipe, ServeArgs, Shutdown, Stage, Viz};
+use asor_runtime::{CheckpointArgs, Delivery, Dropped, Node, Now, Pipe, Shutdown, Stage, Viz};
+use candle_core::Device;
 use image::RgbImage;
 
-/// Flags of `asor-attention`.
-#[derive(Debug, Clone, clap::Parser)]
-#[command(
-    name = "asor-attention",
-    about = "Task-conditioned attention over the camera stream"
-)]
-pub struct Args {
-    #[command(flatten)]
-    pub serve: ServeArgs,
-    /// Checkpoint directory (`config.json` + `model.safetensors`).
-    #[arg(long)]
-    pub checkpoint: PathBuf,
-}
+#[cfg(test)]
+mod tests;
 
 /// The stage's state: the model, the preprocessing and the current task.
 pub struct Core {
@@ -95,6 +82,8 @@ impl Core {
 
 /// The service's names.
 pub const SERVICE: Service = keys::ATTENTION;
+/// What `--help` says the binary does.
+pub const ABOUT: &str = "Task-conditioned attention over the camera stream";
 
 impl Stage for Core {
     const SERVICE: Service = SERVICE;
@@ -176,12 +165,7 @@ fn log(viz: &Viz, f: &Frame, a: &Attention, s: u32) {
 }
 
 /// Runs the service until `shutdown`.
-pub async fn run(args: Args, shutdown: Shutdown) -> anyhow::Result<()> {
-    let model = checkpoint::load(&args.checkpoint, &candle_core::Device::Cpu)
-        .with_context(|| format!("loading the checkpoint {}", args.checkpoint.display()))?;
-    tracing::info!(method = %model.config().method, size = model.config().size, "checkpoint loaded");
-    asor_runtime::serve(Core::new(model), &args.serve, shutdown).await
+pub async fn run(args: CheckpointArgs, shutdown: Shutdown) -> anyhow::Result<()> {
+    args.serve(|d| checkpoint::load(d, &Device::Cpu), Core::new, shutdown)
+        .await
 }
-
-#[cfg(test)]
-mod tests;

@@ -1,3 +1,7 @@
 fn main() -> anyhow::Result<()> {
-    asor_runtime::main(asor_attention::run)
+    asor_runtime::main(
+        asor_attention::SERVICE,
+        asor_attention::ABOUT,
+        asor_attention::run,
+    )
 }

@@ -20,6 +20,8 @@ use std::path::PathBuf;
 
 /// The service's names.
 pub const SERVICE: Service = keys::AUGMENTOR;
+/// What `--help` says the binary does.
+pub const ABOUT: &str = "Synthetic clutter pasted into the camera stream";
 
 /// What the augmentor does to a frame.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, clap::ValueEnum)]
@@ -52,11 +54,7 @@ impl std::str::FromStr for Count {
 }
 
 /// Flags of `asor-augmentor`.
-#[derive(Debug, Clone, clap::Parser)]
-#[command(
-    name = "asor-augmentor",
-    about = "Synthetic clutter pasted into the camera stream"
-)]
+#[derive(Debug, Clone, clap::Args)]
 pub struct Args {
     /// What to do to frames.
     #[arg(long, value_enum, default_value = "passthrough")]
@@ -87,15 +85,6 @@ pub struct Core {
     clutter: Option<Clutter>,
     task: Option<(u64, TaskSpec)>,
     seq: u64,
-}
-
-impl std::fmt::Debug for Core {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Core")
-            .field("clutter", &self.clutter.is_some())
-            .field("task", &self.task)
-            .finish_non_exhaustive()
-    }
 }
 
 impl Core {

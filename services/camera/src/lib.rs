@@ -27,6 +27,8 @@ use std::time::Duration;
 
 /// The service's names.
 pub const SERVICE: Service = keys::CAMERA;
+/// What `--help` says the binary does.
+pub const ABOUT: &str = "Camera frames, preprocessed to the model's input size";
 
 /// Where frames come from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, clap::ValueEnum)]
@@ -41,11 +43,7 @@ pub enum Source {
 }
 
 /// Flags of `asor-camera`.
-#[derive(Debug, Clone, clap::Parser)]
-#[command(
-    name = "asor-camera",
-    about = "Camera frames, preprocessed to the model's input size"
-)]
+#[derive(Debug, Clone, clap::Args)]
 pub struct Args {
     /// Where frames come from.
     #[arg(long, value_enum, default_value = "sim")]

@@ -5,35 +5,26 @@
 //! [`Core`] is the pure part (no bus, no clock); its [`Stage`] declaration
 //! is the rest, which [`asor_runtime::serve`] runs.
 
-use std::path::PathBuf;
-
-use anyhow::Context;
 use asor_model::{AsorModel, TaskCode, checkpoint, nets::MotorState};
 use asor_proto::keys::{self, MOTOR_COMMAND, Service, VISION_LATENT};
 use asor_proto::{Header, Latent, MotorCommand, TaskSpec};
-use asor_runtime::{Delivery, Dropped, Node, Now, Pipe, ServeArgs, Shutdown, Stage, Stats, Viz};
+use asor_runtime::{
+    CheckpointArgs, Delivery, Dropped, Node, Now, Pipe, Shutdown, Stage, Stats, Viz,
+};
+use candle_core::Device;
+
+#[cfg(test)]
+mod tests;
 
 /// The service's names.
 pub const SERVICE: Service = keys::MOTOR;
+/// What `--help` says the binary does.
+pub const ABOUT: &str = "LSTM-MDN motor network: latent to joint command";
 
 /// Names of the command row's entries, as the dataset's CSV columns.
 pub const CHANNELS: [&str; 7] = [
     "gripper", "joint1", "joint2", "joint3", "joint4", "joint5", "joint6",
 ];
-
-/// Flags of `asor-motor`.
-#[derive(Debug, Clone, clap::Parser)]
-#[command(
-    name = "asor-motor",
-    about = "LSTM-MDN motor network: latent to joint command"
-)]
-pub struct Args {
-    #[command(flatten)]
-    pub serve: ServeArgs,
-    /// Checkpoint directory (`config.json` + `model.safetensors`).
-    #[arg(long)]
-    pub checkpoint: PathBuf,
-}
 
 /// The stage's state: the model, the task and the recurrent state.
 pub struct Core {
@@ -130,12 +121,7 @@ impl Stage for Core {
 }
 
 /// Runs the service until `shutdown`.
-pub async fn run(args: Args, shutdown: Shutdown) -> anyhow::Result<()> {
-    let model = checkpoint::load(&args.checkpoint, &candle_core::Device::Cpu)
-        .with_context(|| format!("loading the checkpoint {}", args.checkpoint.display()))?;
-    tracing::info!(method = %model.config().method, "checkpoint loaded");
-    asor_runtime::serve(Core::new(model), &args.serve, shutdown).await
+pub async fn run(args: CheckpointArgs, shutdown: Shutdown) -> anyhow::Result<()> {
+    args.serve(|d| checkpoint::load(d, &Device::Cpu), Core::new, shutdown)
+        .await
 }
-
-#[cfg(test)]
-mod tests;

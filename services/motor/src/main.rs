@@ -1,3 +1,3 @@
 fn main() -> anyhow::Result<()> {
-    asor_runtime::main(asor_motor::run)
+    asor_runtime::main(asor_motor::SERVICE, asor_motor::ABOUT, asor_motor::run)
 }

@@ -22,13 +22,11 @@ use asor_world::Clutter;
 
 /// The service's names.
 pub const SERVICE: Service = keys::SIM;
+/// What `--help` says the binary does.
+pub const ABOUT: &str = "The simulated AL5D, its camera and its servo controller, on the bus";
 
 /// Flags of `asor-sim`.
-#[derive(Debug, Clone, clap::Parser)]
-#[command(
-    name = "asor-sim",
-    about = "The simulated AL5D, its camera and its servo controller, on the bus"
-)]
+#[derive(Debug, Clone, clap::Args)]
 pub struct Args {
     /// Distractors per scene: `none`, `N` or `N-M` (as `asor eval --clutter`).
     #[arg(long, default_value = "2-3")]

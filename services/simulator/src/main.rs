@@ -1,3 +1,3 @@
 fn main() -> anyhow::Result<()> {
-    asor_runtime::main(asor_sim::run)
+    asor_runtime::main(asor_sim::SERVICE, asor_sim::ABOUT, asor_sim::run)
 }

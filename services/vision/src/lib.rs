@@ -5,34 +5,23 @@
 //! [`Core`] is the pure part (no bus, no clock); its [`Stage`] declaration
 //! is the rest, which [`asor_runtime::serve`] runs.
 
-use std::path::PathBuf;
-
-use anyhow::Context;
 use asor_augment::chw_to_rgb;
 use asor_model::{AsorModel, TaskCode, checkpoint};
 use asor_proto::keys::{self, ATTENTION_MAP, Service, VISION_LATENT, VISION_RECONSTRUCTION};
 use asor_proto::{Attention, Header, Latent, Reconstruction, TaskSpec, Tensor};
 use asor_runtime::{
-    Delivery, Dropped, Node, Now, Ports, Publisher, RuntimeError, ServeArgs, Shutdown, Stage,
+    CheckpointArgs, Delivery, Dropped, Node, Now, Ports, Publisher, RuntimeError, Shutdown, Stage,
     Subscriber, Viz,
 };
+use candle_core::Device;
+
+#[cfg(test)]
+mod tests;
 
 /// The service's names.
 pub const SERVICE: Service = keys::VISION;
-
-/// Flags of `asor-vision`.
-#[derive(Debug, Clone, clap::Parser)]
-#[command(
-    name = "asor-vision",
-    about = "VAE encoder and generator over the attended stream"
-)]
-pub struct Args {
-    #[command(flatten)]
-    pub serve: ServeArgs,
-    /// Checkpoint directory (`config.json` + `model.safetensors`).
-    #[arg(long)]
-    pub checkpoint: PathBuf,
-}
+/// What `--help` says the binary does.
+pub const ABOUT: &str = "VAE encoder and generator over the attended stream";
 
 /// What the stage publishes for one input.
 #[derive(Debug, Clone)]
@@ -186,12 +175,7 @@ fn log(viz: &Viz, o: &Output, s: u32) {
 }
 
 /// Runs the service until `shutdown`.
-pub async fn run(args: Args, shutdown: Shutdown) -> anyhow::Result<()> {
-    let model = checkpoint::load(&args.checkpoint, &candle_core::Device::Cpu)
-        .with_context(|| format!("loading the checkpoint {}", args.checkpoint.display()))?;
-    tracing::info!(method = %model.config().method, dz = model.config().dz, "checkpoint loaded");
-    asor_runtime::serve(Core::new(model), &args.serve, shutdown).await
+pub async fn run(args: CheckpointArgs, shutdown: Shutdown) -> anyhow::Result<()> {
+    args.serve(|d| checkpoint::load(d, &Device::Cpu), Core::new, shutdown)
+        .await
 }
-
-#[cfg(test)]
-mod tests;

@@ -17,7 +17,7 @@ use std::io::{BufRead, BufReader, Write};
 use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
 use std::time::Instant;
 
-use candle_core::{DType, Device, Result, Tensor};
+use candle_core::{DType, Device, Result};
 use candle_nn::{Optimizer, ParamsAdamW, VarBuilder, VarMap};
 
 struct Args {
@@ -347,7 +347,7 @@ fn bench_vae(width: usize, a: &Args) -> Result<Row> {
     let net = nets::Vae::new(VarBuilder::from_varmap(&vm, DType::F32, &dev), width)?;
     let batch = 32;
     println!("\n== {}", net.describe(batch));
-    let x = Tensor::rand(-1f32, 1f32, (batch, 3, 64, 64), &dev)?;
+    let x = nets::filled(-1.0, 1.0, (batch, 3, 64, 64), &dev)?;
     let make = |ours: bool| -> Result<Step<'_>> {
         let mut opt = Opt::new(vm.all_vars(), 1e-4, ours)?;
         let (net, x) = (&net, &x);

@@ -13,6 +13,22 @@ thread_local! {
     static FLOPS: Cell<f64> = const { Cell::new(0.0) };
 }
 
+/// A tensor of `shape` filled with values spread over `[lo, hi)` (the
+/// golden-ratio sequence): inputs whose content does not matter for
+/// timing, drawn from no generator.
+pub fn filled(
+    lo: f64,
+    hi: f64,
+    shape: impl Into<candle_core::Shape>,
+    dev: &Device,
+) -> Result<Tensor> {
+    let shape = shape.into();
+    let v: Vec<f32> = (0..shape.elem_count())
+        .map(|i| (lo + (hi - lo) * (i as f64 * 0.618_033_988_749_895).fract()) as f32)
+        .collect();
+    Tensor::from_vec(v, shape, dev)
+}
+
 /// Resets the forward-FLOP counter.
 pub fn reset_flops() {
     FLOPS.with(|f| f.set(0.0));
@@ -745,10 +761,10 @@ impl Asor {
         )
     }
 
-    /// A random batch (fixed shapes; content does not matter for timing).
+    /// A batch of fixed shapes (the content does not matter for timing).
     pub fn batch(&self, dev: &Device) -> Result<AsorBatch> {
         let n = self.per_stream;
-        let x = Tensor::rand(-1f32, 1f32, (5 * n, 3, self.size, self.size), dev)?;
+        let x = filled(-1.0, 1.0, (5 * n, 3, self.size, self.size), dev)?;
         let mut t13 = vec![0f32; n * 13];
         let mut t17 = vec![0f32; n * 17];
         let mut obj = vec![0u32; n];
@@ -774,8 +790,8 @@ impl Asor {
             obj: Tensor::cat(&[&obj; 5], 0)?,
             col: Tensor::cat(&[&col; 5], 0)?,
             zeros: Tensor::zeros(5 * n, DType::U32, dev)?,
-            joints: Tensor::rand(0f32, 1f32, (n / self.seq, self.seq, 7), dev)?,
-            noise: Tensor::randn(0f32, 1f32, (5 * n, self.dz), dev)?,
+            joints: filled(0.0, 1.0, (n / self.seq, self.seq, 7), dev)?,
+            noise: filled(-1.0, 1.0, (5 * n, self.dz), dev)?,
         })
     }
 

@@ -1,0 +1,333 @@
+//! The commands a real `asor-arm-bridge` accepts: the test joins its bus as
+//! the task driver and as two motors, and watches the serial line
+//! (`arm/ssc32`), the arm state and the bridge's health. Replayed, stale,
+//! future and other-episode commands, and a second motor's, are never
+//! written; they are counted, and the second motor's hold shows in `asor
+//! status`. Every wait is bounded.
+
+use asor_proto::keys::{self, Name};
+use asor_proto::*;
+use asor_runtime::{Delivery, Node, Publisher, RuntimeConfig, wall_ns};
+use asor_tests::{bin, free_port, scratch};
+use std::process::{Child, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+const ROBOT: &str = "armgate";
+const EPISODE: u64 = 7;
+/// The rows the legitimate motor sends: the base to 1520 µs (from 1500),
+/// the other joints where the init line put them.
+const GOOD_BASE: f32 = 0.76;
+/// Every rogue row asks the base for 1200 µs: a written one shows as a base
+/// pulse on the line other than 1500 (init) or 1520.
+const ROGUE_BASE: f32 = 0.6;
+
+/// The base pulses (`#0P<pulse>`) of the SSC-32 lines in `bytes`.
+fn base_pulses(bytes: &[u8]) -> Vec<u32> {
+    let s = String::from_utf8_lossy(bytes);
+    s.split('#')
+        .filter_map(|t| t.strip_prefix("0P"))
+        .map(|t| {
+            let digits: String = t.chars().take_while(char::is_ascii_digit).collect();
+            digits.parse().unwrap_or(u32::MAX)
+        })
+        .collect()
+}
+
+/// The bridge process, killed when dropped.
+struct Bridge {
+    child: Child,
+    endpoint: String,
+}
+
+impl Drop for Bridge {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn start_bridge() -> Bridge {
+    let dir = scratch("armgate");
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let log = std::fs::File::create(dir.join("arm.log")).unwrap();
+    let child = std::process::Command::new(bin("asor-arm-bridge"))
+        .args(["--robot", ROBOT, "--listen", &endpoint, "--connect", "none"])
+        .args(["--rerun", "off", "--run-dir", dir.to_str().unwrap()])
+        .args(["--watchdog-ms", "500"])
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::null())
+        .stderr(log)
+        .spawn()
+        .expect("spawning asor-arm-bridge");
+    Bridge { child, endpoint }
+}
+
+fn bus(endpoint: &str) -> RuntimeConfig {
+    RuntimeConfig {
+        connect: vec![endpoint.to_owned()],
+        ..RuntimeConfig::loopback(ROBOT)
+    }
+}
+
+async fn within<F: std::future::Future>(what: &str, d: Duration, f: F) -> F::Output {
+    tokio::time::timeout(d, f)
+        .await
+        .unwrap_or_else(|_| panic!("timed out after {d:?}: {what}"))
+}
+
+fn row(base: f32) -> [f32; 7] {
+    [1.0, base, 0.8, 0.7, 0.75, 0.725, 0.0]
+}
+
+fn command(seq: u64, capture_ns: u64, episode_id: u64, base: f32) -> MotorCommand {
+    MotorCommand {
+        header: Header {
+            seq,
+            capture_ns,
+            frame_id: seq,
+            episode_id,
+            ..Header::new("motor")
+        },
+        row: row(base),
+    }
+}
+
+async fn matched<M: Message>(p: &Publisher<M>) {
+    within(
+        "a subscriber for the publisher",
+        Duration::from_secs(20),
+        async {
+            while !p.has_subscribers().await.unwrap() {
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+        },
+    )
+    .await;
+}
+
+fn extra(h: &Health, name: &str) -> Option<u64> {
+    h.extra.iter().find(|(k, _)| k == name).map(|(_, v)| *v)
+}
+
+/// Waits for a health report of the bridge that satisfies `ok`.
+async fn health_until(node: &Node, what: &str, ok: impl Fn(&Health) -> bool) -> Health {
+    let sub = node
+        .subscriber_at(keys::health_all(node.robot()))
+        .await
+        .unwrap();
+    within(what, Duration::from_secs(15), async {
+        loop {
+            let h = sub.recv().await.unwrap();
+            if h.service == "arm" && ok(&h) {
+                return h;
+            }
+        }
+    })
+    .await
+}
+
+/// The motor that drives the episode: one fresh command every 100 ms, with
+/// its own increasing sequence numbers, until aborted.
+fn legitimate_motor(
+    p: Arc<Publisher<MotorCommand>>,
+    first_seq: u64,
+) -> tokio::task::JoinHandle<()> {
+    tokio::spawn(async move {
+        let mut seq = first_seq;
+        loop {
+            let _ = p.put(&command(seq, wall_ns(), EPISODE, GOOD_BASE)).await;
+            seq += 1;
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    })
+}
+
+#[test]
+fn replayed_stale_and_second_motor_commands_never_reach_the_line() {
+    let bridge = start_bridge();
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let cfg = bus(&bridge.endpoint);
+        let a = within(
+            "joining the bus",
+            Duration::from_secs(30),
+            Node::open(&cfg, "motor"),
+        )
+        .await
+        .unwrap();
+        let b = within(
+            "joining the bus",
+            Duration::from_secs(30),
+            Node::open(&cfg, "motor"),
+        )
+        .await
+        .unwrap();
+        assert_ne!(a.origin(), b.origin(), "two sessions, two origins");
+        let robot = Name::new(ROBOT).unwrap();
+
+        // The base pulse of every move the bridge writes on the serial line.
+        let serial = a.raw_subscriber(keys::arm_serial(&robot)).await.unwrap();
+        let lines = Arc::new(Mutex::new(Vec::new()));
+        let reader = {
+            let lines = lines.clone();
+            tokio::spawn(async move {
+                while let Ok(bytes) = serial.recv().await {
+                    lines.lock().unwrap().extend(base_pulses(&bytes));
+                }
+            })
+        };
+        let rogue_written = || {
+            lines
+                .lock()
+                .unwrap()
+                .iter()
+                .any(|&p| p != 1500 && p != 1520)
+        };
+
+        // The task, republished as the launcher's driver does.
+        let tasks = a
+            .publisher(keys::TASK_SPEC, Delivery::Reliable)
+            .await
+            .unwrap();
+        matched(&tasks).await;
+        let driver = tokio::spawn(async move {
+            let t = TaskMsg {
+                header: Header {
+                    episode_id: EPISODE,
+                    ..Header::new("test")
+                },
+                task: "pick up the red bowl".parse().unwrap(),
+            };
+            loop {
+                let _ = tasks.put(&t).await;
+                tokio::time::sleep(Duration::from_millis(300)).await;
+            }
+        });
+
+        // The legitimate motor runs the arm.
+        let pa = Arc::new(
+            a.publisher(keys::MOTOR_COMMAND, Delivery::Reliable)
+                .await
+                .unwrap(),
+        );
+        matched(&pa).await;
+        let motor = legitimate_motor(pa.clone(), 1);
+        let h = health_until(&a, "the legitimate motor's commands run", |h| {
+            extra(h, "executed").unwrap_or(0) >= 3
+        })
+        .await;
+        assert_eq!(extra(&h, "dropped_replayed"), Some(0), "{h:?}");
+        motor.abort();
+        let _ = motor.await;
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        let before = health_until(&a, "a report after the motor paused", |_| true).await;
+        let executed = extra(&before, "executed").unwrap();
+
+        // Replays of that motor's numbers, a stale and a future capture
+        // time, and another episode: all rogue rows, all fresh otherwise.
+        let now = wall_ns();
+        for c in [
+            command(1, now, EPISODE, ROGUE_BASE),
+            command(0, now, EPISODE, ROGUE_BASE),
+            command(1_000, now - 2_000_000_000, EPISODE, ROGUE_BASE),
+            command(1_001, now + 2_000_000_000, EPISODE, ROGUE_BASE),
+            command(1_002, now, EPISODE - 1, ROGUE_BASE),
+        ] {
+            pa.put(&c).await.unwrap();
+        }
+        let h = health_until(&a, "the refused commands are counted", |h| {
+            extra(h, "dropped_replayed") >= Some(2)
+                && extra(h, "dropped_stale_capture") >= Some(2)
+                && extra(h, "dropped_other_episode") >= Some(1)
+        })
+        .await;
+        assert_eq!(extra(&h, "executed"), Some(executed), "{h:?}");
+        assert_eq!(extra(&h, "dropped_replayed"), Some(2), "{h:?}");
+        assert_eq!(extra(&h, "dropped_stale_capture"), Some(2), "{h:?}");
+        assert!(!rogue_written(), "a refused command was written");
+
+        // A second motor joins while the first goes on: the bridge holds.
+        let motor = legitimate_motor(pa.clone(), 2_000);
+        let pb = b
+            .publisher(keys::MOTOR_COMMAND, Delivery::Reliable)
+            .await
+            .unwrap();
+        matched(&pb).await;
+        // It publishes until told to stop, after `asor status` was read.
+        let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let rogue = {
+            let stop = stop.clone();
+            tokio::spawn(async move {
+                let mut seq = 1;
+                while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                    let _ = pb.put(&command(seq, wall_ns(), EPISODE, ROGUE_BASE)).await;
+                    seq += 1;
+                    tokio::time::sleep(Duration::from_millis(100)).await;
+                }
+                (pb, seq - 1)
+            })
+        };
+        let h = health_until(&a, "the bridge holds for the second motor", |h| {
+            extra(h, "hold:second_motor_publishing") == Some(2)
+        })
+        .await;
+        assert!(extra(&h, "second_motor_holds") >= Some(1), "{h:?}");
+        let during = extra(&h, "executed").unwrap();
+        let out = asor_tests::run(
+            {
+                let mut c = std::process::Command::new(bin("asor"));
+                c.args(["status", "--robot", ROBOT, "--connect", &bridge.endpoint])
+                    .args(["--seconds", "1.5"]);
+                c
+            },
+            Duration::from_secs(30),
+        );
+        let status = String::from_utf8_lossy(&out.stdout);
+        let arm_row = status.lines().find(|l| l.starts_with("arm ")).unwrap_or("");
+        assert!(
+            arm_row.contains("hold:second_motor_publishing=2"),
+            "asor status does not show the hold:\n{status}\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        // The second motor stops; the hold ends once the first has been
+        // alone for the watchdog time, and its commands run again.
+        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        let (pb, sent) = within("the second motor's run", Duration::from_secs(20), rogue)
+            .await
+            .unwrap();
+        let stopped = Instant::now();
+        let h = health_until(&a, "the hold ends", |h| {
+            extra(h, "hold:second_motor_publishing").is_none()
+                && extra(h, "executed") > Some(during)
+        })
+        .await;
+        assert!(
+            stopped.elapsed() < Duration::from_secs(5),
+            "the hold lasted {:?} after the second motor stopped",
+            stopped.elapsed()
+        );
+        assert!(extra(&h, "dropped_second_motor") >= Some(sent), "{h:?}");
+        motor.abort();
+        driver.abort();
+        drop(pb);
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        assert!(
+            !rogue_written(),
+            "a rogue row reached the line: {:?}",
+            lines.lock().unwrap()
+        );
+        assert!(
+            !lines.lock().unwrap().is_empty(),
+            "the legitimate motor's commands were written"
+        );
+        reader.abort();
+        let _ = a.close().await;
+        let _ = b.close().await;
+    });
+    drop(bridge);
+}

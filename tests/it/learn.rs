@@ -238,6 +238,49 @@ fn attention_steps_train_only_the_attention_and_resume_exactly() {
     assert!(!o.status.success(), "--att-pretrain grew after joint steps");
 }
 
+#[test]
+fn interleaved_attention_steps_follow_each_joint_step_and_resume_exactly() {
+    let root = scratch("learn-att-interleave");
+    let mut sched = SCHEDULE.to_vec();
+    sched.extend_from_slice(&["--att-seqs", "2", "--att-pretrain", "1"]);
+    let with = |k: &'static str, resume: bool| {
+        let mut v = sched.clone();
+        v.extend_from_slice(&["--att-interleave", k]);
+        if resume {
+            v.push("--resume");
+        }
+        v
+    };
+    let att_steps = |d: &Path| {
+        let t = std::fs::read_to_string(d.join("checkpoint/trainer.json")).unwrap();
+        let v: serde_json::Value = serde_json::from_str(&t).unwrap();
+        v["att_step"].as_u64().unwrap()
+    };
+    // 1 attention step, then 2 joint steps each followed by one.
+    let straight = root.join("straight");
+    ok(
+        &train("asor-ea", &straight, "2", "0", &with("1", false)),
+        "straight",
+    );
+    assert_eq!(att_steps(&straight), 3);
+    // The same stopped after one joint step and resumed.
+    let split = root.join("split");
+    ok(
+        &train("asor-ea", &split, "1", "0", &with("1", false)),
+        "first part",
+    );
+    assert_eq!(att_steps(&split), 2);
+    ok(
+        &train("asor-ea", &split, "2", "0", &with("1", true)),
+        "resume",
+    );
+    for f in ["model.safetensors", "optimizer-att.safetensors"] {
+        let a = std::fs::read(straight.join("checkpoint").join(f)).unwrap();
+        let b = std::fs::read(split.join("checkpoint").join(f)).unwrap();
+        assert!(a == b, "{f} differs after resume");
+    }
+}
+
 /// Tensor name → raw bytes of a safetensors file.
 fn safetensors_tensors(bytes: &[u8]) -> std::collections::HashMap<String, Vec<u8>> {
     let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;

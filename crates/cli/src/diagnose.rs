@@ -33,7 +33,7 @@ use asor_model::{AsorModel, Mode, checkpoint, task_tensors};
 use asor_proto::TaskSpec;
 use asor_world::expert::{Expert, run_episode};
 use asor_world::render::Frame;
-use asor_world::view::OBJECT_ID0;
+use asor_world::view::{ARM_ID, OBJECT_ID0};
 use asor_world::{Clutter, Rng, SceneSpec, Sim, SimConfig};
 use candle_core::{DType, Device, Tensor};
 use image::RgbImage;
@@ -106,6 +106,10 @@ pub struct AttentionFigures {
     /// Mean mask value over all pixels.
     #[serde(default)]
     pub mean_weight: f64,
+    /// Mean mask value over the arm's pixels: the motor network reads the
+    /// arm's pose from the masked frame only (there is no proprioception).
+    #[serde(default)]
+    pub arm_weight: f64,
 }
 
 /// Latent invariance figures.
@@ -161,7 +165,7 @@ impl Diagnosis {
         let mut s = format!("{} ({})\n", self.method, self.checkpoint);
         let att = |name: &str, a: &Option<AttentionFigures>| match a {
             Some(a) => format!(
-                "  attention on {name:<12} {:>4} frames: shape {:5.1} %, colour {:5.1} %, both {:5.1} %; target inside mask {:5.1} %, distractors outside {:5.1} %, open {:5.1} %; mean mask on target {:.3}, on distractors {:.3}, overall {:.3}\n",
+                "  attention on {name:<12} {:>4} frames: shape {:5.1} %, colour {:5.1} %, both {:5.1} %; target inside mask {:5.1} %, distractors outside {:5.1} %, open {:5.1} %; mean mask on target {:.3}, on distractors {:.3}, on the arm {:.3}, overall {:.3}\n",
                 a.frames,
                 100.0 * a.shape_accuracy,
                 100.0 * a.colour_accuracy,
@@ -171,6 +175,7 @@ impl Diagnosis {
                 100.0 * a.open_share,
                 a.target_weight,
                 a.distractor_weight,
+                a.arm_weight,
                 a.mean_weight
             ),
             None => format!("  attention on {name:<12} (no attention network)\n"),
@@ -307,6 +312,7 @@ fn attention_figures(shots: &[&Shot], seen: &Seen) -> Option<AttentionFigures> {
     let (mut t_in, mut t_n, mut d_out, mut d_n, mut open, mut all) =
         (0f64, 0f64, 0f64, 0f64, 0f64, 0f64);
     let (mut t_w, mut d_w, mut all_w) = (0f64, 0f64, 0f64);
+    let (mut a_w, mut a_n) = (0f64, 0f64);
     for ((shot, mask), &(sh, co)) in shots.iter().zip(masks).zip(classes) {
         let shape_ok = sh == shot.task.shape.index() + 1;
         let colour_ok = co == shot.task.colour.index() + 1;
@@ -318,6 +324,10 @@ fn attention_figures(shots: &[&Shot], seen: &Seen) -> Option<AttentionFigures> {
             open += f64::from(u8::from(inside));
             all += 1.0;
             all_w += f64::from(m);
+            if id == ARM_ID {
+                a_w += f64::from(m);
+                a_n += 1.0;
+            }
             if id == shot.target_id {
                 t_in += f64::from(u8::from(inside));
                 t_n += 1.0;
@@ -339,6 +349,7 @@ fn attention_figures(shots: &[&Shot], seen: &Seen) -> Option<AttentionFigures> {
     f.target_weight = t_w / t_n.max(1.0);
     f.distractor_weight = d_w / d_n.max(1.0);
     f.mean_weight = all_w / all.max(1.0);
+    f.arm_weight = a_w / a_n.max(1.0);
     Some(f)
 }
 

@@ -238,6 +238,14 @@ struct TrainArgs {
     /// Factor on the attention L1 term (the authors' weight is 1×).
     #[arg(long, default_value_t = 1.0)]
     att_l1_scale: f64,
+    /// Attention-only steps (the --att-pretrain kind, on --att-seqs
+    /// sequences) after each joint step, so the attention's own terms keep
+    /// holding while the joint terms train it; may change on --resume.
+    #[arg(long)]
+    att_interleave: Option<u64>,
+    /// With --att-interleave: its steps follow every N-th joint step.
+    #[arg(long)]
+    att_interleave_every: Option<u64>,
 }
 
 /// `asor eval`.
@@ -586,14 +594,26 @@ fn train_cmd(a: TrainArgs) -> Result<()> {
                 bail!("--att-local-sum needs --att-classify-local");
             }
             p.att_l1_scale = a.att_l1_scale;
+            p.att_interleave = a.att_interleave.unwrap_or(0);
+            p.att_interleave_every = a.att_interleave_every.unwrap_or(1).max(1);
             Some(p)
         }
         // A resume without --data keeps the run's settings; only the step
         // budgets may change.
         None if a.resume
-            && (a.steps.is_some() || a.motor_steps.is_some() || a.att_pretrain > 0) =>
+            && (a.steps.is_some()
+                || a.motor_steps.is_some()
+                || a.att_pretrain > 0
+                || a.att_interleave.is_some()
+                || a.att_interleave_every.is_some()) =>
         {
             let mut p = train::stored_plan(&a.out)?;
+            if let Some(k) = a.att_interleave {
+                p.att_interleave = k;
+            }
+            if let Some(n) = a.att_interleave_every {
+                p.att_interleave_every = n.max(1);
+            }
             if a.att_pretrain > 0 {
                 p.att_pretrain = a.att_pretrain;
             }

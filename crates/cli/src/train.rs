@@ -105,6 +105,19 @@ pub struct TrainPlan {
     /// Classify the masked frame ([`LossOptions::att_classify_masked`]).
     #[serde(default)]
     pub att_classify_masked: bool,
+    /// Attention-only steps after each joint step (0: none). They draw
+    /// from the attention steps' sampler and optimiser and advance
+    /// `att_step`, so a resumed run repeats them exactly.
+    #[serde(default)]
+    pub att_interleave: u64,
+    /// The interleaved attention steps follow every this many joint steps
+    /// (1: each).
+    #[serde(default = "one_u64")]
+    pub att_interleave_every: u64,
+}
+
+fn one_u64() -> u64 {
+    1
 }
 
 fn one() -> f64 {
@@ -161,6 +174,14 @@ const ATT_SEED: u64 = 0x6174_7465_6e74;
 const MOTOR_JOINT_FILE: &str = "motor-joint.safetensors";
 /// The checkpoint directory inside a run directory.
 pub const CHECKPOINT_DIR: &str = "checkpoint";
+
+/// The attention-only steps' own batches and metrics file.
+struct AttentionRun {
+    sampler: Sampler,
+    seqs: usize,
+    seed: u64,
+    metrics: fs::File,
+}
 
 /// A progress callback: (done, total, message).
 pub type Progress<'a> = &'a mut dyn FnMut(u64, u64, &str);
@@ -456,6 +477,10 @@ pub fn train(
             same.motor_batch = st.plan.motor_batch;
             same.motor_copies = st.plan.motor_copies;
             same.motor_target_noise = st.plan.motor_target_noise;
+            // How many attention steps follow each joint step may change
+            // between invocations (the command lines record each).
+            same.att_interleave = st.plan.att_interleave;
+            same.att_interleave_every = st.plan.att_interleave_every;
             // The attention-only steps may grow while no joint step has run.
             if st.step == 0 && p.att_pretrain >= st.att_step {
                 same.att_pretrain = st.plan.att_pretrain;
@@ -492,6 +517,8 @@ pub fn train(
             st.plan.steps = p.steps;
             st.plan.motor_steps = p.motor_steps;
             st.plan.att_pretrain = p.att_pretrain;
+            st.plan.att_interleave = p.att_interleave;
+            st.plan.att_interleave_every = p.att_interleave_every;
         }
         st.command_lines.push(command_line.to_string());
         (st, Some(ck.clone()))
@@ -561,7 +588,12 @@ pub fn train(
     } else {
         0
     };
-    let mut opt_att = if pretrain > 0 {
+    let interleave = if cfg.method.explicit_attention() {
+        plan.att_interleave
+    } else {
+        0
+    };
+    let mut opt_att = if pretrain > 0 || interleave > 0 {
         let att_vars: Vec<Var> = net_vars
             .iter()
             .filter(|(name, _)| name.starts_with(ATT_PREFIX))
@@ -627,18 +659,18 @@ pub fn train(
         checkpoint::save(&ck, &cfg, &varmap, &files)?;
         Ok(())
     };
-    let total = pretrain + plan.steps + plan.motor_steps;
-    if state.att_step < pretrain {
-        let opt = opt_att
-            .as_mut()
-            .expect("an attention optimiser when pretraining");
+    let every = plan.att_interleave_every.max(1);
+    // Attention steps interleaved up to joint step `j`.
+    let interleaved = |j: u64| (j / every) * interleave;
+    let total = pretrain + plan.steps + interleaved(plan.steps) + plan.motor_steps;
+    let mut att_run = if opt_att.is_some() {
         let att_seqs = if plan.att_seqs == 0 {
             plan.seqs
         } else {
             plan.att_seqs
         };
         let att_seed = plan.seed ^ ATT_SEED;
-        let att_sampler = Sampler::new(
+        let sampler = Sampler::new(
             Sources::open(&plan.data)?,
             SamplerConfig {
                 seqs: att_seqs,
@@ -647,66 +679,87 @@ pub fn train(
             att_seed,
         )
         .context("setting up the attention batch sampler")?;
-        let mut att_metrics = fs::OpenOptions::new()
+        let metrics = fs::OpenOptions::new()
             .create(true)
             .append(true)
             .open(out.join("metrics-att.csv"))
             .context("opening metrics-att.csv")?;
-        while state.att_step < pretrain {
-            let k = state.att_step;
-            let batch = att_sampler
-                .batch(k)
-                .with_context(|| format!("building attention batch {k}"))?;
-            let tb = to_tensors(
-                &batch,
-                att_sampler.sources(),
-                &cfg,
-                att_seqs,
-                att_seed,
-                k,
-                &dev,
-            )?;
-            let losses = model
-                .attention_losses(&tb, &plan.loss_options(k))?
-                .context("attention steps need explicit attention")?;
-            let scalars: Vec<(&str, f32)> = losses
-                .terms
-                .iter()
-                .map(|(n, t)| Ok((*n, t.to_scalar::<f32>()?)))
-                .collect::<Result<_>>()?;
-            let net = losses.net.to_scalar::<f32>()?;
-            if !net.is_finite() {
-                bail!(
-                    "attention step {k}: loss is {net}; stopping (the last checkpoint is intact)"
-                );
-            }
-            opt.step(&losses.net.backward()?)?;
-            state.att_step += 1;
-            if k % plan.log_every == 0 || state.att_step == pretrain {
-                rec.set_time_sequence("att_step", k as i64);
-                rec.log("att_loss/total", &rerun::Scalars::single(f64::from(net)))?;
-                for (name, v) in &scalars {
-                    rec.log(
-                        format!("att_loss/{name}"),
-                        &rerun::Scalars::single(f64::from(*v)),
-                    )?;
-                }
-                let line: Vec<String> = scalars.iter().map(|(_, v)| format!("{v:.6}")).collect();
-                if k == 0 {
-                    let head: Vec<&str> = scalars.iter().map(|(n, _)| *n).collect();
-                    writeln!(att_metrics, "att_step,total,{}", head.join(","))?;
-                }
-                writeln!(att_metrics, "{k},{net:.6},{}", line.join(","))?;
-            }
-            if k % plan.image_every == 0 {
-                log_pictures(&rec, &model, &tb, "att_step", k)?;
-            }
-            state.wall_seconds = wall_before + t0.elapsed().as_secs_f64();
-            if state.att_step % plan.checkpoint_every == 0 || state.att_step == pretrain {
-                save(&state, &opt_net, &opt_dis, Some(&*opt), None)?;
-            }
-            progress(state.att_step, total, &format!("attention loss {net:.3}"));
+        Some(AttentionRun {
+            sampler,
+            seqs: att_seqs,
+            seed: att_seed,
+            metrics,
+        })
+    } else {
+        None
+    };
+    let mut attention_step = |state: &mut TrainerState,
+                              opt: &mut AdamW,
+                              last: bool|
+     -> Result<f32> {
+        let run = att_run
+            .as_mut()
+            .expect("an attention sampler with an attention optimiser");
+        let k = state.att_step;
+        let batch = run
+            .sampler
+            .batch(k)
+            .with_context(|| format!("building attention batch {k}"))?;
+        let tb = to_tensors(
+            &batch,
+            run.sampler.sources(),
+            &cfg,
+            run.seqs,
+            run.seed,
+            k,
+            &dev,
+        )?;
+        let losses = model
+            .attention_losses(&tb, &plan.loss_options(k))?
+            .context("attention steps need explicit attention")?;
+        let scalars: Vec<(&str, f32)> = losses
+            .terms
+            .iter()
+            .map(|(n, t)| Ok((*n, t.to_scalar::<f32>()?)))
+            .collect::<Result<_>>()?;
+        let net = losses.net.to_scalar::<f32>()?;
+        if !net.is_finite() {
+            bail!("attention step {k}: loss is {net}; stopping (the last checkpoint is intact)");
         }
+        opt.step(&losses.net.backward()?)?;
+        state.att_step += 1;
+        if k.is_multiple_of(plan.log_every) || last {
+            rec.set_time_sequence("att_step", k as i64);
+            rec.log("att_loss/total", &rerun::Scalars::single(f64::from(net)))?;
+            for (name, v) in &scalars {
+                rec.log(
+                    format!("att_loss/{name}"),
+                    &rerun::Scalars::single(f64::from(*v)),
+                )?;
+            }
+            let line: Vec<String> = scalars.iter().map(|(_, v)| format!("{v:.6}")).collect();
+            if k == 0 {
+                let head: Vec<&str> = scalars.iter().map(|(n, _)| *n).collect();
+                writeln!(run.metrics, "att_step,total,{}", head.join(","))?;
+            }
+            writeln!(run.metrics, "{k},{net:.6},{}", line.join(","))?;
+        }
+        if k.is_multiple_of(plan.image_every) {
+            log_pictures(&rec, &model, &tb, "att_step", k)?;
+        }
+        Ok(net)
+    };
+    while state.att_step < pretrain {
+        let opt = opt_att
+            .as_mut()
+            .expect("an attention optimiser when pretraining");
+        let last = state.att_step + 1 == pretrain;
+        let net = attention_step(&mut state, opt, last)?;
+        state.wall_seconds = wall_before + t0.elapsed().as_secs_f64();
+        if state.att_step % plan.checkpoint_every == 0 || state.att_step == pretrain {
+            save(&state, &opt_net, &opt_dis, Some(&*opt), None)?;
+        }
+        progress(state.att_step, total, &format!("attention loss {net:.3}"));
     }
     while state.step < plan.steps {
         let k = state.step;
@@ -729,6 +782,19 @@ pub fn train(
         }
         opt_net.step(&losses.net_grads(&net_vars)?)?;
         opt_dis.step(&losses.dis.backward()?)?;
+        // The attention steps that follow joint step k; a checkpoint is
+        // only written after them, so a resume never starts inside them.
+        let due = if (k + 1).is_multiple_of(every) {
+            interleave
+        } else {
+            0
+        };
+        for _ in 0..due {
+            let opt = opt_att
+                .as_mut()
+                .expect("an attention optimiser when interleaving");
+            attention_step(&mut state, opt, false)?;
+        }
         state.step += 1;
         if k % plan.log_every == 0 || state.step == plan.steps {
             rec.set_time_sequence("step", k as i64);
@@ -753,7 +819,11 @@ pub fn train(
             save(&state, &opt_net, &opt_dis, opt_att.as_ref(), None)?;
         }
         let net = scalars[0].1;
-        progress(pretrain + state.step, total, &format!("loss {net:.3}"));
+        progress(
+            pretrain + state.step + interleaved(state.step),
+            total,
+            &format!("loss {net:.3}"),
+        );
     }
     if !state.motor_done && plan.motor_steps > 0 {
         // Fine-tune from the motor network the joint steps left: the stored
@@ -768,7 +838,11 @@ pub fn train(
             prefix_bytes(&varmap, MOTOR_PREFIX)?
         };
         finetune_motor(&model, &varmap, &sampler, &plan, &rec, &mut |d, m| {
-            progress(pretrain + plan.steps + d, total, m)
+            progress(
+                pretrain + plan.steps + interleaved(plan.steps) + d,
+                total,
+                m,
+            )
         })?;
         state.motor_done = true;
         state.wall_seconds = wall_before + t0.elapsed().as_secs_f64();
@@ -1061,5 +1135,7 @@ pub fn default_plan(method: Method, preset: &str, data: &Path) -> Result<TrainPl
         att_clutter_negatives: false,
         att_l1_scale: 1.0,
         att_classify_masked: false,
+        att_interleave: 0,
+        att_interleave_every: 1,
     })
 }

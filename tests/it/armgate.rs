@@ -331,3 +331,129 @@ fn replayed_stale_and_second_motor_commands_never_reach_the_line() {
     });
     drop(bridge);
 }
+
+/// Peak resident memory of `pid` in KiB (`VmHWM`).
+fn peak_rss_kib(pid: u32) -> u64 {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    s.lines()
+        .find_map(|l| l.strip_prefix("VmHWM:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        .expect("VmHWM in /proc/PID/status")
+}
+
+/// A peer publishing a 200 MiB payload on the motor's key: Zenoh drops it
+/// on arrival (`MAX_ZENOH_MESSAGE`), the bridge's state reports keep their
+/// 100 ms pace, its watchdog never holds, and its memory stays bounded.
+#[test]
+fn a_200_mib_payload_delays_neither_the_ticks_nor_the_watchdog() {
+    let bridge = start_bridge();
+    let pid = bridge.child.id();
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let cfg = bus(&bridge.endpoint);
+        let open = |name: &'static str| {
+            within("joining the bus", Duration::from_secs(30), {
+                let cfg = cfg.clone();
+                async move { Node::open(&cfg, name).await.unwrap() }
+            })
+        };
+        let (a, rogue) = (open("motor").await, open("rogue").await);
+        let tasks = a
+            .publisher(keys::TASK_SPEC, Delivery::Reliable)
+            .await
+            .unwrap();
+        matched(&tasks).await;
+        let driver = tokio::spawn(async move {
+            let t = TaskMsg {
+                header: Header {
+                    episode_id: EPISODE,
+                    ..Header::new("test")
+                },
+                task: "pick up the red bowl".parse().unwrap(),
+            };
+            loop {
+                let _ = tasks.put(&t).await;
+                tokio::time::sleep(Duration::from_millis(300)).await;
+            }
+        });
+        let pa = Arc::new(
+            a.publisher(keys::MOTOR_COMMAND, Delivery::Reliable)
+                .await
+                .unwrap(),
+        );
+        matched(&pa).await;
+        let motor = legitimate_motor(pa.clone(), 1);
+        let h = health_until(&a, "the motor's commands run", |h| {
+            extra(h, "executed").unwrap_or(0) >= 3
+        })
+        .await;
+        let holds = extra(&h, "holds").unwrap();
+        // Every arm state's arrival time.
+        let states = a.subscriber(keys::ARM_STATE).await.unwrap();
+        let seen = Arc::new(Mutex::new(Vec::<Instant>::new()));
+        let watcher = {
+            let seen = seen.clone();
+            tokio::spawn(async move {
+                while states.recv().await.is_ok() {
+                    seen.lock().unwrap().push(Instant::now());
+                }
+            })
+        };
+        let before_kib = peak_rss_kib(pid);
+        let big = rogue
+            .publisher(keys::MOTOR_COMMAND, Delivery::Reliable)
+            .await
+            .unwrap();
+        matched(&big).await;
+        let t0 = Instant::now();
+        within(
+            "sending 200 MiB",
+            Duration::from_secs(60),
+            big.put_raw(vec![0x5a; 200 << 20]),
+        )
+        .await
+        .unwrap();
+        let sent = t0.elapsed();
+        // Two more seconds of the bridge's life after the payload.
+        tokio::time::sleep(Duration::from_secs(2)).await;
+        let h = health_until(&a, "a report after the payload", |_| true).await;
+        motor.abort();
+        driver.abort();
+        watcher.abort();
+        let times: Vec<Instant> = seen
+            .lock()
+            .unwrap()
+            .iter()
+            .copied()
+            .filter(|t| *t >= t0)
+            .collect();
+        let worst = times
+            .windows(2)
+            .map(|w| w[1] - w[0])
+            .max()
+            .unwrap_or(Duration::MAX);
+        let first = times.first().map_or(Duration::MAX, |t| *t - t0);
+        let after_kib = peak_rss_kib(pid);
+        assert!(
+            times.len() >= 15,
+            "only {} arm states in the {:?} after the payload started (sent in {sent:?})",
+            times.len(),
+            t0.elapsed()
+        );
+        assert!(
+            worst < Duration::from_millis(400) && first < Duration::from_millis(400),
+            "arm states stalled: longest gap {worst:?}, first after {first:?} (sent in {sent:?})"
+        );
+        assert_eq!(extra(&h, "holds"), Some(holds), "the watchdog held: {h:?}");
+        assert!(
+            after_kib < 150 * 1024,
+            "the bridge's peak memory grew from {before_kib} KiB to {after_kib} KiB"
+        );
+        let _ = a.close().await;
+        let _ = rogue.close().await;
+    });
+}

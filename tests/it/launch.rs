@@ -189,6 +189,120 @@ fn up_restarts_a_crash_and_stops_on_down() {
     assert!(stderr.contains("killing it"), "{stderr}");
 }
 
+/// Pids of the live (not zombie) children of `parent`, from /proc.
+fn children_of(parent: u32) -> Vec<u32> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<u32>() else {
+            continue;
+        };
+        let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else {
+            continue;
+        };
+        // "pid (comm) state ppid ...": comm may hold spaces, so split after ')'.
+        let Some(rest) = stat.rsplit_once(')').map(|(_, r)| r) else {
+            continue;
+        };
+        let f: Vec<&str> = rest.split_whitespace().collect();
+        if f.len() > 1 && f[1] == parent.to_string() && f[0] != "Z" {
+            out.push(pid);
+        }
+    }
+    out
+}
+
+fn alive(pid: u32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|s| {
+        s.rsplit_once(')')
+            .is_some_and(|(_, r)| !r.trim_start().starts_with('Z'))
+    })
+}
+
+/// `kill -9` of the launcher: every child ends within 2 s (each watches the
+/// pipe the launcher holds), and a fresh `asor up` then starts cleanly.
+#[test]
+fn children_end_when_the_launcher_is_killed_and_a_fresh_up_starts() {
+    let dir = scratch("launch-kill9");
+    let profile = write_profile(&dir, &[("one", &[], 20.0), ("two", &[], 20.0)]);
+    let port = free_port();
+    let router = format!("tcp/127.0.0.1:{port}");
+    let robot = format!("it{}", std::process::id());
+    let up = |run_dir: &Path| {
+        asor(&[
+            "up",
+            profile.to_str().unwrap(),
+            "--router",
+            &router,
+            "--run-dir",
+            run_dir.to_str().unwrap(),
+            "--rerun",
+            "off",
+        ])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+    };
+    let both_alive = || {
+        let o = run(
+            asor(&[
+                "status",
+                "--robot",
+                &robot,
+                "--connect",
+                &router,
+                "--seconds",
+                "0.5",
+            ]),
+            Duration::from_secs(30),
+        );
+        let t = String::from_utf8_lossy(&o.stdout).to_string();
+        o.status.success()
+            && ["one", "two"]
+                .iter()
+                .all(|n| t.lines().any(|l| l.starts_with(n) && l.contains(" yes ")))
+    };
+    let mut first = up(&dir.join("run1"));
+    let launcher = first.id();
+    assert!(eventually(Duration::from_secs(60), both_alive), "never up");
+    let kids = children_of(launcher);
+    assert_eq!(kids.len(), 2, "children of the launcher: {kids:?}");
+    first.kill().unwrap();
+    first.wait().unwrap();
+    let t = std::time::Instant::now();
+    let gone = eventually(Duration::from_secs(2), || !kids.iter().any(|&p| alive(p)));
+    let left: Vec<u32> = kids.iter().copied().filter(|&p| alive(p)).collect();
+    for &p in &left {
+        let _ = std::process::Command::new("kill")
+            .args(["-9", &p.to_string()])
+            .status();
+    }
+    assert!(
+        gone,
+        "still running {:?} after the launcher's SIGKILL: {left:?}",
+        t.elapsed()
+    );
+    // A fresh launch on the same router port and names.
+    let second = up(&dir.join("run2"));
+    let ok = eventually(Duration::from_secs(60), both_alive);
+    let down = run(
+        asor(&[
+            "down",
+            "--robot",
+            &robot,
+            "--connect",
+            &router,
+            "--wait",
+            "30",
+        ]),
+        Duration::from_secs(60),
+    );
+    let o = wait_with_deadline(second, Duration::from_secs(60));
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(ok, "the fresh launch never came up: {stderr}");
+    assert!(down.status.success() && o.status.success(), "{stderr}");
+}
+
 /// A service that never declares its token fails the launch with its log.
 #[test]
 fn up_fails_clearly_when_a_service_is_never_alive() {

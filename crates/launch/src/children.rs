@@ -76,9 +76,14 @@ pub fn spawn(
         program.display(),
         args.join(" ")
     )?;
+    // The child's stdin is a pipe whose write end only this process holds
+    // (inside `child`, never written): when the launcher dies, even by
+    // SIGKILL, the child reads end-of-file and shuts down
+    // (`asor_runtime::PARENT_PIPE_ENV`).
     let mut child = Command::new(program)
         .args(args)
-        .stdin(Stdio::null())
+        .env(asor_runtime::PARENT_PIPE_ENV, "stdin")
+        .stdin(Stdio::piped())
         .stdout(file.try_clone()?)
         .stderr(file)
         .process_group(0)

@@ -7,6 +7,13 @@ use std::path::PathBuf;
 /// The default endpoint of the local router (`zenohd` or the launcher).
 pub const DEFAULT_ROUTER: &str = "tcp/127.0.0.1:7447";
 
+/// The largest Zenoh message a session reassembles: the codec's limit
+/// ([`asor_proto::codec::MAX_MESSAGE`]) plus 1 MiB for the attachment and
+/// framing. Zenoh drops a larger one while it arrives, without closing the
+/// link, so a peer sending 200 MiB costs the receiver at most this much
+/// memory (its default is 1 GiB).
+pub const MAX_ZENOH_MESSAGE: usize = asor_proto::codec::MAX_MESSAGE + (1 << 20);
+
 /// The Zenoh role of a process.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, clap::ValueEnum)]
 pub enum Mode {
@@ -135,6 +142,12 @@ impl RuntimeConfig {
         if let Some(g) = self.gossip {
             set("scouting/gossip/enabled", g.to_string())?;
         }
+        // Always, a file's setting too: no message above the codec's limit
+        // can be decoded, so none is worth the memory.
+        set(
+            "transport/link/rx/max_message_size",
+            MAX_ZENOH_MESSAGE.to_string(),
+        )?;
         Ok(c)
     }
 }

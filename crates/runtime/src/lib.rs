@@ -31,7 +31,7 @@ pub use clock::{Clock, Now, wall_ns};
 pub use config::{Mode, RuntimeConfig};
 pub use episode::{TaskChange, TaskTracker};
 pub use pubsub::{Delivery, Latest, Publisher, RawPublisher, RawSink, RawSubscriber, Subscriber};
-pub use shutdown::{Shutdown, ShutdownTrigger, shutdown, shutdown_on_signal};
+pub use shutdown::{PARENT_PIPE_ENV, Shutdown, ShutdownTrigger, shutdown, shutdown_on_signal};
 pub use stage::{Dropped, Pipe, Ports, ServeArgs, Stage, Wake, main, serve};
 pub use viz::{Viz, VizArgs, VizTarget};
 

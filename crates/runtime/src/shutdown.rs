@@ -48,10 +48,32 @@ impl Shutdown {
     }
 }
 
-/// A shutdown that fires on SIGINT or SIGTERM (Ctrl-C, systemd stop).
+/// Set to `stdin` by a parent whose death must stop this process: the
+/// launcher keeps the write end of the child's stdin open and never writes,
+/// so end-of-file on stdin means the parent is gone, however it ended
+/// (`kill -9` included).
+pub const PARENT_PIPE_ENV: &str = "ASOR_PARENT_PIPE";
+
+/// A shutdown that fires on SIGINT or SIGTERM (Ctrl-C, systemd stop), and
+/// when stdin reaches end-of-file if [`PARENT_PIPE_ENV`] is `stdin` (the
+/// launcher that started this process died).
 /// Must be called inside a tokio runtime.
 pub fn shutdown_on_signal() -> Shutdown {
     let (trigger, handle) = shutdown();
+    let trigger = std::sync::Arc::new(trigger);
+    if std::env::var_os(PARENT_PIPE_ENV).is_some_and(|v| v == "stdin") {
+        let t = trigger.clone();
+        let watch = std::thread::Builder::new()
+            .name("parent-pipe".into())
+            .spawn(move || {
+                wait_for_eof(std::io::stdin().lock());
+                tracing::warn!("the launcher is gone (its pipe closed): shutting down");
+                t.fire();
+            });
+        if let Err(e) = watch {
+            tracing::warn!(error = %e, "cannot watch the launcher's pipe");
+        }
+    }
     tokio::spawn(async move {
         #[cfg(unix)]
         {
@@ -76,4 +98,44 @@ pub fn shutdown_on_signal() -> Shutdown {
         trigger.fire();
     });
     handle
+}
+
+/// Reads (and discards) until end-of-file or an error other than an
+/// interrupted read.
+fn wait_for_eof(mut r: impl std::io::Read) {
+    let mut buf = [0u8; 256];
+    loop {
+        match r.read(&mut buf) {
+            Ok(0) => return,
+            Ok(_) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(_) => return,
+        }
+    }
+}
+
+#[cfg(test)]
+mod pipe_tests {
+    use std::sync::mpsc::{RecvTimeoutError, channel};
+    use std::time::Duration;
+
+    #[test]
+    fn the_watch_returns_at_end_of_file_only() {
+        let (mut rd, mut wr) = std::io::pipe().expect("a pipe");
+        let (tx, rx) = channel();
+        let h = std::thread::spawn(move || {
+            super::wait_for_eof(&mut rd);
+            tx.send(()).unwrap();
+        });
+        std::io::Write::write_all(&mut wr, b"bytes are not an end").unwrap();
+        assert_eq!(
+            rx.recv_timeout(Duration::from_millis(200)),
+            Err(RecvTimeoutError::Timeout),
+            "returned while the pipe was open"
+        );
+        drop(wr);
+        rx.recv_timeout(Duration::from_secs(10))
+            .expect("no return at end of file");
+        h.join().unwrap();
+    }
 }

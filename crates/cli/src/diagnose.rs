@@ -127,6 +127,12 @@ pub struct Invariance {
     pub pasted_ratio: f64,
     /// `rendered / between_frames`.
     pub rendered_ratio: f64,
+    /// Explicit attention: the mean |clean mask − rendered-clutter mask|
+    /// (up-sampled) over the pixels the distractors leave as they were,
+    /// over the mean clean mask there. 0: the clutter changes the mask only
+    /// where it stands; large: the mask moves about the scene, and the
+    /// masked frame with it.
+    pub mask_shift_rendered: Option<f64>,
 }
 
 /// Motor figures.
@@ -187,6 +193,11 @@ impl Diagnosis {
             "  invariance over {} pairs: between frames {:.3}; pasted {:.3} (ratio {:.3}); rendered {:.3} (ratio {:.3})\n",
             v.pairs, v.between_frames, v.pasted, v.pasted_ratio, v.rendered, v.rendered_ratio
         ));
+        if let Some(m) = v.mask_shift_rendered {
+            s.push_str(&format!(
+                "  mask shift under rendered clutter (off the distractors, over the clean mask): {m:.3}\n"
+            ));
+        }
         s.push_str(&format!(
             "  motor NLL on {} held-out demos ({} commands): {:.3}\n",
             self.motor.episodes, self.motor.steps, self.motor.nll
@@ -437,6 +448,21 @@ fn invariance(pairs: &[Pair], clean: &Seen, pasted: &Seen, rendered: &Seen) -> I
     let d = v.between_frames.max(1e-12);
     v.pasted_ratio = v.pasted / d;
     v.rendered_ratio = v.rendered / d;
+    if let (Some(mc), Some(mr)) = (&clean.masks, &rendered.masks) {
+        let (mut diff, mut base) = (0f64, 0f64);
+        for (i, p) in pairs.iter().enumerate() {
+            for (k, &id) in p.rendered.frame.ids.iter().enumerate() {
+                let distractor = id >= OBJECT_ID0
+                    && id != asor_world::render::NO_ID
+                    && id != p.rendered.target_id;
+                if !distractor {
+                    diff += f64::from((mc[i][k] - mr[i][k]).abs());
+                    base += f64::from(mc[i][k]);
+                }
+            }
+        }
+        v.mask_shift_rendered = Some(diff / base.max(1e-12));
+    }
     v
 }
 

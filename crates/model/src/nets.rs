@@ -150,12 +150,57 @@ pub struct Attention {
     t1: Lin,
     mix_bn: Bn,
     mix: Conv,
+    head: ClassHead,
+    threshold: f64,
+    local: Option<LocalClassifier>,
+}
+
+/// The attention's shape and colour classifier on pooled features: a
+/// hidden layer (`fc_cls0`, batch norm, leaky ReLU) and the two heads.
+struct ClassHead {
     cls0: Lin,
     cls_bn: Bn,
     fc5: Lin,
     fc6: Lin,
-    threshold: f64,
-    local: Option<LocalClassifier>,
+}
+
+impl ClassHead {
+    /// `fc_cls0`, `fc_cls0_bn`, `fc5`, `fc6` under `vb`, from `c_in` features.
+    fn new(vb: &VarBuilder, c_in: usize, hidden: usize) -> Result<ClassHead> {
+        Ok(ClassHead {
+            cls0: Lin::new(vb.pp("fc_cls0"), c_in, hidden, false)?,
+            cls_bn: Bn::new(vb.pp("fc_cls0_bn"), hidden, true)?,
+            fc5: Lin::new(vb.pp("fc5"), hidden, SHAPE_CLASSES, true)?,
+            fc6: Lin::new(vb.pp("fc6"), hidden, COLOUR_CLASSES, true)?,
+        })
+    }
+
+    /// Shape and colour logits of the features `h` `[n, c, a, a]` pooled
+    /// under `mask` `[n, a·a]`: their mask-weighted sum, or mean.
+    fn pooled(
+        &self,
+        h: &Tensor,
+        mask: &Tensor,
+        mean: bool,
+        mode: Mode,
+    ) -> Result<(Tensor, Tensor)> {
+        let (n, c, a, _) = h.dims4()?;
+        let sum = h
+            .reshape((n, c, a * a))?
+            .matmul(&mask.unsqueeze(2)?)?
+            .squeeze(2)?;
+        let feat = if mean {
+            sum.broadcast_div(&(mask.sum_keepdim(1)? + 1e-3)?)?
+        } else {
+            sum
+        };
+        let c = self.cls_bn.fwd(
+            &asor_kernels::leaky_relu(&self.cls0.fwd(&feat)?, SLOPE)?,
+            mode,
+            None,
+        )?;
+        Ok((self.fc5.fwd(&c)?, self.fc6.fwd(&c)?))
+    }
 }
 
 /// The attention classifier on local features ([`ModelConfig::local_classifier`]).
@@ -163,10 +208,7 @@ struct LocalClassifier {
     c1: Cbl,
     c2: Cbl,
     c3: Cbl,
-    cls0: Lin,
-    cls_bn: Bn,
-    fc5: Lin,
-    fc6: Lin,
+    head: ClassHead,
     sum: bool,
 }
 
@@ -177,10 +219,7 @@ impl LocalClassifier {
             c1: Cbl::new(vb.pp("c1"), 3, 2 * w, 3, 2, 1)?,
             c2: Cbl::new(vb.pp("c2"), 2 * w, 4 * w, 3, 2, 1)?,
             c3: Cbl::new(vb.pp("c3"), 4 * w, 4 * w, 3, 2, 1)?,
-            cls0: Lin::new(vb.pp("fc_cls0"), 4 * w, 4 * w, false)?,
-            cls_bn: Bn::new(vb.pp("fc_cls0_bn"), 4 * w, true)?,
-            fc5: Lin::new(vb.pp("fc5"), 4 * w, SHAPE_CLASSES, true)?,
-            fc6: Lin::new(vb.pp("fc6"), 4 * w, COLOUR_CLASSES, true)?,
+            head: ClassHead::new(&vb, 4 * w, 4 * w)?,
             sum: cfg.local_sum_pooling,
         })
     }
@@ -191,22 +230,7 @@ impl LocalClassifier {
         let h = self
             .c3
             .fwd(&self.c2.fwd(&self.c1.fwd(x, mode)?, mode)?, mode)?;
-        let (n, c, a, _) = h.dims4()?;
-        let sum = h
-            .reshape((n, c, a * a))?
-            .matmul(&mask.unsqueeze(2)?)?
-            .squeeze(2)?;
-        let feat = if self.sum {
-            sum
-        } else {
-            sum.broadcast_div(&(mask.sum_keepdim(1)? + 1e-3)?)?
-        };
-        let c = self.cls_bn.fwd(
-            &asor_kernels::leaky_relu(&self.cls0.fwd(&feat)?, SLOPE)?,
-            mode,
-            None,
-        )?;
-        Ok((self.fc5.fwd(&c)?, self.fc6.fwd(&c)?))
+        self.head.pooled(&h, mask, !self.sum, mode)
     }
 }
 
@@ -229,10 +253,7 @@ impl Attention {
             t1: Lin::new(vb.pp("fc_text1"), dz, dz, true)?,
             mix_bn: Bn::new(vb.pp("mix_bn"), dz, false)?,
             mix: Conv::new(vb.pp("fc_mix0"), dz, 1, 1, 1, 0, true)?,
-            cls0: Lin::new(vb.pp("fc_cls0"), c4, 4 * w, false)?,
-            cls_bn: Bn::new(vb.pp("fc_cls0_bn"), 4 * w, true)?,
-            fc5: Lin::new(vb.pp("fc5"), 4 * w, SHAPE_CLASSES, true)?,
-            fc6: Lin::new(vb.pp("fc6"), 4 * w, COLOUR_CLASSES, true)?,
+            head: ClassHead::new(&vb, c4, 4 * w)?,
             threshold: cfg.attention_threshold,
             local: if cfg.local_classifier {
                 Some(LocalClassifier::new(vb.pp("local"), cfg)?)
@@ -304,17 +325,7 @@ impl Attention {
 
     /// The classifier on the features `h4` `[n, c, a, a]` pooled under `mask` `[n, a·a]`.
     fn pooled_logits(&self, h4: &Tensor, mask: &Tensor, mode: Mode) -> Result<(Tensor, Tensor)> {
-        let (n, c4, a, _) = h4.dims4()?;
-        let feat = h4
-            .reshape((n, c4, a * a))?
-            .matmul(&mask.unsqueeze(2)?)?
-            .squeeze(2)?;
-        let c = self.cls_bn.fwd(
-            &asor_kernels::leaky_relu(&self.cls0.fwd(&feat)?, SLOPE)?,
-            mode,
-            None,
-        )?;
-        Ok((self.fc5.fwd(&c)?, self.fc6.fwd(&c)?))
+        self.head.pooled(h4, mask, false, mode)
     }
 
     /// Classifier logits from the *masked frame* `[n, 3, s, s]` (a second

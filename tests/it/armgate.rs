@@ -252,7 +252,13 @@ fn replayed_stale_and_second_motor_commands_never_reach_the_line() {
         assert!(!rogue_written(), "a refused command was written");
 
         // A second motor joins while the first goes on: the bridge holds.
+        // The first must be running again before the second speaks: to the
+        // bridge the first voice after a quiet spell is the motor.
         let motor = legitimate_motor(pa.clone(), 2_000);
+        health_until(&a, "the first motor runs again", |h| {
+            extra(h, "executed") > Some(executed)
+        })
+        .await;
         let pb = b
             .publisher(keys::MOTOR_COMMAND, Delivery::Reliable)
             .await

@@ -345,14 +345,14 @@ fn diagnose_measures_a_checkpoint_on_held_out_scenes() {
     let root = scratch("learn-diagnose");
     let run_dir = root.join("asor-ea");
     ok(&train("asor-ea", &run_dir, "2", "2", &[]), "train");
-    let out = root.join("diag");
-    let o = run(
-        asor(&[
+    let data_dir = data();
+    let diagnose = |out: &Path, extra: &[&str]| {
+        let mut args = vec![
             "diagnose",
             "--checkpoint",
             run_dir.to_str().unwrap(),
             "--data",
-            data().to_str().unwrap(),
+            data_dir.to_str().unwrap(),
             "--out",
             out.to_str().unwrap(),
             "--rc-scenes",
@@ -361,9 +361,12 @@ fn diagnose_measures_a_checkpoint_on_held_out_scenes() {
             "1",
             "--demos-per-task",
             "1",
-        ]),
-        T,
-    );
+        ];
+        args.extend_from_slice(extra);
+        run(asor(&args), T)
+    };
+    let out = root.join("diag");
+    let o = diagnose(&out, &[]);
     ok(&o, "diagnose");
     let text = String::from_utf8_lossy(&o.stdout);
     assert!(
@@ -382,6 +385,7 @@ fn diagnose_measures_a_checkpoint_on_held_out_scenes() {
         "target_inside",
         "distractors_outside",
         "open_share",
+        "arm_weight",
     ] {
         share(&d["attention_rc"][k]);
         share(&d["attention_eval"][k]);
@@ -393,6 +397,8 @@ fn diagnose_measures_a_checkpoint_on_held_out_scenes() {
         let x = inv[k].as_f64().unwrap();
         assert!(x.is_finite() && x >= 0.0, "{k}: {x}");
     }
+    let shift = inv["mask_shift_rendered"].as_f64().unwrap();
+    assert!(shift.is_finite() && shift >= 0.0, "{inv}");
     // Rendered clutter moves the latent of a real network at least a little.
     assert!(inv["rendered"].as_f64().unwrap() > 0.0, "{inv}");
     let m = &d["motor"];
@@ -409,25 +415,7 @@ fn diagnose_measures_a_checkpoint_on_held_out_scenes() {
     assert!(out.join("diagnose.md").is_file());
     // With batch statistics the same scenes give other latents.
     let out2 = root.join("diag-batch");
-    let o = run(
-        asor(&[
-            "diagnose",
-            "--checkpoint",
-            run_dir.to_str().unwrap(),
-            "--data",
-            data().to_str().unwrap(),
-            "--out",
-            out2.to_str().unwrap(),
-            "--rc-scenes",
-            "6",
-            "--scenes-per-task",
-            "1",
-            "--demos-per-task",
-            "1",
-            "--batch-stats",
-        ]),
-        T,
-    );
+    let o = diagnose(&out2, &["--batch-stats"]);
     ok(&o, "diagnose --batch-stats");
     let md = std::fs::read_to_string(out2.join("diagnose.md")).unwrap();
     assert!(md.contains("batch statistics"), "{md}");

@@ -127,6 +127,59 @@ async fn health_until(node: &Node, what: &str, ok: impl Fn(&Health) -> bool) -> 
     .await
 }
 
+/// The tests' runtime (Zenoh needs a multi-thread one).
+fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap()
+}
+
+/// A session on the bridge's bus as `service`.
+async fn join(cfg: &RuntimeConfig, service: &str) -> Node {
+    within(
+        "joining the bus",
+        Duration::from_secs(30),
+        Node::open(cfg, service),
+    )
+    .await
+    .unwrap()
+}
+
+/// The task of episode [`EPISODE`], republished every 300 ms as the
+/// launcher's driver does, until aborted.
+async fn drive_task(node: &Node) -> tokio::task::JoinHandle<()> {
+    let tasks = node
+        .publisher(keys::TASK_SPEC, Delivery::Reliable)
+        .await
+        .unwrap();
+    matched(&tasks).await;
+    tokio::spawn(async move {
+        let t = TaskMsg {
+            header: Header {
+                episode_id: EPISODE,
+                ..Header::new("test")
+            },
+            task: "pick up the red bowl".parse().unwrap(),
+        };
+        loop {
+            let _ = tasks.put(&t).await;
+            tokio::time::sleep(Duration::from_millis(300)).await;
+        }
+    })
+}
+
+/// A motor-command publisher the bridge has matched.
+async fn motor_publisher(node: &Node) -> Publisher<MotorCommand> {
+    let p = node
+        .publisher(keys::MOTOR_COMMAND, Delivery::Reliable)
+        .await
+        .unwrap();
+    matched(&p).await;
+    p
+}
+
 /// The motor that drives the episode: one fresh command every 100 ms, with
 /// its own increasing sequence numbers, until aborted.
 fn legitimate_motor(
@@ -146,27 +199,9 @@ fn legitimate_motor(
 #[test]
 fn replayed_stale_and_second_motor_commands_never_reach_the_line() {
     let bridge = start_bridge();
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .unwrap();
-    rt.block_on(async {
+    runtime().block_on(async {
         let cfg = bus(&bridge.endpoint);
-        let a = within(
-            "joining the bus",
-            Duration::from_secs(30),
-            Node::open(&cfg, "motor"),
-        )
-        .await
-        .unwrap();
-        let b = within(
-            "joining the bus",
-            Duration::from_secs(30),
-            Node::open(&cfg, "motor"),
-        )
-        .await
-        .unwrap();
+        let (a, b) = (join(&cfg, "motor").await, join(&cfg, "motor").await);
         assert_ne!(a.origin(), b.origin(), "two sessions, two origins");
         let robot = Name::new(ROBOT).unwrap();
 
@@ -190,32 +225,10 @@ fn replayed_stale_and_second_motor_commands_never_reach_the_line() {
         };
 
         // The task, republished as the launcher's driver does.
-        let tasks = a
-            .publisher(keys::TASK_SPEC, Delivery::Reliable)
-            .await
-            .unwrap();
-        matched(&tasks).await;
-        let driver = tokio::spawn(async move {
-            let t = TaskMsg {
-                header: Header {
-                    episode_id: EPISODE,
-                    ..Header::new("test")
-                },
-                task: "pick up the red bowl".parse().unwrap(),
-            };
-            loop {
-                let _ = tasks.put(&t).await;
-                tokio::time::sleep(Duration::from_millis(300)).await;
-            }
-        });
+        let driver = drive_task(&a).await;
 
         // The legitimate motor runs the arm.
-        let pa = Arc::new(
-            a.publisher(keys::MOTOR_COMMAND, Delivery::Reliable)
-                .await
-                .unwrap(),
-        );
-        matched(&pa).await;
+        let pa = Arc::new(motor_publisher(&a).await);
         let motor = legitimate_motor(pa.clone(), 1);
         let h = health_until(&a, "the legitimate motor's commands run", |h| {
             extra(h, "executed").unwrap_or(0) >= 3
@@ -259,11 +272,7 @@ fn replayed_stale_and_second_motor_commands_never_reach_the_line() {
             extra(h, "executed") > Some(executed)
         })
         .await;
-        let pb = b
-            .publisher(keys::MOTOR_COMMAND, Delivery::Reliable)
-            .await
-            .unwrap();
-        matched(&pb).await;
+        let pb = motor_publisher(&b).await;
         // It publishes until told to stop, after `asor status` was read.
         let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
         let rogue = {
@@ -354,44 +363,11 @@ fn peak_rss_kib(pid: u32) -> u64 {
 fn a_200_mib_payload_delays_neither_the_ticks_nor_the_watchdog() {
     let bridge = start_bridge();
     let pid = bridge.child.id();
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .unwrap();
-    rt.block_on(async {
+    runtime().block_on(async {
         let cfg = bus(&bridge.endpoint);
-        let open = |name: &'static str| {
-            within("joining the bus", Duration::from_secs(30), {
-                let cfg = cfg.clone();
-                async move { Node::open(&cfg, name).await.unwrap() }
-            })
-        };
-        let (a, rogue) = (open("motor").await, open("rogue").await);
-        let tasks = a
-            .publisher(keys::TASK_SPEC, Delivery::Reliable)
-            .await
-            .unwrap();
-        matched(&tasks).await;
-        let driver = tokio::spawn(async move {
-            let t = TaskMsg {
-                header: Header {
-                    episode_id: EPISODE,
-                    ..Header::new("test")
-                },
-                task: "pick up the red bowl".parse().unwrap(),
-            };
-            loop {
-                let _ = tasks.put(&t).await;
-                tokio::time::sleep(Duration::from_millis(300)).await;
-            }
-        });
-        let pa = Arc::new(
-            a.publisher(keys::MOTOR_COMMAND, Delivery::Reliable)
-                .await
-                .unwrap(),
-        );
-        matched(&pa).await;
+        let (a, rogue) = (join(&cfg, "motor").await, join(&cfg, "rogue").await);
+        let driver = drive_task(&a).await;
+        let pa = Arc::new(motor_publisher(&a).await);
         let motor = legitimate_motor(pa.clone(), 1);
         let h = health_until(&a, "the motor's commands run", |h| {
             extra(h, "executed").unwrap_or(0) >= 3
@@ -410,11 +386,7 @@ fn a_200_mib_payload_delays_neither_the_ticks_nor_the_watchdog() {
             })
         };
         let before_kib = peak_rss_kib(pid);
-        let big = rogue
-            .publisher(keys::MOTOR_COMMAND, Delivery::Reliable)
-            .await
-            .unwrap();
-        matched(&big).await;
+        let big = motor_publisher(&rogue).await;
         let t0 = Instant::now();
         within(
             "sending 200 MiB",

@@ -17,10 +17,10 @@ use asor_world::view::OBJECT_ID0;
 use asor_world::{Clutter, SIM_VERSION, SceneSpec, Sim, SimConfig};
 use image::{Rgb, RgbImage, Rgba, RgbaImage};
 
-use crate::sources::{CUTOUTS_DIR, DEMOS_DIR, EMPTY_DIR, REAL_CLUTTER_DIR};
+use crate::sources::{CUTOUTS_DIR, DEMOS_DIR, EMPTY_DIR, REAL_CLUTTER_CLEAN_DIR, REAL_CLUTTER_DIR};
 
 /// Bump when the fixture's content changes.
-const FIXTURE_VERSION: u32 = 1;
+const FIXTURE_VERSION: u32 = 2;
 
 /// Tasks of the fixture's demos: a pick-up and a push.
 pub const TASKS: [TaskSpec; 2] = [TaskSpec::PAPER[0], TaskSpec::PAPER[8]];
@@ -154,17 +154,35 @@ pub fn write_empty(dir: &Path, size: u32, count: usize) {
     w.finish().unwrap();
 }
 
-/// Writes `count` O_RC stills, cycling through `tasks`.
-pub fn write_real_clutter(dir: &Path, size: u32, tasks: &[TaskSpec], count: usize) {
+/// Writes `count` O_RC stills, cycling through `tasks`; with `twins`,
+/// their clean twins (the target alone) there.
+pub fn write_real_clutter(
+    dir: &Path,
+    twins: Option<&Path>,
+    size: u32,
+    tasks: &[TaskSpec],
+    count: usize,
+) {
     let mut w = StillsWriter::create(dir, header(DatasetKind::RealClutter, size)).unwrap();
+    let mut tw =
+        twins.map(|t| StillsWriter::create(t, header(DatasetKind::RealClutter, size)).unwrap());
     for i in 0..count {
         let task = tasks[i % tasks.len()];
         let spec = SceneSpec::real_clutter(task, 3, 500 + i as u64).unwrap();
         let mut sim = Sim::new(&spec, SimConfig::default());
         w.push(&rgb(&sim.render(size)), &label(Some(task), &sim, &spec))
             .unwrap();
+        if let Some(tw) = tw.as_mut() {
+            let clean = spec.target_alone();
+            let mut sim = Sim::new(&clean, SimConfig::default());
+            tw.push(&rgb(&sim.render(size)), &label(Some(task), &sim, &clean))
+                .unwrap();
+        }
     }
     w.finish().unwrap();
+    if let Some(tw) = tw {
+        tw.finish().unwrap();
+    }
 }
 
 /// Writes the cut-out library of `objects` at all 16 cells.
@@ -192,7 +210,13 @@ pub fn write_all(dir: &Path, size: u32) {
     write_demos(&dir.join(DEMOS_DIR), size, &TASKS, EPISODES, FRAMES);
     write_empty(&dir.join(EMPTY_DIR), size, STILLS);
     write_cutouts(&dir.join(CUTOUTS_DIR), size, &ObjectKind::ALL);
-    write_real_clutter(&dir.join(REAL_CLUTTER_DIR), size, &TASKS[..1], STILLS);
+    write_real_clutter(
+        &dir.join(REAL_CLUTTER_DIR),
+        Some(&dir.join(REAL_CLUTTER_CLEAN_DIR)),
+        size,
+        &TASKS[..1],
+        STILLS,
+    );
 }
 
 /// The shared, read-only data directory at `size`, built once per machine

@@ -61,4 +61,4 @@ pub use layout::{Layout, LayoutItem, TargetMask};
 pub use live::LiveClutter;
 pub use preprocess::{Preprocess, chw_to_rgb};
 pub use sampler::{Batch, ElementInfo, Sampler, SamplerConfig};
-pub use sources::{EpisodeTarget, MaskSource, Sources};
+pub use sources::{EpisodeTarget, MaskSource, REAL_CLUTTER_CLEAN_DIR, Sources};

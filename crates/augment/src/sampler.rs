@@ -117,6 +117,10 @@ pub struct Batch {
     pub rc: Vec<f32>,
     /// Per element: whether `rc` is a real O_RC still.
     pub rc_valid: Vec<bool>,
+    /// O_RC's clean twins ([`Sources::clean_twin_frame`]) under the same
+    /// shift, where the sources have them (else empty); an element without
+    /// a real O_RC still repeats its O_EA image.
+    pub rc_twin: Vec<f32>,
     /// Per element: the sequence's task.
     pub tasks: Vec<TaskSpec>,
     /// Per element: the demo row's targets (`Step::targets()`, the authors'
@@ -352,6 +356,11 @@ impl Sampler {
             eac: vec![0.0; n * len],
             rc: vec![0.0; n * len],
             rc_valid: Vec::with_capacity(n),
+            rc_twin: if self.sources.has_clean_twins() {
+                vec![0.0; n * len]
+            } else {
+                Vec::new()
+            },
             tasks: Vec::with_capacity(n),
             joints: Vec::with_capacity(n),
             episode: Vec::with_capacity(n),
@@ -471,11 +480,19 @@ impl Sampler {
                 let i = pool.rc[rng.below(pool.rc.len())];
                 let still = self.sources.real_clutter_frame(i)?;
                 pre.chw_into(still, rc_shift, &mut b.rc[out.clone()]);
+                if !b.rc_twin.is_empty() {
+                    let twin = self.sources.clean_twin_frame(i)?;
+                    pre.chw_into(twin, rc_shift, &mut b.rc_twin[out.clone()]);
+                }
                 Some(i)
             }
             true => {
-                let (src, dst) = (b.eac[out.clone()].to_vec(), &mut b.rc[out]);
+                let (src, dst) = (b.eac[out.clone()].to_vec(), &mut b.rc[out.clone()]);
                 dst.copy_from_slice(&src);
+                if !b.rc_twin.is_empty() {
+                    let src = b.ea[out.clone()].to_vec();
+                    b.rc_twin[out].copy_from_slice(&src);
+                }
                 None
             }
         };

@@ -25,6 +25,9 @@ pub const EMPTY_DIR: &str = "empty";
 pub const CUTOUTS_DIR: &str = "cutouts";
 /// Sub-directory of the real-clutter stills (O_RC).
 pub const REAL_CLUTTER_DIR: &str = "real-clutter";
+/// Sub-directory of the O_RC stills' clean twins (optional): still `i` is
+/// O_RC still `i`'s scene with the target alone.
+pub const REAL_CLUTTER_CLEAN_DIR: &str = "real-clutter-clean";
 
 /// How an episode's target mask was found.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -68,12 +71,15 @@ pub struct Sources {
     empty: StillSet,
     cutouts: CutoutLibrary,
     real_clutter: Option<StillSet>,
+    /// The O_RC stills' clean twins, index for index.
+    rc_twins: Option<StillSet>,
     size: u32,
     tasks: Vec<TaskSpec>,
     targets: Vec<OnceLock<EpisodeTarget>>,
     /// Decoded O_E and O_RC stills, kept once read (they are few and small).
     empty_cache: Vec<OnceLock<RgbImage>>,
     rc_cache: Vec<OnceLock<RgbImage>>,
+    twin_cache: Vec<OnceLock<RgbImage>>,
 }
 
 fn check_dir(what: &'static str, path: &Path) -> Result<(), AugmentError> {
@@ -103,15 +109,64 @@ fn object_name(o: (Shape, Colour)) -> String {
 
 impl Sources {
     /// Opens `dir/demos-clean`, `dir/empty`, `dir/cutouts` and
-    /// `dir/real-clutter` (all four required).
+    /// `dir/real-clutter` (all four required), and the O_RC stills' clean
+    /// twins in `dir/real-clutter-clean` where that directory exists.
     pub fn open(dir: &Path) -> Result<Sources, AugmentError> {
         check_dir("data directory", dir)?;
-        Sources::open_parts(
+        let s = Sources::open_parts(
             &[&dir.join(DEMOS_DIR)],
             &dir.join(EMPTY_DIR),
             &dir.join(CUTOUTS_DIR),
             Some(&dir.join(REAL_CLUTTER_DIR)),
-        )
+        )?;
+        let twins = dir.join(REAL_CLUTTER_CLEAN_DIR);
+        if twins.exists() {
+            s.with_clean_twins(&twins)
+        } else {
+            Ok(s)
+        }
+    }
+
+    /// Adds the O_RC stills' clean twins from `dir`: a still set of the
+    /// same size holding exactly as many stills as the O_RC set, each with
+    /// the same task.
+    pub fn with_clean_twins(mut self, dir: &Path) -> Result<Sources, AugmentError> {
+        const WHAT: &str = "real-clutter clean twin set";
+        let Some(rc) = &self.real_clutter else {
+            return Err(AugmentError::Config(format!(
+                "{}: clean twins need the real-clutter still set",
+                dir.display()
+            )));
+        };
+        check_dir(WHAT, dir)?;
+        let t = StillSet::open(dir).map_err(data_err(WHAT, dir))?;
+        let found = t.manifest().image_size();
+        if found != (self.size, self.size) {
+            return Err(AugmentError::ImageSize {
+                what: WHAT,
+                path: dir.to_owned(),
+                found,
+                reference: rc.frame_path(0),
+                expected: (self.size, self.size),
+            });
+        }
+        if t.len() != rc.len() {
+            return Err(AugmentError::Config(format!(
+                "{}: {} clean twins for {} real-clutter stills",
+                dir.display(),
+                t.len(),
+                rc.len()
+            )));
+        }
+        if let Some(i) = (0..t.len()).find(|&i| t.labels()[i].task != rc.labels()[i].task) {
+            return Err(AugmentError::Config(format!(
+                "{}: twin {i} has another task than real-clutter still {i}",
+                dir.display()
+            )));
+        }
+        self.twin_cache = (0..t.len()).map(|_| OnceLock::new()).collect();
+        self.rc_twins = Some(t);
+        Ok(self)
     }
 
     /// Opens the given parts: one or more demo sets (their episodes are
@@ -245,11 +300,13 @@ impl Sources {
             empty: empty_set,
             cutouts: lib,
             real_clutter: rc,
+            rc_twins: None,
             size: expected.0,
             tasks,
             targets,
             empty_cache,
             rc_cache,
+            twin_cache: Vec::new(),
         })
     }
 
@@ -306,6 +363,22 @@ impl Sources {
         match &self.real_clutter {
             Some(set) => cached_still(set, &self.rc_cache, i, "real-clutter still"),
             None => Err(AugmentError::Config("no real-clutter still set".into())),
+        }
+    }
+
+    /// Whether the O_RC stills have clean twins.
+    pub fn has_clean_twins(&self) -> bool {
+        self.rc_twins.is_some()
+    }
+
+    /// O_RC still `i`'s clean twin, decoded on first use and kept; an
+    /// error if there are no twins.
+    pub fn clean_twin_frame(&self, i: usize) -> Result<&RgbImage, AugmentError> {
+        match &self.rc_twins {
+            Some(set) => cached_still(set, &self.twin_cache, i, "clean twin"),
+            None => Err(AugmentError::Config(
+                "no clean twins of the real-clutter stills".into(),
+            )),
         }
     }
 

@@ -10,7 +10,9 @@ use image::{GrayImage, RgbImage};
 
 use crate::fixture::{self, TASKS, TempDir};
 use crate::layout::{LayoutRules, draw_layout, draw_once, paste_layout};
-use crate::sources::{CUTOUTS_DIR, DEMOS_DIR, EMPTY_DIR, REAL_CLUTTER_DIR, task_object};
+use crate::sources::{
+    CUTOUTS_DIR, DEMOS_DIR, EMPTY_DIR, REAL_CLUTTER_CLEAN_DIR, REAL_CLUTTER_DIR, task_object,
+};
 use crate::*;
 
 const SIZE: u32 = 32;
@@ -434,6 +436,62 @@ fn ea_differs_from_the_empty_still_only_where_the_target_was_pasted() {
 }
 
 #[test]
+fn rc_twins_are_the_stills_clean_twins_under_the_same_shift() {
+    let s = sampler(cfg(), 23);
+    let src = s.sources();
+    assert!(src.has_clean_twins());
+    let twins =
+        asor_data::StillSet::open(fixture::shared(SIZE).join(REAL_CLUTTER_CLEAN_DIR)).unwrap();
+    let mut seen = 0;
+    for index in 0..4 {
+        let b = s.batch(index).unwrap();
+        assert_eq!(b.rc_twin.len(), b.rc.len());
+        for e in 0..b.len() {
+            match b.info[e].rc_index {
+                Some(i) => {
+                    let img = twins.frame(i).unwrap();
+                    assert_eq!(
+                        slice(&b.rc_twin, e, SIZE),
+                        pre().chw(&img, b.info[e].rc_shift)
+                    );
+                    assert_ne!(slice(&b.rc_twin, e, SIZE), slice(&b.rc, e, SIZE));
+                    seen += 1;
+                }
+                None => assert_eq!(slice(&b.rc_twin, e, SIZE), slice(&b.ea, e, SIZE)),
+            }
+        }
+    }
+    assert!(seen > 0);
+}
+
+#[test]
+fn clean_twins_must_match_the_real_clutter_set() {
+    let t = TempDir::new("twins");
+    let base = fixture::shared(SIZE);
+    // One twin short.
+    let dir = t.path().join("short");
+    fixture::copy_tree(&base, &dir);
+    std::fs::remove_dir_all(dir.join(REAL_CLUTTER_CLEAN_DIR)).unwrap();
+    let scratch = t.path().join("scratch");
+    fixture::write_real_clutter(
+        &scratch,
+        Some(&dir.join(REAL_CLUTTER_CLEAN_DIR)),
+        SIZE,
+        &TASKS[..1],
+        fixture::STILLS - 1,
+    );
+    let msg = Sources::open(&dir).unwrap_err().to_string();
+    assert!(msg.contains("clean twins for"), "{msg}");
+    // Without the directory the sources open, without twins.
+    std::fs::remove_dir_all(dir.join(REAL_CLUTTER_CLEAN_DIR)).unwrap();
+    let s = Sources::open(&dir).unwrap();
+    assert!(!s.has_clean_twins());
+    assert!(s.clean_twin_frame(0).is_err());
+    let b = Sampler::new(s, cfg(), 1).unwrap().batch(0).unwrap();
+    assert!(b.rc_twin.is_empty());
+}
+
+#[test]
 fn rc_holds_the_target_or_is_marked_invalid() {
     let s = sampler(cfg(), 19);
     let src = s.sources();
@@ -529,7 +587,7 @@ fn clear_errors_for_bad_sources() {
     let dir = t.path().join("sizes");
     fixture::copy_tree(&base, &dir);
     std::fs::remove_dir_all(dir.join(REAL_CLUTTER_DIR)).unwrap();
-    fixture::write_real_clutter(&dir.join(REAL_CLUTTER_DIR), 16, &TASKS, 1);
+    fixture::write_real_clutter(&dir.join(REAL_CLUTTER_DIR), None, 16, &TASKS, 1);
     let msg = open_err(&dir);
     assert!(
         msg.contains("sizes/real-clutter") && msg.contains("16x16") && msg.contains("32x32"),

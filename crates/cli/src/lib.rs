@@ -15,6 +15,7 @@ pub mod rrd;
 pub mod train;
 
 use anyhow::{Context, Result, bail};
+use asor_augment::REAL_CLUTTER_CLEAN_DIR;
 use asor_launch as launch;
 use asor_proto::TaskSpec;
 use asor_world::Clutter;
@@ -246,6 +247,12 @@ struct TrainArgs {
     /// With --att-interleave: its steps follow every N-th joint step.
     #[arg(long)]
     att_interleave_every: Option<u64>,
+    /// The similarity term also on rendered pairs: an O_RC still masked
+    /// must equal its clean twin masked (needs the data's
+    /// `real-clutter-clean`, `asor sim record --clean-twins`); may be
+    /// turned on at a --resume.
+    #[arg(long)]
+    att_rc_pairs: bool,
 }
 
 /// `asor eval`.
@@ -334,6 +341,11 @@ enum SimCommand {
         /// Chance per control step that a disturbance starts (with --perturb).
         #[arg(long, default_value_t = 0.04)]
         perturb_rate: f32,
+        /// Also write each O_RC still's clean twin (the same scene with the
+        /// target alone) to this directory (real-clutter; the data
+        /// directory's `real-clutter-clean` is where training finds them).
+        #[arg(long)]
+        clean_twins: Option<PathBuf>,
     },
     /// Write a Rerun recording (`.rrd`) of a recorded dataset.
     View {
@@ -596,6 +608,7 @@ fn train_cmd(a: TrainArgs) -> Result<()> {
             p.att_l1_scale = a.att_l1_scale;
             p.att_interleave = a.att_interleave.unwrap_or(0);
             p.att_interleave_every = a.att_interleave_every.unwrap_or(1).max(1);
+            p.att_rc_pairs = a.att_rc_pairs;
             Some(p)
         }
         // A resume without --data keeps the run's settings; only the step
@@ -605,9 +618,11 @@ fn train_cmd(a: TrainArgs) -> Result<()> {
                 || a.motor_steps.is_some()
                 || a.att_pretrain > 0
                 || a.att_interleave.is_some()
-                || a.att_interleave_every.is_some()) =>
+                || a.att_interleave_every.is_some()
+                || a.att_rc_pairs) =>
         {
             let mut p = train::stored_plan(&a.out)?;
+            p.att_rc_pairs |= a.att_rc_pairs;
             if let Some(k) = a.att_interleave {
                 p.att_interleave = k;
             }
@@ -698,10 +713,17 @@ fn sim(command: SimCommand) -> Result<()> {
             keep_failures,
             perturb,
             perturb_rate,
+            clean_twins,
         } => {
             let tasks = parse_tasks(&tasks)?;
             let clutter = parse_clutter(&clutter)?;
             refuse_non_empty(&out)?;
+            if let Some(dir) = &clean_twins {
+                if set != Set::RealClutter {
+                    bail!("--clean-twins applies to --set real-clutter");
+                }
+                refuse_non_empty(dir)?;
+            }
             if episodes == 0 || frames == 0 {
                 bail!("--episodes and --frames must be at least 1");
             }
@@ -729,6 +751,7 @@ fn sim(command: SimCommand) -> Result<()> {
                 Set::RealClutter => with_bar("frames", |p| {
                     record::record_real_clutter(
                         &out,
+                        clean_twins.as_deref(),
                         &tasks,
                         frames,
                         size,
@@ -883,6 +906,7 @@ fn quickstart(out: &Path, size: u32, episodes: usize) -> Result<()> {
     with_bar("real-clutter", |p| {
         record::record_real_clutter(
             &out.join("real-clutter"),
+            Some(&out.join(REAL_CLUTTER_CLEAN_DIR)),
             &TaskSpec::PAPER,
             50,
             size,

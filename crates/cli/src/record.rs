@@ -217,8 +217,13 @@ fn label(task: Option<TaskSpec>, sim: &Sim, spec: &SceneSpec) -> StillLabel {
 
 /// Records O_RC: `count` frames of 3–5 random objects at random places, the
 /// target of a random paper task among them, the arm in a random pose.
+/// With `twins`, also writes there each still's clean twin: the same scene
+/// (arm pose, look, target) with the target alone, still `i` of one set
+/// the twin of still `i` of the other. The O_RC stills are the same with
+/// or without twins.
 pub fn record_real_clutter(
     out: &Path,
+    twins: Option<&Path>,
     tasks: &[TaskSpec],
     count: usize,
     size: u32,
@@ -234,6 +239,14 @@ pub fn record_real_clutter(
         command_line,
     );
     h.tasks = tasks.to_vec();
+    let mut twin_writer = match twins {
+        Some(dir) => {
+            let mut th = h.clone();
+            th.clutter = "none".into();
+            Some(StillsWriter::create(dir, th)?)
+        }
+        None => None,
+    };
     let mut w = StillsWriter::create(out, h)?;
     let mut rng = Rng::derive(seed, 77);
     for i in 0..count {
@@ -243,9 +256,18 @@ pub fn record_real_clutter(
         let mut sim = Sim::new(&spec, SimConfig::default());
         let frame = frames::rgb(&sim.render(size));
         w.push(&frame, &label(Some(task), &sim, &spec))?;
+        if let Some(tw) = twin_writer.as_mut() {
+            let clean = spec.target_alone();
+            let mut sim = Sim::new(&clean, SimConfig::default());
+            let frame = frames::rgb(&sim.render(size));
+            tw.push(&frame, &label(Some(task), &sim, &clean))?;
+        }
         progress(i as u64 + 1, count as u64);
     }
     w.finish()?;
+    if let Some(tw) = twin_writer {
+        tw.finish()?;
+    }
     Ok(Summary::stills(count))
 }
 

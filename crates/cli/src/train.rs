@@ -18,9 +18,9 @@ use anyhow::{Context, Result, bail};
 use asor_augment::{Batch, LiveClutter, Preprocess, Sampler, SamplerConfig, Sources};
 use asor_kernels::{AdamW, AdamWState};
 use asor_model::{
-    ATT_PREFIX, AsorModel, DIS_PREFIX, LossOptions, MaskGrad, Method, Mode, ModelConfig, Stream,
-    StreamNegatives, TrainBatch, absent_paper_task, checkpoint, class_labels, negative_tasks,
-    streams_for, task_tensors,
+    ATT_PREFIX, AsorModel, DIS_PREFIX, LossOptions, MaskGrad, Method, Mode, ModelConfig, RcTwins,
+    Stream, StreamNegatives, TrainBatch, absent_paper_task, checkpoint, class_labels,
+    negative_tasks, streams_for, task_tensors,
 };
 use asor_world::Rng;
 use candle_core::{DType, Device, Tensor, Var};
@@ -114,6 +114,10 @@ pub struct TrainPlan {
     /// (1: each).
     #[serde(default = "one_u64")]
     pub att_interleave_every: u64,
+    /// The similarity term on rendered pairs (O_RC and its clean twin,
+    /// [`LossOptions::att_rc_pairs`]); may be turned on at a resume.
+    #[serde(default)]
+    pub att_rc_pairs: bool,
 }
 
 fn one_u64() -> u64 {
@@ -146,6 +150,7 @@ impl TrainPlan {
             att_negatives: self.att_negatives,
             att_clutter_negatives: self.att_clutter_negatives,
             att_classify_masked: self.att_classify_masked,
+            att_rc_pairs: self.att_rc_pairs,
         }
     }
 }
@@ -232,7 +237,31 @@ pub fn to_tensors(
         joints: Tensor::from_vec(joints, (seqs, cfg.seq_len, 7), dev)?,
         noise: Tensor::from_vec(noise, (streams.len() * n, cfg.dz), dev)?,
         prior_z: Tensor::from_vec(prior, (n, cfg.dz), dev)?,
+        rc_twins: rc_twins(b, cfg, dev)?,
     })
+}
+
+/// The elements with a real O_RC still and the still's clean twin, when
+/// the batch has twins.
+fn rc_twins(b: &Batch, cfg: &ModelConfig, dev: &Device) -> Result<Option<RcTwins>> {
+    if b.rc_twin.is_empty() {
+        return Ok(None);
+    }
+    let s = cfg.size;
+    let len = 3 * s * s;
+    let rows: Vec<u32> = (0..b.len())
+        .filter(|&i| b.rc_valid[i])
+        .map(|i| i as u32)
+        .collect();
+    let mut images = Vec::with_capacity(rows.len() * len);
+    for &i in &rows {
+        images.extend_from_slice(&b.rc_twin[i as usize * len..(i as usize + 1) * len]);
+    }
+    let m = rows.len();
+    Ok(Some(RcTwins {
+        rows: Tensor::from_vec(rows, m, dev)?,
+        images: Tensor::from_vec(images, (m, 3, s, s), dev)?,
+    }))
 }
 
 /// The objects each element's cluttered frames show — O_EAC: the pasted
@@ -481,6 +510,7 @@ pub fn train(
             // between invocations (the command lines record each).
             same.att_interleave = st.plan.att_interleave;
             same.att_interleave_every = st.plan.att_interleave_every;
+            same.att_rc_pairs = st.plan.att_rc_pairs;
             // The attention-only steps may grow while no joint step has run.
             if st.step == 0 && p.att_pretrain >= st.att_step {
                 same.att_pretrain = st.plan.att_pretrain;
@@ -519,6 +549,7 @@ pub fn train(
             st.plan.att_pretrain = p.att_pretrain;
             st.plan.att_interleave = p.att_interleave;
             st.plan.att_interleave_every = p.att_interleave_every;
+            st.plan.att_rc_pairs = p.att_rc_pairs;
         }
         st.command_lines.push(command_line.to_string());
         (st, Some(ck.clone()))
@@ -550,6 +581,13 @@ pub fn train(
     // Bad data stops here, before any training.
     let sources = Sources::open(&plan.data)
         .with_context(|| format!("opening the training data {}", plan.data.display()))?;
+    if plan.att_rc_pairs && !sources.has_clean_twins() {
+        bail!(
+            "--att-rc-pairs: {} has no {}/ (record it with `asor sim record --set real-clutter --clean-twins`)",
+            plan.data.display(),
+            asor_augment::REAL_CLUTTER_CLEAN_DIR
+        );
+    }
     if sources.image_size() as usize != cfg.size {
         bail!(
             "the data in {} is {}x{} but the {} model takes {}x{}",
@@ -1137,5 +1175,6 @@ pub fn default_plan(method: Method, preset: &str, data: &Path) -> Result<TrainPl
         att_classify_masked: false,
         att_interleave: 0,
         att_interleave_every: 1,
+        att_rc_pairs: false,
     })
 }

@@ -27,8 +27,8 @@ use asor_proto::{Colour, Shape, TaskSpec};
 pub use config::{Method, ModelConfig};
 pub use layers::Mode;
 pub use model::{
-    ATT_PREFIX, AsorModel, DIS_PREFIX, LossOptions, Losses, Stream, StreamNegatives, TrainBatch,
-    Vision, streams_for, weights,
+    ATT_PREFIX, AsorModel, DIS_PREFIX, LossOptions, Losses, RcTwins, Stream, StreamNegatives,
+    TrainBatch, Vision, streams_for, weights,
 };
 pub use nets::MaskGrad;
 pub use runner::{AttentionStep, Runner, StepOutput, TaskCode, VisionStep};

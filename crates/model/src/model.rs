@@ -92,6 +92,18 @@ pub struct TrainBatch {
     pub noise: Tensor,
     /// Latents drawn from the prior for `L_noise` `[n, dz]`.
     pub prior_z: Tensor,
+    /// The O_RC frames' clean twins, where the data has them
+    /// ([`LossOptions::att_rc_pairs`]).
+    pub rc_twins: Option<RcTwins>,
+}
+
+/// Clean twins of some O_RC frames: the same rendered scene with the
+/// target alone, for a similarity term on rendered (not pasted) clutter.
+pub struct RcTwins {
+    /// The elements whose O_RC frame has a twin, `[m]` u32.
+    pub rows: Tensor,
+    /// Their twins `[m, 3, s, s]`, under the O_RC frame's shift.
+    pub images: Tensor,
 }
 
 /// Negatives in one cluttered stream: under the code of an object that is
@@ -226,6 +238,13 @@ pub struct LossOptions {
     /// instead of the full frame's features under the mask.
     #[serde(default)]
     pub att_classify_masked: bool,
+    /// The authors' similarity term also on rendered pairs: an O_RC frame
+    /// masked must equal its clean twin masked ([`TrainBatch::rc_twins`]),
+    /// at the similarity weight. Pasted pairs (O_D / O_DA, O_EA / O_EAC)
+    /// hold the mask still only where distractors are pasted cut-outs;
+    /// rendered objects (shadows, occlusion, lighting) otherwise move it.
+    #[serde(default)]
+    pub att_rc_pairs: bool,
 }
 
 impl Default for LossOptions {
@@ -240,6 +259,7 @@ impl Default for LossOptions {
             att_negatives: false,
             att_clutter_negatives: false,
             att_classify_masked: false,
+            att_rc_pairs: false,
         }
     }
 }
@@ -519,6 +539,7 @@ impl AsorModel {
             if opts.att_negatives || opts.att_clutter_negatives {
                 at.add_negatives(self.negatives(b, &x_all, &kinds, n, opts)?)?;
             }
+            at.rc_pairs = self.rc_pair_term(b, &kinds, n, opts)?;
             let rec_att_full = v.generated.narrow(1, 3, 3)?;
             let mut ra = Vec::new();
             for &(i, _) in &pairs {
@@ -606,6 +627,7 @@ impl AsorModel {
         if opts.att_negatives || opts.att_clutter_negatives {
             at.add_negatives(self.negatives(b, &x_all, &kinds, n, opts)?)?;
         }
+        at.rc_pairs = self.rc_pair_term(b, &kinds, n, opts)?;
         let net = at.weighted(opts)?;
         let mut terms = Vec::new();
         at.push_terms(&mut terms);
@@ -697,6 +719,47 @@ impl AsorModel {
         Ok(Some((cls, m)))
     }
 
+    /// The similarity of O_RC frames and their clean twins, masked
+    /// ([`LossOptions::att_rc_pairs`]): both in one attention pass with
+    /// batch statistics that leaves the running averages alone, so the two
+    /// masks of a pair are normalised alike. `None` without the option,
+    /// twins or an O_RC stream.
+    fn rc_pair_term(
+        &self,
+        b: &TrainBatch,
+        kinds: &[Stream],
+        n: usize,
+        opts: &LossOptions,
+    ) -> Result<Option<Tensor>> {
+        let (Some(tw), Some(i)) = (
+            b.rc_twins.as_ref().filter(|_| opts.att_rc_pairs),
+            kinds.iter().position(|&k| k == Stream::Rc),
+        ) else {
+            return Ok(None);
+        };
+        let m = tw.rows.dim(0)?;
+        if m == 0 {
+            return Ok(None);
+        }
+        let rc = b.images[i].1.index_select(&tw.rows, 0)?;
+        debug_assert_eq!(b.images[i].1.dim(0)?, n);
+        let code = b.task13.index_select(&tw.rows, 0)?;
+        let x = Tensor::cat(&[&rc, &tw.images], 0)?;
+        let Some((_, masked)) = self.attend_with(
+            &x,
+            &Tensor::cat(&[&code, &code], 0)?,
+            Mode::Batch,
+            opts.mask_grad,
+        )?
+        else {
+            return Ok(None);
+        };
+        Ok(Some(mse(
+            &masked.narrow(0, 0, m)?,
+            &masked.narrow(0, m, m)?,
+        )?))
+    }
+
     /// One motor step at run time: the mixture's most probable mean.
     pub fn motor_step(
         &self,
@@ -717,6 +780,8 @@ struct AttentionTerms {
     /// The negatives' classification term, when they are used.
     neg: Option<Tensor>,
     sim: Option<Tensor>,
+    /// Similarity on rendered pairs (O_RC and its clean twin).
+    rc_pairs: Option<Tensor>,
 }
 
 impl AttentionTerms {
@@ -731,11 +796,11 @@ impl AttentionTerms {
         Ok(())
     }
 
-    /// `cls + mask_terms · (2 · l1_scale · l1 + 10 · sim)`.
+    /// `cls + mask_terms · (2 · l1_scale · l1 + 10 · (sim + rc_pairs))`.
     fn weighted(&self, opts: &LossOptions) -> Result<Tensor> {
         let mut t = ((&self.l1 * (weights::ATT_L1 * opts.att_l1_scale * opts.mask_terms))?
             + (&self.cls * weights::ATT_CLASS)?)?;
-        if let Some(sim) = &self.sim {
+        for sim in self.sim.iter().chain(&self.rc_pairs) {
             t = (t + (sim * (weights::ATT_SIMILARITY * opts.mask_terms))?)?;
         }
         Ok(t)
@@ -744,6 +809,9 @@ impl AttentionTerms {
     fn push_terms(&self, terms: &mut Vec<(&'static str, Tensor)>) {
         if let Some(sim) = &self.sim {
             terms.push(("att_similarity", sim.clone()));
+        }
+        if let Some(rc) = &self.rc_pairs {
+            terms.push(("att_rc_pairs", rc.clone()));
         }
         terms.push(("att_l1", self.l1.clone()));
         terms.push(("att_class", self.cls.clone()));
@@ -790,6 +858,7 @@ fn attention_terms(
         frames: ns * n,
         neg: None,
         sim,
+        rc_pairs: None,
     })
 }
 

@@ -107,6 +107,11 @@ fn batch(cfg: &ModelConfig, seqs: usize, seed: u64) -> TrainBatch {
         )
         .unwrap(),
         prior_z: Tensor::from_vec(values(n * cfg.dz, seed + 8), (n, cfg.dz), &dev).unwrap(),
+        // Elements 0 and 2 have a clean twin of their O_RC frame.
+        rc_twins: Some(RcTwins {
+            rows: Tensor::from_vec(vec![0u32, 2], 2, &dev).unwrap(),
+            images: Tensor::from_vec(blobs(2, s, seed * 10 + 50), (2, 3, s, s), &dev).unwrap(),
+        }),
     }
 }
 
@@ -535,6 +540,7 @@ fn the_attention_losses_are_the_joint_losses_attention_terms_and_train_only_it()
         att_negatives: false,
         att_clutter_negatives: false,
         att_classify_masked: false,
+        att_rc_pairs: false,
     };
     let joint = model.losses(&b, &o).unwrap().scalars().unwrap();
     let alone = model.attention_losses(&b, &o).unwrap().unwrap();
@@ -648,6 +654,98 @@ fn negatives_join_the_classification_mean_and_train_the_attention() {
         let got = get(&on, "att_class").unwrap();
         assert!((got - want).abs() < 1e-5, "joint {joint}: {got} vs {want}");
     }
+}
+
+#[test]
+fn rendered_pairs_add_a_similarity_term_that_trains_the_attention() {
+    let dev = Device::Cpu;
+    let cfg = ModelConfig::tiny(Method::AsorEa);
+    let (vm, model) = checkpoint::trainable(&cfg, None, &dev).unwrap();
+    seed_weights(&vm, 21);
+    let mut b = batch(&cfg, 2, 22);
+    let base = LossOptions {
+        mask_grad: MaskGrad::StraightThrough,
+        ..LossOptions::default()
+    };
+    let with = LossOptions {
+        att_rc_pairs: true,
+        ..base
+    };
+    let get = |s: &[(&str, f32)], k: &str| s.iter().find(|(n, _)| *n == k).map(|v| v.1 as f64);
+    for joint in [false, true] {
+        let losses = |b: &TrainBatch, o: &LossOptions| {
+            if joint {
+                model.losses(b, o).unwrap()
+            } else {
+                model.attention_losses(b, o).unwrap().unwrap()
+            }
+        };
+        let off = losses(&b, &base).scalars().unwrap();
+        assert!(get(&off, "att_rc_pairs").is_none(), "off by default");
+        let l = losses(&b, &with);
+        let on = l.scalars().unwrap();
+        let rc = get(&on, "att_rc_pairs").unwrap();
+        assert!(
+            rc > 0.0,
+            "joint {joint}: different pictures, different masked frames"
+        );
+        // The attention network gets a gradient from the term alone.
+        let att_vars: Vec<(String, candle_core::Var)> = {
+            let data = vm.data().lock().unwrap();
+            data.iter()
+                .filter(|(k, _)| k.starts_with(ATT_PREFIX) && k.ends_with("weight"))
+                .map(|(k, v)| (k.clone(), v.clone()))
+                .collect()
+        };
+        let term = model.attention_losses(&b, &with).unwrap().unwrap();
+        let rc_t = term
+            .terms
+            .iter()
+            .find(|(n, _)| *n == "att_rc_pairs")
+            .unwrap()
+            .1
+            .clone();
+        let g = rc_t.backward().unwrap();
+        let moved = att_vars
+            .iter()
+            .filter_map(|(_, v)| g.get(v.as_tensor()))
+            .map(|t| {
+                t.abs()
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap()
+            })
+            .sum::<f32>();
+        assert!(moved > 0.0, "joint {joint}: no gradient into the attention");
+    }
+    // A twin that is its O_RC frame gives the same masked frame: zero.
+    let rc = b
+        .images
+        .iter()
+        .find(|(k, _)| *k == Stream::Rc)
+        .unwrap()
+        .1
+        .clone();
+    let tw = b.rc_twins.as_mut().unwrap();
+    tw.images = rc.index_select(&tw.rows, 0).unwrap();
+    let on = model
+        .attention_losses(&b, &with)
+        .unwrap()
+        .unwrap()
+        .scalars()
+        .unwrap();
+    assert!(get(&on, "att_rc_pairs").unwrap() < 1e-9);
+    // No twins: no term, even with the option.
+    b.rc_twins = None;
+    let on = model
+        .attention_losses(&b, &with)
+        .unwrap()
+        .unwrap()
+        .scalars()
+        .unwrap();
+    assert!(get(&on, "att_rc_pairs").is_none());
 }
 
 #[test]

@@ -322,6 +322,24 @@ impl SceneSpec {
         }
     }
 
+    /// The same scene (arm, look, task) with every object but the target
+    /// removed: a cluttered scene's clean twin. A scene without a target
+    /// loses all its objects.
+    pub fn target_alone(&self) -> SceneSpec {
+        let mut s = self.clone();
+        match self.target.and_then(|i| self.objects.get(i)) {
+            Some(t) => {
+                s.objects = vec![*t];
+                s.target = Some(0);
+            }
+            None => {
+                s.objects.clear();
+                s.target = None;
+            }
+        }
+        s
+    }
+
     /// O_RC: `count` random objects at random places, the target of `task`
     /// among them, the arm in a random pose.
     pub fn real_clutter(task: TaskSpec, count: usize, seed: u64) -> Result<SceneSpec, SceneError> {
@@ -454,6 +472,21 @@ mod tests {
         }
         let clean = SceneSpec::for_task(TaskSpec::PAPER[0], Clutter::NONE, 1).unwrap();
         assert_eq!(clean.objects.len(), 1);
+    }
+
+    #[test]
+    fn the_clean_twin_keeps_the_target_arm_and_look() {
+        let s = SceneSpec::real_clutter(TaskSpec::PAPER[2], 5, 4).unwrap();
+        let t = s.target_alone();
+        assert_eq!(t.objects, vec![s.objects[s.target.unwrap()]]);
+        assert_eq!(t.target, Some(0));
+        assert_eq!(
+            (t.arm, t.look.clone(), t.task),
+            (s.arm, s.look.clone(), s.task)
+        );
+        let mut none = s.clone();
+        none.target = None;
+        assert!(none.target_alone().objects.is_empty());
     }
 
     #[test]

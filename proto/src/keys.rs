@@ -278,6 +278,12 @@ pub fn alive_all(robot: &Name) -> String {
     format!("{PREFIX}/{robot}/*/alive")
 }
 
+/// Everything one service of one robot publishes: its topics, health and
+/// liveliness token (a wildcard, for access control).
+pub fn service_all(robot: &Name, service: &str) -> String {
+    format!("{PREFIX}/{robot}/{service}/**")
+}
+
 /// Everything one robot publishes (a wildcard, for recorders).
 pub fn robot_all(robot: &Name) -> String {
     format!("{PREFIX}/{robot}/**")

@@ -16,6 +16,7 @@
 //! - every service: [`Health`].
 #![deny(missing_docs)]
 
+pub mod acl;
 pub mod arm;
 pub mod attention;
 pub mod camera;

@@ -14,16 +14,16 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 const ROBOT: &str = "armgate";
-const EPISODE: u64 = 7;
+pub(crate) const EPISODE: u64 = 7;
 /// The rows the legitimate motor sends: the base to 1520 µs (from 1500),
 /// the other joints where the init line put them.
-const GOOD_BASE: f32 = 0.76;
+pub(crate) const GOOD_BASE: f32 = 0.76;
 /// Every rogue row asks the base for 1200 µs: a written one shows as a base
 /// pulse on the line other than 1500 (init) or 1520.
-const ROGUE_BASE: f32 = 0.6;
+pub(crate) const ROGUE_BASE: f32 = 0.6;
 
 /// The base pulses (`#0P<pulse>`) of the SSC-32 lines in `bytes`.
-fn base_pulses(bytes: &[u8]) -> Vec<u32> {
+pub(crate) fn base_pulses(bytes: &[u8]) -> Vec<u32> {
     let s = String::from_utf8_lossy(bytes);
     s.split('#')
         .filter_map(|t| t.strip_prefix("0P"))
@@ -70,7 +70,7 @@ fn bus(endpoint: &str) -> RuntimeConfig {
     }
 }
 
-async fn within<F: std::future::Future>(what: &str, d: Duration, f: F) -> F::Output {
+pub(crate) async fn within<F: std::future::Future>(what: &str, d: Duration, f: F) -> F::Output {
     tokio::time::timeout(d, f)
         .await
         .unwrap_or_else(|_| panic!("timed out after {d:?}: {what}"))
@@ -80,7 +80,7 @@ fn row(base: f32) -> [f32; 7] {
     [1.0, base, 0.8, 0.7, 0.75, 0.725, 0.0]
 }
 
-fn command(seq: u64, capture_ns: u64, episode_id: u64, base: f32) -> MotorCommand {
+pub(crate) fn command(seq: u64, capture_ns: u64, episode_id: u64, base: f32) -> MotorCommand {
     MotorCommand {
         header: Header {
             seq,
@@ -93,7 +93,7 @@ fn command(seq: u64, capture_ns: u64, episode_id: u64, base: f32) -> MotorComman
     }
 }
 
-async fn matched<M: Message>(p: &Publisher<M>) {
+pub(crate) async fn matched<M: Message>(p: &Publisher<M>) {
     within(
         "a subscriber for the publisher",
         Duration::from_secs(20),
@@ -106,12 +106,12 @@ async fn matched<M: Message>(p: &Publisher<M>) {
     .await;
 }
 
-fn extra(h: &Health, name: &str) -> Option<u64> {
+pub(crate) fn extra(h: &Health, name: &str) -> Option<u64> {
     h.extra.iter().find(|(k, _)| k == name).map(|(_, v)| *v)
 }
 
 /// Waits for a health report of the bridge that satisfies `ok`.
-async fn health_until(node: &Node, what: &str, ok: impl Fn(&Health) -> bool) -> Health {
+pub(crate) async fn health_until(node: &Node, what: &str, ok: impl Fn(&Health) -> bool) -> Health {
     let sub = node
         .subscriber_at(keys::health_all(node.robot()))
         .await
@@ -128,7 +128,7 @@ async fn health_until(node: &Node, what: &str, ok: impl Fn(&Health) -> bool) -> 
 }
 
 /// The tests' runtime (Zenoh needs a multi-thread one).
-fn runtime() -> tokio::runtime::Runtime {
+pub(crate) fn runtime() -> tokio::runtime::Runtime {
     tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -137,7 +137,7 @@ fn runtime() -> tokio::runtime::Runtime {
 }
 
 /// A session on the bridge's bus as `service`.
-async fn join(cfg: &RuntimeConfig, service: &str) -> Node {
+pub(crate) async fn join(cfg: &RuntimeConfig, service: &str) -> Node {
     within(
         "joining the bus",
         Duration::from_secs(30),
@@ -149,7 +149,7 @@ async fn join(cfg: &RuntimeConfig, service: &str) -> Node {
 
 /// The task of episode [`EPISODE`], republished every 300 ms as the
 /// launcher's driver does, until aborted.
-async fn drive_task(node: &Node) -> tokio::task::JoinHandle<()> {
+pub(crate) async fn drive_task(node: &Node) -> tokio::task::JoinHandle<()> {
     let tasks = node
         .publisher(keys::TASK_SPEC, Delivery::Reliable)
         .await
@@ -171,7 +171,7 @@ async fn drive_task(node: &Node) -> tokio::task::JoinHandle<()> {
 }
 
 /// A motor-command publisher the bridge has matched.
-async fn motor_publisher(node: &Node) -> Publisher<MotorCommand> {
+pub(crate) async fn motor_publisher(node: &Node) -> Publisher<MotorCommand> {
     let p = node
         .publisher(keys::MOTOR_COMMAND, Delivery::Reliable)
         .await
@@ -182,7 +182,7 @@ async fn motor_publisher(node: &Node) -> Publisher<MotorCommand> {
 
 /// The motor that drives the episode: one fresh command every 100 ms, with
 /// its own increasing sequence numbers, until aborted.
-fn legitimate_motor(
+pub(crate) fn legitimate_motor(
     p: Arc<Publisher<MotorCommand>>,
     first_seq: u64,
 ) -> tokio::task::JoinHandle<()> {

@@ -19,13 +19,13 @@ fn write_profile(dir: &Path, services: &[(&str, &[&str], f64)]) -> std::path::Pa
                 a.extend(["--service".to_owned(), (*name).to_owned()]);
             }
             format!(
-                "{{ name: {name:?}, bin: {:?}, args: {a:?}, ready_timeout_s: {ready} }}",
+                "{{ name: {name:?}, bin: {:?}, args: {a:?}, ready_timeout_s: {ready}, hang_timeout_s: 5 }}",
                 fake.display().to_string()
             )
         })
         .collect();
     let text = format!(
-        "{{ name: \"test\", robot: \"it{}\", router: \"tcp/127.0.0.1:7447\", services: [{}] }}",
+        "{{ name: \"test\", robot: \"it{}\", router: \"tcp/127.0.0.1:7447\", plain_tcp: true, services: [{}] }}",
         std::process::id(),
         list.join(", ")
     );
@@ -46,6 +46,43 @@ fn entity_paths(rrd: &Path) -> BTreeSet<String> {
         }
     }
     paths
+}
+
+/// Whether `asor status` on `router` lists every one of `names` as alive.
+fn status_shows(robot: &str, router: &str, names: &[&str]) -> bool {
+    let o = run(
+        asor(&[
+            "status",
+            "--robot",
+            robot,
+            "--connect",
+            router,
+            "--seconds",
+            "0.5",
+        ]),
+        Duration::from_secs(30),
+    );
+    let t = String::from_utf8_lossy(&o.stdout).to_string();
+    o.status.success()
+        && names
+            .iter()
+            .all(|n| t.lines().any(|l| l.starts_with(n) && l.contains(" yes ")))
+}
+
+/// `asor down` of `robot` on `router`, waiting up to 30 s.
+fn down(robot: &str, router: &str) -> std::process::Output {
+    run(
+        asor(&[
+            "down",
+            "--robot",
+            robot,
+            "--connect",
+            router,
+            "--wait",
+            "30",
+        ]),
+        Duration::from_secs(60),
+    )
 }
 
 /// Episodes end to end: the driver publishes each task until the stand-in
@@ -144,37 +181,9 @@ fn up_restarts_a_crash_and_stops_on_down() {
     });
     let status_ok = restarted
         && eventually(Duration::from_secs(30), || {
-            let o = run(
-                asor(&[
-                    "status",
-                    "--robot",
-                    &robot,
-                    "--connect",
-                    &router,
-                    "--seconds",
-                    "0.5",
-                ]),
-                Duration::from_secs(30),
-            );
-            let t = String::from_utf8_lossy(&o.stdout).to_string();
-            o.status.success()
-                && t.lines()
-                    .any(|l| l.starts_with("flaky") && l.contains(" yes "))
-                && t.lines()
-                    .any(|l| l.starts_with("stubborn") && l.contains(" yes "))
+            status_shows(&robot, &router, &["flaky", "stubborn"])
         });
-    let down = run(
-        asor(&[
-            "down",
-            "--robot",
-            &robot,
-            "--connect",
-            &router,
-            "--wait",
-            "30",
-        ]),
-        Duration::from_secs(60),
-    );
+    let down = down(&robot, &router);
     let o = wait_with_deadline(child, Duration::from_secs(60));
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(restarted, "no restart; stderr: {stderr}");
@@ -186,7 +195,71 @@ fn up_restarts_a_crash_and_stops_on_down() {
     );
     assert!(o.status.success(), "{stderr}");
     assert!(stderr.contains("exited; restarting"), "{stderr}");
+    assert!(
+        stderr.contains("WARNING: plain TCP: no TLS, no authentication"),
+        "plain TCP is announced: {stderr}"
+    );
     assert!(stderr.contains("killing it"), "{stderr}");
+}
+
+/// A service that stays alive but is stuck on one event (busy in its
+/// health reports) is killed after its `hang_timeout_s` and restarted.
+#[test]
+fn a_hung_service_is_killed_and_restarted() {
+    let dir = scratch("launch-hang");
+    let marker = dir.join("hung");
+    let profile = write_profile(
+        &dir,
+        &[
+            ("steady", &[], 20.0),
+            (
+                "stuck",
+                &["--hang-once", "1", marker.to_str().unwrap()],
+                20.0,
+            ),
+        ],
+    );
+    let run_dir = dir.join("run");
+    let router = format!("tcp/127.0.0.1:{}", free_port());
+    let robot = format!("it{}", std::process::id());
+    let child = asor(&[
+        "up",
+        profile.to_str().unwrap(),
+        "--router",
+        &router,
+        "--run-dir",
+        run_dir.to_str().unwrap(),
+        "--rerun",
+        "off",
+    ])
+    .stdout(Stdio::piped())
+    .stderr(Stdio::piped())
+    .spawn()
+    .unwrap();
+    let log = run_dir.join("logs/stuck.log");
+    let restarted = eventually(Duration::from_secs(60), || {
+        std::fs::read_to_string(&log).is_ok_and(|t| {
+            t.contains("hanging on purpose") && t.matches("=== asor up: start").count() >= 2
+        })
+    });
+    let up_again = restarted
+        && eventually(Duration::from_secs(30), || {
+            status_shows(&robot, &router, &["stuck", "steady"])
+        });
+    let down = down(&robot, &router);
+    let o = wait_with_deadline(child, Duration::from_secs(60));
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(restarted, "the hung service was not restarted: {stderr}");
+    assert!(up_again, "not alive again after the restart: {stderr}");
+    assert!(down.status.success() && o.status.success(), "{stderr}");
+    assert!(stderr.contains("hung: killing it"), "{stderr}");
+    assert!(stderr.contains("busy on one event for"), "{stderr}");
+    let steady = std::fs::read_to_string(run_dir.join("logs/steady.log")).unwrap();
+    assert_eq!(
+        steady.matches("=== asor up: start").count(),
+        1,
+        "only the hung one restarts"
+    );
 }
 
 /// Pids of the live (not zombie) children of `parent`, from /proc.
@@ -243,25 +316,7 @@ fn children_end_when_the_launcher_is_killed_and_a_fresh_up_starts() {
         .spawn()
         .unwrap()
     };
-    let both_alive = || {
-        let o = run(
-            asor(&[
-                "status",
-                "--robot",
-                &robot,
-                "--connect",
-                &router,
-                "--seconds",
-                "0.5",
-            ]),
-            Duration::from_secs(30),
-        );
-        let t = String::from_utf8_lossy(&o.stdout).to_string();
-        o.status.success()
-            && ["one", "two"]
-                .iter()
-                .all(|n| t.lines().any(|l| l.starts_with(n) && l.contains(" yes ")))
-    };
+    let both_alive = || status_shows(&robot, &router, &["one", "two"]);
     let mut first = up(&dir.join("run1"));
     let launcher = first.id();
     assert!(eventually(Duration::from_secs(60), both_alive), "never up");
@@ -285,18 +340,7 @@ fn children_end_when_the_launcher_is_killed_and_a_fresh_up_starts() {
     // A fresh launch on the same router port and names.
     let second = up(&dir.join("run2"));
     let ok = eventually(Duration::from_secs(60), both_alive);
-    let down = run(
-        asor(&[
-            "down",
-            "--robot",
-            &robot,
-            "--connect",
-            &router,
-            "--wait",
-            "30",
-        ]),
-        Duration::from_secs(60),
-    );
+    let down = down(&robot, &router);
     let o = wait_with_deadline(second, Duration::from_secs(60));
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(ok, "the fresh launch never came up: {stderr}");

@@ -10,5 +10,6 @@ mod learn;
 mod pipeline;
 mod premise;
 mod rrd;
+mod secure;
 mod tidy;
 mod twohost;

@@ -28,6 +28,7 @@ struct Up {
     child: Option<Child>,
     router: String,
     run_dir: PathBuf,
+    plain_tcp: bool,
 }
 
 impl Up {
@@ -50,16 +51,34 @@ impl Up {
             .stderr(Stdio::piped())
             .spawn()
             .expect("spawning asor up");
+        let plain_tcp = extra.contains(&"--plain-tcp");
+        if !plain_tcp {
+            // The launcher makes the run's CA before its router starts.
+            let ca = run_dir.join("certs/ca.pem");
+            assert!(
+                asor_tests::eventually(Duration::from_secs(30), || ca.is_file()),
+                "no {} after 30 s",
+                ca.display()
+            );
+        }
         Up {
             child: Some(child),
             router,
             run_dir,
+            plain_tcp,
         }
     }
 
+    /// The test's session: under the profile's TLS it presents the
+    /// operator's certificate of the run's CA (so it may watch everything
+    /// and send tasks, not commands); with `--plain-tcp`, no certificate.
     fn bus(&self) -> RuntimeConfig {
+        let certs = self.run_dir.join("certs");
+        let tls = !self.plain_tcp;
         RuntimeConfig {
             connect: vec![self.router.clone()],
+            tls_dir: tls.then_some(certs),
+            tls_identity: tls.then(|| "operator".to_owned()),
             ..RuntimeConfig::loopback(ROBOT)
         }
     }
@@ -371,7 +390,10 @@ fn encoded_garbage() -> Vec<(&'static str, Vec<u8>)> {
 /// moves for them.
 #[test]
 fn garbage_on_every_topic_is_dropped_and_counted() {
-    let up = Up::start("pipeline-garbage", &[]);
+    // The test plays a rogue that reaches every topic: on plain TCP, as the
+    // router's access control would refuse it everything under TLS
+    // (`secure.rs` tests that).
+    let up = Up::start("pipeline-garbage", &["--plain-tcp"]);
     let rt = rt();
     rt.block_on(async {
         let node = within(

@@ -27,6 +27,9 @@ const ROBOT_ADDR: &str = "10.203.0.1";
 const COMPUTE_ADDR: &str = "10.203.0.2";
 /// Both launchers host their router here, each in its own namespace.
 const LOCAL_ROUTER: &str = "tcp/127.0.0.1:7447";
+/// The deployment's certificates (`asor certs init`), made by the test:
+/// both hosts' launchers, `asor status` and the watcher use them.
+static CERTS: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
 const ROBOT: &str = "al5d";
 const TASK: &str = "push the red bowl from left to right";
 const EPISODES: u64 = 2;
@@ -232,6 +235,7 @@ fn alive_on(ns: &str) -> (Vec<String>, String) {
         ],
     )
     .env("RUST_LOG", "warn")
+    .env("ASOR_TLS_DIR", CERTS.get().expect("certificates made"))
     .output()
     .unwrap();
     let text = String::from_utf8_lossy(&o.stdout).into_owned();
@@ -380,6 +384,23 @@ fn twohost_profiles_run_episodes_across_a_link_and_survive_a_cut() {
     let robot_profile = repo().join("deploy/profiles/two-host/robot.json5");
     let compute_profile = repo().join("deploy/profiles/two-host/compute.json5");
     let listen = format!("tcp/{ROBOT_ADDR}:7447");
+    // One CA for both hosts; the robot's router certificate names the
+    // address the compute host dials.
+    let certs = dir.join("certs");
+    let o = asor_tests::run(
+        asor_tests::asor(&[
+            "certs",
+            "init",
+            certs.to_str().unwrap(),
+            "--host",
+            &format!("robot={ROBOT_ADDR}"),
+            "--host",
+            "compute",
+        ]),
+        Duration::from_secs(30),
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let _ = CERTS.set(certs.clone());
 
     // The compute host first: its router keeps dialling until the robot's listens.
     let mut compute = launcher(
@@ -391,6 +412,8 @@ fn twohost_profiles_run_episodes_across_a_link_and_survive_a_cut() {
             compute_profile.to_str().unwrap(),
             "--router-connect",
             &listen,
+            "--tls",
+            certs.to_str().unwrap(),
             "--run-dir",
             compute_run.to_str().unwrap(),
             "--rerun",
@@ -406,6 +429,8 @@ fn twohost_profiles_run_episodes_across_a_link_and_survive_a_cut() {
             robot_profile.to_str().unwrap(),
             "--router-listen",
             &listen,
+            "--tls",
+            certs.to_str().unwrap(),
             "--run-dir",
             robot_run.to_str().unwrap(),
             "--rerun",
@@ -464,6 +489,7 @@ fn twohost_profiles_run_episodes_across_a_link_and_survive_a_cut() {
         ],
     )
     .env(WATCHER_ENV, "1")
+    .env("ASOR_TLS_DIR", &certs)
     .env("RUST_LOG", "warn")
     .stdin(Stdio::null())
     .stdout(Stdio::piped())
@@ -663,6 +689,8 @@ fn bus_watcher() {
         let bus = RuntimeConfig {
             mode: Some(Mode::Client),
             connect: vec![LOCAL_ROUTER.to_owned()],
+            tls_dir: std::env::var_os("ASOR_TLS_DIR").map(PathBuf::from),
+            tls_identity: Some("operator".to_owned()),
             ..RuntimeConfig::loopback(ROBOT)
         };
         let node = Node::open(&bus, "it-watch").await.unwrap();

@@ -25,16 +25,10 @@ use std::ffi::OsString;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-/// Sets up `tracing` once for the process (`RUST_LOG` overrides the level).
+/// Sets up `tracing` once for the process (`RUST_LOG` overrides the
+/// level): the runtime's setup, which every service shares.
 pub fn init_tracing() {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
-        tracing_subscriber::EnvFilter::new("info,zenoh=warn,zenoh_transport=warn")
-    });
-    tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .with_target(false)
-        .init();
+    asor_runtime::init_tracing();
 }
 
 #[derive(Debug, Parser)]
@@ -139,6 +133,35 @@ enum Command {
     /// The pipeline's main job: the single-host profile with the shipped
     /// checkpoint runs a few episodes in clutter and writes one recording.
     Demo(launch::DemoArgs),
+    /// The deployment's certificates (mutual TLS, access control by name).
+    Certs {
+        #[command(subcommand)]
+        command: CertsCommand,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+enum CertsCommand {
+    /// Make a CA and one certificate per identity (each service, launcher,
+    /// operator, and router-HOST per host) in DIR (missing or empty).
+    Init {
+        /// The directory.
+        dir: PathBuf,
+        /// A host of the deployment: NAME, or NAME=ADDR[,ADDR…] with the
+        /// addresses other hosts dial its router on (repeatable).
+        #[arg(long = "host", value_name = "NAME[=ADDR,…]")]
+        hosts: Vec<String>,
+    },
+    /// Add one certificate (a new host's router: router-HOST) signed by DIR's CA.
+    Add {
+        /// The directory (holds ca.key).
+        dir: PathBuf,
+        /// The identity: the certificate's common name.
+        identity: String,
+        /// Addresses (IP or DNS) other hosts dial it on, comma separated.
+        #[arg(long, value_delimiter = ',')]
+        addr: Vec<String>,
+    },
 }
 
 /// `asor train`.
@@ -563,7 +586,41 @@ pub fn run(args: impl IntoIterator<Item = OsString>) -> Result<()> {
         Command::Status(a) => launch::status_cmd(a),
         Command::Task(a) => launch::task_cmd(a),
         Command::Demo(a) => launch::demo_cmd(a),
+        Command::Certs { command } => certs_cmd(command),
     }
+}
+
+fn certs_cmd(c: CertsCommand) -> Result<()> {
+    use launch::certs;
+    match c {
+        CertsCommand::Init { dir, hosts } => {
+            let hosts = hosts
+                .iter()
+                .map(|h| certs::Host::parse(h))
+                .collect::<Result<Vec<_>, _>>()?;
+            let names = certs::init(&dir, &hosts)?;
+            println!(
+                "wrote the CA and {} certificates to {}: {}",
+                names.len(),
+                dir.display(),
+                names.join(", ")
+            );
+            println!(
+                "copy the directory without {} to every host; keep {} where new certificates are made",
+                certs::CA_KEY,
+                certs::CA_KEY
+            );
+        }
+        CertsCommand::Add {
+            dir,
+            identity,
+            addr,
+        } => {
+            certs::add(&dir, &identity, &addr)?;
+            println!("wrote {}/{identity}.pem and .key", dir.display());
+        }
+    }
+    Ok(())
 }
 
 fn train_cmd(a: TrainArgs) -> Result<()> {
@@ -750,8 +807,7 @@ fn sim(command: SimCommand) -> Result<()> {
                 })?,
                 Set::RealClutter => with_bar("frames", |p| {
                     record::record_real_clutter(
-                        &out,
-                        clean_twins.as_deref(),
+                        (&out, clean_twins.as_deref()),
                         &tasks,
                         frames,
                         size,
@@ -905,8 +961,10 @@ fn quickstart(out: &Path, size: u32, episodes: usize) -> Result<()> {
     })?;
     with_bar("real-clutter", |p| {
         record::record_real_clutter(
-            &out.join("real-clutter"),
-            Some(&out.join(REAL_CLUTTER_CLEAN_DIR)),
+            (
+                &out.join("real-clutter"),
+                Some(&out.join(REAL_CLUTTER_CLEAN_DIR)),
+            ),
             &TaskSpec::PAPER,
             50,
             size,

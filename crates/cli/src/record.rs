@@ -217,13 +217,12 @@ fn label(task: Option<TaskSpec>, sim: &Sim, spec: &SceneSpec) -> StillLabel {
 
 /// Records O_RC: `count` frames of 3–5 random objects at random places, the
 /// target of a random paper task among them, the arm in a random pose.
-/// With `twins`, also writes there each still's clean twin: the same scene
+/// `(out, twins)`: with `twins`, also writes there each still's clean twin: the same scene
 /// (arm pose, look, target) with the target alone, still `i` of one set
 /// the twin of still `i` of the other. The O_RC stills are the same with
 /// or without twins.
 pub fn record_real_clutter(
-    out: &Path,
-    twins: Option<&Path>,
+    (out, twins): (&Path, Option<&Path>),
     tasks: &[TaskSpec],
     count: usize,
     size: u32,

@@ -10,14 +10,17 @@
 //! `router_connect`); its services are then its clients. The decisions are pure
 //! ([`supervisor`], [`driver`]); this module does the I/O.
 
+pub mod certs;
 mod children;
 pub mod driver;
+pub mod hang;
 pub mod merge;
 pub mod profile;
 pub mod status;
 pub mod supervisor;
 
 use anyhow::{Context, Result, bail};
+use asor_proto::acl;
 use asor_proto::keys::{self, Name};
 use asor_proto::{Header, TaskMsg, TaskSpec};
 use asor_runtime::{Delivery, Mode, Node, RuntimeConfig, Shutdown, VizTarget};
@@ -56,6 +59,15 @@ pub struct UpArgs {
     /// none). E.g. tcp/192.168.1.10:7447 on the compute host.
     #[arg(long, value_delimiter = ',', value_name = "ENDPOINT")]
     pub router_connect: Option<Vec<String>>,
+    /// Certificates of the deployment (`asor certs init DIR`), or `auto`
+    /// (a CA made for the run in RUN_DIR/certs); replaces the profile's
+    /// `tls`. TLS is on unless the profile or --plain-tcp turns it off.
+    #[arg(long, value_name = "DIR|auto", conflicts_with = "plain_tcp")]
+    pub tls: Option<String>,
+    /// Plain TCP, no TLS and no authentication: anyone who reaches the
+    /// router may drive the arm. Loopback endpoints only.
+    #[arg(long)]
+    pub plain_tcp: bool,
     /// Where the services' Rerun logs go.
     #[arg(long, value_enum, default_value = "save")]
     pub rerun: VizTarget,
@@ -83,6 +95,41 @@ pub struct UpArgs {
     /// Directory of the service binaries (default: next to the `asor` executable).
     #[arg(long, hide = true)]
     pub bin_dir: Option<PathBuf>,
+}
+
+/// The certificate directory of a TLS profile, as an absolute path (the
+/// children get it): the profile's, or for `auto` the run directory's
+/// `certs/`, made on first use. `None` on plain TCP.
+fn tls_dir(profile: &Profile, run_dir: &Path) -> Result<Option<PathBuf>> {
+    let dir = match &profile.security {
+        profile::Security::PlainTcp => return Ok(None),
+        profile::Security::Tls(profile::TlsSource::Dir(d)) => {
+            if !d.join(asor_runtime::tls::CA_FILE).is_file() {
+                bail!(
+                    "TLS: {} holds no {} (make the certificates with `asor certs init {}`)",
+                    d.display(),
+                    asor_runtime::tls::CA_FILE,
+                    d.display()
+                );
+            }
+            d.clone()
+        }
+        profile::Security::Tls(profile::TlsSource::Auto) => {
+            let d = run_dir.join("certs");
+            if !d.join(asor_runtime::tls::CA_FILE).is_file() {
+                let host = certs::Host {
+                    name: profile.host.clone(),
+                    addresses: Vec::new(),
+                };
+                certs::init(&d, &[host])
+                    .with_context(|| format!("making certificates in {}", d.display()))?;
+            }
+            d
+        }
+    };
+    Ok(Some(
+        std::path::absolute(&dir).with_context(|| dir.display().to_string())?,
+    ))
 }
 
 /// `asor down`.
@@ -193,6 +240,8 @@ pub fn demo_cmd(a: DemoArgs) -> Result<()> {
         router: None,
         router_listen: None,
         router_connect: None,
+        tls: None,
+        plain_tcp: false,
         rerun: VizTarget::Save,
         image_every: 1,
         set: Vec::new(),
@@ -288,6 +337,11 @@ pub fn prepare_profile(args: &UpArgs) -> Result<Profile> {
         none_is_empty(&args.router_connect),
     )
     .map_err(anyhow::Error::msg)?;
+    if args.tls.is_some() || args.plain_tcp {
+        let s = profile::Security::from_fields(args.tls.as_deref(), args.plain_tcp)
+            .map_err(anyhow::Error::msg)?;
+        p.set_security(s).map_err(anyhow::Error::msg)?;
+    }
     p.apply_overrides(&args.set).map_err(anyhow::Error::msg)?;
     let passed = [
         ("clutter", args.clutter.clone()),
@@ -334,8 +388,9 @@ pub async fn up(args: UpArgs, mut shutdown: Shutdown) -> Result<Option<PathBuf>>
         .map(|v| v.get_name().to_owned())
         .unwrap_or_else(|| "save".into());
 
+    let tls_dir = tls_dir(&profile, run_dir)?;
     // The launcher's own node: the router itself, or a peer of an external one.
-    let bus = match &profile.router {
+    let mut bus = match &profile.router {
         Some(ep) => RuntimeConfig {
             mode: Some(Mode::Router),
             listen: std::iter::once(ep.clone())
@@ -356,6 +411,19 @@ pub async fn up(args: UpArgs, mut shutdown: Shutdown) -> Result<Option<PathBuf>>
             ..RuntimeConfig::loopback(profile.robot.as_str())
         },
     };
+    if let Some(dir) = &tls_dir {
+        bus.tls_dir = Some(dir.clone());
+        if profile.router.is_some() {
+            // The hosted router presents its host's certificate (other
+            // hosts' routers are granted relaying by that name) and
+            // enforces the grants, deny by default.
+            bus.tls_identity = Some(format!("{}{}", acl::ROUTER_PREFIX, profile.host));
+            let hosts = certs::router_hosts(dir)?;
+            bus.acl = Some(asor_runtime::tls::acl_json(&profile.robot, &hosts));
+        } else {
+            bus.tls_identity = Some(acl::LAUNCHER.to_owned());
+        }
+    }
     let node = Arc::new(Node::open(&bus, "launcher").await.with_context(
         || match &profile.router {
             Some(ep) if profile.router_listen.is_empty() => {
@@ -368,6 +436,15 @@ pub async fn up(args: UpArgs, mut shutdown: Shutdown) -> Result<Option<PathBuf>>
             None => "joining the bus".to_owned(),
         },
     )?);
+    // A router that enforces access control reports what it refused
+    // (`acl_denied` in `asor status`).
+    let _health = match bus.acl {
+        Some(_) => Some(
+            node.spawn_health(Duration::from_secs(1), shutdown.clone())
+                .await?,
+        ),
+        None => None,
+    };
     match &profile.router {
         Some(ep) => println!(
             "router on {ep}{}{}; profile {}; run dir {}",
@@ -381,6 +458,18 @@ pub async fn up(args: UpArgs, mut shutdown: Shutdown) -> Result<Option<PathBuf>>
             profile.name,
             run_dir.display()
         ),
+    }
+    match &tls_dir {
+        Some(dir) => println!(
+            "mutual TLS on every link, access control by certificate name (certificates in {}; operator commands take --tls-dir {} or ASOR_TLS_DIR)",
+            dir.display(),
+            dir.display()
+        ),
+        None => {
+            let warning = "WARNING: plain TCP: no TLS, no authentication; any process that reaches the router can drive the arm (loopback only)";
+            eprintln!("{warning}");
+            tracing::warn!("{warning}");
+        }
     }
     let connect = profile.router.as_deref().map(profile::dial_endpoint);
     let zenoh_config = match (&connect, profile.service_mode) {
@@ -396,6 +485,7 @@ pub async fn up(args: UpArgs, mut shutdown: Shutdown) -> Result<Option<PathBuf>>
         robot: profile.robot.to_string(),
         connect,
         zenoh_config,
+        tls_dir: tls_dir.clone(),
         run_dir: run_dir.clone(),
         recording_id: recording_id.clone(),
         rerun: rerun.clone(),
@@ -597,8 +687,11 @@ async fn supervise(
         .await
         .map_err(|e| anyhow::anyhow!("liveliness subscriber: {e}"))?;
     let down = node.raw_subscriber(keys::launcher_down(robot)).await?;
+    let health = node.subscriber_at(keys::health_all(robot)).await?;
     let (exit_tx, mut exit_rx) = mpsc::unbounded_channel::<Exited>();
     let mut sv = Supervisor::new(kids.iter().map(|c| (c.spec.restart, c.spec.ready_timeout)));
+    let mut hangs = hang::HangWatch::new(kids.iter().map(|c| c.spec.hang_timeout));
+    let mut hang_tick = tokio::time::interval(Duration::from_millis(500));
     let mut alive: BTreeSet<String> = BTreeSet::new();
     let index_of: BTreeMap<String, usize> = kids
         .iter()
@@ -627,6 +720,7 @@ async fn supervise(
                         break;
                     }
                     sv.spawned(i, now);
+                    hangs.forget(i);
                 }
                 Action::Fail(i, f) => {
                     let supervisor::Failure::ReadyTimeout(d) = f;
@@ -729,6 +823,22 @@ async fn supervise(
                     }
                     Ok(Err(e)) => break Err(e.context("episode driver")),
                     Err(e) => break Err(anyhow::anyhow!("episode driver panicked: {e}")),
+                }
+            }
+            h = health.recv() => {
+                let Ok(h) = h else { break Err(anyhow::anyhow!("health subscriber closed")) };
+                if let Some(&i) = index_of.get(&h.service) && kids[i].handle.is_some() {
+                    let busy = h.extra.iter().find(|(k, _)| k == asor_runtime::BUSY_MS).map_or(0, |(_, v)| *v);
+                    hangs.report(i, Instant::now(), Duration::from_millis(busy));
+                }
+            }
+            _ = hang_tick.tick(), if sv.started_up() => {
+                let now = Instant::now();
+                for (i, why) in hangs.hung(now, |i| alive.contains(kids[i].spec.name.as_str())) {
+                    let Some(h) = &kids[i].handle else { continue };
+                    tracing::warn!(service = %kids[i].spec.name, pid = h.pid, %why, "hung: killing it (restarted as after a crash)");
+                    h.kill();
+                    hangs.forget(i);
                 }
             }
             () = tokio::time::sleep_until(deadline.into()) => {}
@@ -852,7 +962,7 @@ fn bus_node_name(base: &str) -> String {
 pub fn down_cmd(a: DownArgs) -> Result<()> {
     runtime()?.block_on(async {
         let wait = secs(a.wait, "--wait")?;
-        let node = Node::open(&a.bus, &bus_node_name("down")).await?;
+        let node = Node::open(&operator(&a.bus), &bus_node_name("down")).await?;
         let robot = node.robot().clone();
         let launcher = keys::alive(&robot, &Name::new("launcher")?);
         let gone = node
@@ -892,12 +1002,22 @@ pub fn down_cmd(a: DownArgs) -> Result<()> {
     })
 }
 
+/// An operator command's bus: under TLS it presents the `operator`
+/// certificate unless told otherwise.
+fn operator(bus: &RuntimeConfig) -> RuntimeConfig {
+    let mut b = bus.clone();
+    if b.tls_identity.is_none() {
+        b.tls_identity = Some(acl::OPERATOR.to_owned());
+    }
+    b
+}
+
 /// `asor status`: alive services and their last health report.
 pub fn status_cmd(a: StatusArgs) -> Result<()> {
     runtime()?.block_on(async {
         let listen = secs(a.seconds, "--seconds")?;
         let me = bus_node_name("status");
-        let node = Node::open(&a.bus, &me).await?;
+        let node = Node::open(&operator(&a.bus), &me).await?;
         let robot = node.robot().clone();
         let health = node.subscriber_at(keys::health_all(&robot)).await?;
         let mut reports = BTreeMap::new();
@@ -937,7 +1057,7 @@ pub fn task_cmd(a: TaskArgs) -> Result<()> {
     runtime()?.block_on(async {
         let wait = secs(a.wait, "--wait")?;
         let repeat = secs(a.repeat_for, "--repeat-for")?;
-        let node = Node::open(&a.bus, "task").await?;
+        let node = Node::open(&operator(&a.bus), "task").await?;
         let p = node.publisher(keys::TASK_SPEC, Delivery::Reliable).await?;
         let deadline = tokio::time::Instant::now() + wait;
         while !p.has_subscribers().await? {

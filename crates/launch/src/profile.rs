@@ -13,7 +13,7 @@
 //!   service_mode: "peer",             // "peer" (one host) or "client" (of the local router only)
 //!   zenoh_config: null,               // optional Zenoh JSON5 file for the children
 //!   services: [                       // started in this order, stopped in reverse
-//!     { name: "sim", bin: "asor-sim", args: ["--clock", "lockstep"], ready_timeout_s: 20, restart: true },
+//!     { name: "sim", bin: "asor-sim", args: ["--clock", "lockstep"], ready_timeout_s: 20, restart: true, hang_timeout_s: 30 },
 //!   ],
 //! }
 //! ```
@@ -81,6 +81,10 @@ fn default_ready_timeout() -> f64 {
     30.0
 }
 
+fn default_hang_timeout() -> f64 {
+    30.0
+}
+
 fn default_restart() -> bool {
     true
 }
@@ -98,10 +102,50 @@ struct ProfileFile {
     #[serde(default)]
     router_connect: Vec<String>,
     #[serde(default)]
-    service_mode: ServiceMode,
+    service_mode: Option<ServiceMode>,
     #[serde(default)]
     zenoh_config: Option<PathBuf>,
+    #[serde(default)]
+    host: Option<String>,
+    #[serde(default)]
+    tls: Option<String>,
+    #[serde(default)]
+    plain_tcp: bool,
     services: Vec<ServiceFile>,
+}
+
+/// How the bus is secured.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Security {
+    /// Mutual TLS on every link and the router's access control, with the
+    /// certificates of a directory (`asor certs init`).
+    Tls(TlsSource),
+    /// Plain TCP, no authentication: loopback only, behind `plain_tcp: true`
+    /// (or `asor up --plain-tcp`), announced loudly.
+    PlainTcp,
+}
+
+/// Where the certificates come from.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum TlsSource {
+    /// A CA and certificates made for the run in `RUN_DIR/certs` (kept and
+    /// reused by the next run in the same directory): one host only.
+    Auto,
+    /// A directory made by `asor certs init` (relative to the current directory).
+    Dir(PathBuf),
+}
+
+impl Security {
+    /// `tls: "auto" | DIR` (absent: auto), or `plain_tcp`.
+    pub fn from_fields(tls: Option<&str>, plain_tcp: bool) -> Result<Security, String> {
+        match (tls, plain_tcp) {
+            (Some(_), true) => Err("`tls` and `plain_tcp` exclude each other".into()),
+            (_, true) => Ok(Security::PlainTcp),
+            (None | Some("auto"), false) => Ok(Security::Tls(TlsSource::Auto)),
+            (Some(""), false) => Err("`tls` is empty (\"auto\" or a certificate directory)".into()),
+            (Some(d), false) => Ok(Security::Tls(TlsSource::Dir(PathBuf::from(d)))),
+        }
+    }
 }
 
 /// How the services of a profile join the hosted router.
@@ -128,6 +172,8 @@ struct ServiceFile {
     ready_timeout_s: f64,
     #[serde(default = "default_restart")]
     restart: bool,
+    #[serde(default = "default_hang_timeout")]
+    hang_timeout_s: f64,
 }
 
 /// How a service's program is found.
@@ -170,6 +216,10 @@ pub struct ServiceSpec {
     pub ready_timeout: std::time::Duration,
     /// Whether it is restarted when it exits.
     pub restart: bool,
+    /// How long it may stay busy on one event, or silent (no health
+    /// report), while alive before it counts as hung and is restarted
+    /// (`None`: never).
+    pub hang_timeout: Option<std::time::Duration>,
 }
 
 /// A validated profile.
@@ -190,15 +240,22 @@ pub struct Profile {
     pub service_mode: ServiceMode,
     /// A Zenoh JSON5 file passed to every child (`--zenoh-config`).
     pub zenoh_config: Option<PathBuf>,
+    /// This host's name: the hosted router presents `router-{host}`.
+    pub host: String,
+    /// TLS (the default) or plain loopback TCP.
+    pub security: Security,
+    /// Whether the file set `service_mode` (else it follows `security`).
+    mode_said: bool,
     /// Services in start order.
     pub services: Vec<ServiceSpec>,
 }
 
-/// Checks an endpoint of the transports this build has: `tcp/HOST:PORT`.
+/// Checks an endpoint of the transports this build has: `tcp/HOST:PORT`
+/// or `tls/HOST:PORT` (with TLS on, `tcp/` endpoints are dialled as `tls/`).
 pub fn check_endpoint(ep: &str) -> Result<(), String> {
-    let Some(addr) = ep.strip_prefix("tcp/") else {
+    let Some(addr) = ep.strip_prefix("tcp/").or_else(|| ep.strip_prefix("tls/")) else {
         return Err(format!(
-            "endpoint {ep:?} must be tcp/HOST:PORT (this build has the TCP transport only)"
+            "endpoint {ep:?} must be tcp/HOST:PORT or tls/HOST:PORT (the transports of this build)"
         ));
     };
     let Some((host, port)) = addr.rsplit_once(':') else {
@@ -250,7 +307,82 @@ pub fn check_links(
     Ok(())
 }
 
+/// The services' mode: as the profile says, or (unsaid) clients under TLS
+/// and peers on plain TCP. Peers under TLS are refused: they would link to
+/// each other directly, past the router's access control.
+/// Without a hosted router the services' Zenoh file sets their mode (and
+/// that router's configuration the access control).
+fn resolve_mode(
+    said: Option<ServiceMode>,
+    security: &Security,
+    hosted: bool,
+) -> Result<ServiceMode, String> {
+    if !hosted {
+        return Ok(said.unwrap_or(ServiceMode::Peer));
+    }
+    match (said, security) {
+        (Some(ServiceMode::Peer), Security::Tls(_)) => Err(
+            "`service_mode: \"peer\"` with TLS: peers link to each other directly, past the router's access control; use \"client\" (the default with TLS) or `plain_tcp: true`"
+                .into(),
+        ),
+        (Some(m), _) => Ok(m),
+        (None, Security::Tls(_)) => Ok(ServiceMode::Client),
+        (None, Security::PlainTcp) => Ok(ServiceMode::Peer),
+    }
+}
+
+/// Plain TCP stays on loopback: every endpoint `tcp/127.0.0.1:…` or
+/// `tcp/localhost:…`.
+pub fn check_security(
+    security: &Security,
+    router: Option<&str>,
+    listen: &[String],
+    connect: &[String],
+) -> Result<(), String> {
+    if *security != Security::PlainTcp {
+        return Ok(());
+    }
+    for ep in router
+        .into_iter()
+        .chain(listen.iter().map(String::as_str))
+        .chain(connect.iter().map(String::as_str))
+    {
+        let loopback = ["tcp/127.0.0.1:", "tcp/localhost:", "tcp/[::1]:"]
+            .iter()
+            .any(|p| ep.starts_with(p));
+        if !loopback {
+            return Err(format!(
+                "plain TCP (no TLS, no authentication) is for loopback only: {ep} is not (use TLS: `tls: \"DIR\"` from `asor certs init`)"
+            ));
+        }
+    }
+    Ok(())
+}
+
 impl Profile {
+    /// Replaces how the bus is secured (`asor up --tls / --plain-tcp`) and
+    /// checks the result; an unsaid service mode follows it.
+    pub fn set_security(&mut self, security: Security) -> Result<(), String> {
+        let hosted = self.router.is_some();
+        if !self.mode_said {
+            self.service_mode = resolve_mode(None, &security, hosted)?;
+        }
+        resolve_mode(Some(self.service_mode), &security, hosted)?;
+        check_security(
+            &security,
+            self.router.as_deref(),
+            &self.router_listen,
+            &self.router_connect,
+        )?;
+        self.security = security;
+        check_links(
+            self.router.as_deref(),
+            &self.router_listen,
+            &self.router_connect,
+            self.service_mode,
+        )
+    }
+
     /// Replaces the router's links (`asor up --router-listen / --router-connect`)
     /// and checks the result.
     pub fn set_links(
@@ -269,6 +401,12 @@ impl Profile {
         if let Some(c) = connect {
             self.router_connect = c;
         }
+        check_security(
+            &self.security,
+            self.router.as_deref(),
+            &self.router_listen,
+            &self.router_connect,
+        )?;
         check_links(
             self.router.as_deref(),
             &self.router_listen,
@@ -312,14 +450,28 @@ impl Profile {
                 check_endpoint(ep).map_err(|e| invalid(format!("{field}: {e}")))?;
             }
         }
+        let security = Security::from_fields(f.tls.as_deref(), f.plain_tcp).map_err(invalid)?;
+        let service_mode =
+            resolve_mode(f.service_mode, &security, f.router.is_some()).map_err(invalid)?;
+        check_security(
+            &security,
+            f.router.as_deref(),
+            &f.router_listen,
+            &f.router_connect,
+        )
+        .map_err(invalid)?;
+        let host = f
+            .host
+            .unwrap_or_else(|| crate::certs::LOCAL_HOST.to_owned());
+        Name::new(&host).map_err(|e| invalid(format!("host {host:?}: {e}")))?;
         check_links(
             f.router.as_deref(),
             &f.router_listen,
             &f.router_connect,
-            f.service_mode,
+            service_mode,
         )
         .map_err(invalid)?;
-        if f.service_mode == ServiceMode::Client && f.zenoh_config.is_some() {
+        if service_mode == ServiceMode::Client && f.zenoh_config.is_some() {
             return Err(invalid(
                 "`service_mode: \"client\"` writes the services' Zenoh file itself: drop `zenoh_config`".into(),
             ));
@@ -370,12 +522,20 @@ impl Profile {
                     s.ready_timeout_s
                 )));
             }
+            if !(s.hang_timeout_s.is_finite() && (0.0..=3600.0).contains(&s.hang_timeout_s)) {
+                return Err(invalid(format!(
+                    "service `{name}`: hang_timeout_s {} must be in [0, 3600] (0: never judged hung)",
+                    s.hang_timeout_s
+                )));
+            }
             services.push(ServiceSpec {
                 name,
                 bin,
                 args: s.args,
                 ready_timeout: std::time::Duration::from_secs_f64(s.ready_timeout_s),
                 restart: s.restart,
+                hang_timeout: (s.hang_timeout_s > 0.0)
+                    .then(|| std::time::Duration::from_secs_f64(s.hang_timeout_s)),
             });
         }
         Ok(Profile {
@@ -384,8 +544,11 @@ impl Profile {
             router: f.router,
             router_listen: f.router_listen,
             router_connect: f.router_connect,
-            service_mode: f.service_mode,
+            service_mode,
             zenoh_config: f.zenoh_config,
+            host,
+            security,
+            mode_said: f.service_mode.is_some(),
             services,
         })
     }
@@ -448,6 +611,8 @@ pub struct CommonFlags {
     pub connect: Option<String>,
     /// The Zenoh file to read, if any.
     pub zenoh_config: Option<PathBuf>,
+    /// The certificate directory, under TLS.
+    pub tls_dir: Option<PathBuf>,
     /// The run directory.
     pub run_dir: PathBuf,
     /// One recording id for every process of the run.
@@ -468,6 +633,10 @@ pub fn child_args(common: &CommonFlags, service: &ServiceSpec) -> Vec<String> {
     if let Some(c) = &common.connect {
         a.push("--connect".into());
         a.push(c.clone());
+    }
+    if let Some(d) = &common.tls_dir {
+        a.push("--tls-dir".into());
+        a.push(d.display().to_string());
     }
     a.extend([
         "--run-dir".to_owned(),
@@ -497,9 +666,11 @@ pub fn client_zenoh_config(router: &str) -> String {
 /// The endpoint a child dials for a router listening on `listen`: a router
 /// on every interface (`0.0.0.0`, `[::]`) is dialled on loopback.
 pub fn dial_endpoint(listen: &str) -> String {
-    for any in ["tcp/0.0.0.0:", "tcp/[::]:"] {
-        if let Some(port) = listen.strip_prefix(any) {
-            return format!("tcp/127.0.0.1:{port}");
+    for proto in ["tcp", "tls"] {
+        for any in ["0.0.0.0", "[::]"] {
+            if let Some(port) = listen.strip_prefix(&format!("{proto}/{any}:")) {
+                return format!("{proto}/127.0.0.1:{port}");
+            }
         }
     }
     listen.to_owned()
@@ -622,6 +793,7 @@ mod tests {
             robot: "al5d".into(),
             connect: Some("tcp/127.0.0.1:7447".into()),
             zenoh_config: None,
+            tls_dir: None,
             run_dir: "runs/x".into(),
             recording_id: "rec".into(),
             rerun: "save".into(),
@@ -669,8 +841,17 @@ mod tests {
         assert_eq!(p.router_connect, ["tcp/10.0.0.1:7447"]);
         assert!(p.router_listen.is_empty());
         assert_eq!(p.service_mode, ServiceMode::Client);
+        // TLS (the default): clients; plain TCP: peers.
         let single = Profile::parse(GOOD, "p").unwrap();
-        assert_eq!(single.service_mode, ServiceMode::Peer);
+        assert_eq!(single.service_mode, ServiceMode::Client);
+        assert_eq!(single.security, Security::Tls(TlsSource::Auto));
+        let plain = Profile::parse(
+            &GOOD.replace("services:", "plain_tcp: true, services:"),
+            "p",
+        )
+        .unwrap();
+        assert_eq!(plain.service_mode, ServiceMode::Peer);
+        assert_eq!(plain.security, Security::PlainTcp);
         assert!(single.router_listen.is_empty() && single.router_connect.is_empty());
         let mut q = p.clone();
         q.set_links(Some(vec!["tcp/10.0.0.2:7447".into()]), Some(vec![]))
@@ -685,17 +866,28 @@ mod tests {
             e.contains("--router-connect") && e.contains("tcp/HOST:PORT"),
             "{e}"
         );
-        let mut single = single;
-        let e = single
-            .set_links(Some(vec!["tcp/10.0.0.2:7447".into()]), None)
+        // Peers (plain TCP) cannot be linked; under TLS the single-host
+        // profile's services are clients and can.
+        let mut plain = plain;
+        let e = plain
+            .set_links(Some(vec!["tcp/127.0.0.1:7448".into()]), None)
             .unwrap_err();
         assert!(e.contains("service_mode"), "{e}");
+        let mut single = single;
+        single
+            .set_links(Some(vec!["tcp/10.0.0.2:7447".into()]), None)
+            .unwrap();
     }
 
     #[test]
     fn refuses_bad_router_links() {
-        let e = err(&LINKED.replace("service_mode: \"client\",", ""));
-        assert!(e.contains("needs `service_mode: \"client\"`"), "{e}");
+        let e = err(&LINKED.replace("\"client\"", "\"peer\""));
+        assert!(e.contains("past the router's access control"), "{e}");
+        let e = err(&LINKED.replace(
+            "service_mode: \"client\",",
+            "service_mode: \"peer\", plain_tcp: true,",
+        ));
+        assert!(e.contains("loopback only"), "{e}");
         let e = err(&LINKED.replace("tcp/10.0.0.1:7447", "tcp/10.0.0.1"));
         assert!(
             e.contains("router_connect") && e.contains("no :PORT"),
@@ -721,5 +913,46 @@ mod tests {
         assert!(e.contains("drop `zenoh_config`"), "{e}");
         let e = err(&LINKED.replace("\"client\"", "\"router\""));
         assert!(e.contains("router"), "{e}");
+    }
+
+    #[test]
+    fn tls_is_the_default_and_plain_tcp_stays_on_loopback() {
+        let dir = Profile::parse(
+            &GOOD.replace("services:", "tls: \"certs\", host: \"robot\", services:"),
+            "p",
+        )
+        .unwrap();
+        assert_eq!(dir.security, Security::Tls(TlsSource::Dir("certs".into())));
+        assert_eq!(dir.host, "robot");
+        let e = err(&GOOD.replace("services:", "tls: \"certs\", plain_tcp: true, services:"));
+        assert!(e.contains("exclude each other"), "{e}");
+        let e = err(&GOOD.replace("services:", "tls: \"\", services:"));
+        assert!(e.contains("`tls` is empty"), "{e}");
+        let e = err(&GOOD.replace("services:", "host: \"a b\", services:"));
+        assert!(e.contains("host"), "{e}");
+        let e = err(&GOOD
+            .replace("tcp/127.0.0.1:7447", "tcp/0.0.0.0:7447")
+            .replace("services:", "plain_tcp: true, services:"));
+        assert!(e.contains("loopback only"), "{e}");
+        // `asor up --plain-tcp` / `--tls` on a parsed profile.
+        let mut p = Profile::parse(GOOD, "p").unwrap();
+        p.set_security(Security::PlainTcp).unwrap();
+        assert_eq!(p.service_mode, ServiceMode::Peer);
+        p.set_security(Security::Tls(TlsSource::Auto)).unwrap();
+        assert_eq!(p.service_mode, ServiceMode::Client);
+        let mut linked = Profile::parse(LINKED, "p").unwrap();
+        assert!(
+            linked
+                .set_security(Security::PlainTcp)
+                .unwrap_err()
+                .contains("loopback only")
+        );
+        // An external router: the services' file sets the mode.
+        let ext = Profile::parse(
+            r#"{name: "t", router: null, zenoh_config: "z.json5", services: [{name: "sim", bin: "asor-sim"}]}"#,
+            "p",
+        )
+        .unwrap();
+        assert_eq!(ext.service_mode, ServiceMode::Peer);
     }
 }

@@ -1,6 +1,7 @@
 //! Session settings: from flags, from a Zenoh JSON5 file, or both.
 
 use crate::RuntimeError;
+use crate::tls::{self, TlsFiles};
 use asor_proto::keys::Name;
 use std::path::PathBuf;
 
@@ -69,6 +70,20 @@ pub struct RuntimeConfig {
     /// addresses.
     #[arg(skip)]
     pub gossip: Option<bool>,
+    /// Certificates of this deployment (`asor certs init DIR`): with them,
+    /// every link is mutual TLS (`tcp/` endpoints become `tls/`, plain TCP
+    /// links are refused) and the session presents `DIR/{identity}.pem`.
+    #[arg(long, env = "ASOR_TLS_DIR")]
+    pub tls_dir: Option<PathBuf>,
+    /// The certificate to present (default: the node's service name;
+    /// `operator` for `asor task`, `asor down`, `asor status`).
+    #[arg(long)]
+    pub tls_identity: Option<String>,
+    /// A router's access control (Zenoh's `access_control` block, JSON;
+    /// [`crate::tls::acl_json`]). Not a flag: the launcher sets it on the
+    /// router it hosts.
+    #[arg(skip)]
+    pub acl: Option<String>,
 }
 
 impl RuntimeConfig {
@@ -82,6 +97,9 @@ impl RuntimeConfig {
             connect: Vec::new(),
             multicast_scouting: false,
             gossip: None,
+            tls_dir: None,
+            tls_identity: None,
+            acl: None,
         }
     }
 
@@ -90,7 +108,24 @@ impl RuntimeConfig {
         Ok(Name::new(&self.robot)?)
     }
 
-    /// The Zenoh config these settings describe.
+    /// The Zenoh config these settings describe, for a session presenting
+    /// the certificate of [`RuntimeConfig::tls_identity`] (without one, of
+    /// `service`).
+    pub fn to_zenoh_as(&self, service: &str) -> Result<zenoh::Config, RuntimeError> {
+        let mut c = self.to_zenoh()?;
+        if let Some(dir) = &self.tls_dir {
+            let who = self.tls_identity.as_deref().unwrap_or(service);
+            tls::apply(&mut c, &TlsFiles::find(dir, who)?, self.acl.as_deref())?;
+        } else if self.acl.is_some() {
+            return Err(RuntimeError::Config {
+                what: "access control".into(),
+                why: "it matches certificate names, so it needs --tls-dir".into(),
+            });
+        }
+        Ok(c)
+    }
+
+    /// The Zenoh config these settings describe, without TLS.
     pub fn to_zenoh(&self) -> Result<zenoh::Config, RuntimeError> {
         let from_file = self.zenoh_config.is_some();
         let mut c = match &self.zenoh_config {

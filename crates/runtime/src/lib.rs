@@ -21,6 +21,7 @@ pub mod episode;
 mod pubsub;
 mod shutdown;
 pub mod stage;
+pub mod tls;
 pub mod viz;
 
 #[cfg(test)]
@@ -67,6 +68,10 @@ pub(crate) fn zerr(e: zenoh::Error) -> RuntimeError {
     RuntimeError::Zenoh(e.to_string())
 }
 
+/// The health extra that says how long a service has been on its current
+/// event, in ms (0: idle).
+pub const BUSY_MS: &str = "busy_ms";
+
 /// Counters of one service, shared by all its publishers and subscribers.
 #[derive(Debug, Default)]
 pub struct Stats {
@@ -84,6 +89,10 @@ pub struct Stats {
     pub clamped: AtomicU64,
     /// Service-specific counters, reported in [`Health::extra`].
     extra: std::sync::Mutex<std::collections::BTreeMap<String, u64>>,
+    /// Since when the service has been on its current event (`None`:
+    /// waiting for one); reported as `busy_ms`, so the launcher tells a
+    /// hung stage from an idle one.
+    busy_since: std::sync::Mutex<Option<Instant>>,
 }
 
 impl Stats {
@@ -106,6 +115,19 @@ impl Stats {
             .lock()
             .unwrap_or_else(|p| p.into_inner())
             .insert(name.to_owned(), value);
+    }
+
+    /// Marks the start (`true`) or the end of work on one event.
+    pub fn set_busy(&self, busy: bool) {
+        *self.busy_since.lock().unwrap_or_else(|p| p.into_inner()) = busy.then(Instant::now);
+    }
+
+    /// How long the service has been on its current event (zero when idle).
+    pub fn busy_for(&self) -> Duration {
+        self.busy_since
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .map_or(Duration::ZERO, |t| t.elapsed())
     }
 
     /// Removes a service-specific counter (a condition that ended).
@@ -141,6 +163,9 @@ pub struct Node {
     robot: Name,
     service: Name,
     stats: Arc<Stats>,
+    /// This session is a router that enforces access control: its health
+    /// reports carry `acl_denied`.
+    enforces_acl: bool,
     started: Instant,
     _token: zenoh::liveliness::LivelinessToken,
 }
@@ -160,7 +185,9 @@ impl Node {
     pub async fn open(cfg: &RuntimeConfig, service: &str) -> Result<Node, RuntimeError> {
         let robot = cfg.robot()?;
         let service = Name::new(service)?;
-        let session = zenoh::open(cfg.to_zenoh()?).await.map_err(zerr)?;
+        let session = zenoh::open(cfg.to_zenoh_as(service.as_str())?)
+            .await
+            .map_err(zerr)?;
         let token = session
             .liveliness()
             .declare_token(keys::alive(&robot, &service))
@@ -176,6 +203,7 @@ impl Node {
             robot,
             service,
             stats,
+            enforces_acl: cfg.acl.is_some(),
             started: Instant::now(),
             _token: token,
         })
@@ -278,7 +306,11 @@ impl Node {
             in_hz: (c.received - last.0.received) as f32 / dt,
             out_hz: (c.published - last.0.published) as f32 / dt,
             counters: c,
-            extra: self.stats.extra(),
+            extra: {
+                let mut e = self.stats.extra();
+                e.push((BUSY_MS.to_owned(), self.stats.busy_for().as_millis() as u64));
+                e
+            },
         };
         *last = (c, now);
         h
@@ -303,6 +335,9 @@ impl Node {
                 tokio::select! {
                     _ = tick.tick() => {}
                     () = shutdown.wait() => break,
+                }
+                if node.enforces_acl {
+                    node.stats.set_extra("acl_denied", tls::acl_denied());
                 }
                 let h = node.health(seq, &mut last);
                 seq += 1;
@@ -331,12 +366,24 @@ pub fn init_tracing() {
     use tracing_subscriber::EnvFilter;
     static ONCE: std::sync::Once = std::sync::Once::new();
     ONCE.call_once(|| {
+        use tracing_subscriber::Layer;
+        use tracing_subscriber::layer::SubscriberExt;
+        use tracing_subscriber::util::SubscriberInitExt;
         let filter = EnvFilter::try_from_default_env()
             .unwrap_or_else(|_| EnvFilter::new("info,zenoh=warn,zenoh_transport=warn"));
+        // Zenoh reports each access-control refusal at trace level only:
+        // a second layer counts them ([`tls::acl_denied`]) whatever the
+        // printed levels are.
+        let denials = tracing_subscriber::filter::Targets::new()
+            .with_target(tls::ACL_TARGET, tracing::Level::TRACE);
         // Another subscriber (a test harness) may be set already: keep it.
-        tracing_subscriber::fmt()
-            .with_env_filter(filter)
-            .with_writer(std::io::stderr)
+        tracing_subscriber::registry()
+            .with(
+                tracing_subscriber::fmt::layer()
+                    .with_writer(std::io::stderr)
+                    .with_filter(filter),
+            )
+            .with(tls::DenialCounter.with_filter(denials))
             .try_init()
             .ok();
     });

@@ -376,6 +376,9 @@ pub async fn serve<S: Stage>(
             },
             () = wake_at(clock, wake) => Event::Wake,
         };
+        // Busy until the event's outputs are out: a stage stuck in its core
+        // or on a blocked publisher shows as busy in its health reports.
+        stats.set_busy(true);
         // A core may compute for a while (the networks): off the async worker.
         let done = tokio::task::block_in_place(|| {
             dispatch(&mut stage, &mut tracker, &viz, clock.now(), event)
@@ -388,6 +391,7 @@ pub async fn serve<S: Stage>(
         wake = next;
         emit(&stage, &mut ports, &viz, out).await;
         stage.report(&stats);
+        stats.set_busy(false);
         if wake == Wake::Now {
             // Work due at once (the simulator's steps between frames):
             // let the other tasks in first.

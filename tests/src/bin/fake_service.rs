@@ -1,7 +1,7 @@
 //! A stand-in pipeline service for the launcher's tests: takes the common
 //! flags every service takes, joins the bus under `--service`, reports
-//! health, logs one scalar to its `.rrd`, and can crash once, ignore
-//! SIGTERM, or play the simulator (answer each new task with a finished
+//! health, logs one scalar to its `.rrd`, and can crash once, hang once,
+//! ignore SIGTERM, or play the simulator (answer each new task with a finished
 //! episode and a few arm states with latencies).
 
 use asor_proto::keys;
@@ -30,6 +30,11 @@ struct Args {
     /// Answer tasks as the simulator would.
     #[arg(long)]
     sim: bool,
+    /// Hang this long after joining, the first time only (this marker file
+    /// remembers): stuck on one event as a stage whose core never returns
+    /// (busy in its health reports, token and reports alive).
+    #[arg(long, num_args = 2, value_names = ["SECONDS", "MARKER"])]
+    hang_once: Vec<String>,
     /// Simulator flags the launcher passes through (recorded in the log).
     #[arg(long)]
     clutter: Option<String>,
@@ -68,6 +73,15 @@ async fn main() -> anyhow::Result<()> {
         tokio::time::sleep(Duration::from_millis(300)).await;
         eprintln!("crashing on purpose");
         std::process::exit(3);
+    }
+    if let [after, marker] = &args.hang_once[..]
+        && !std::path::Path::new(marker).exists()
+    {
+        std::fs::write(marker, b"hung once")?;
+        tokio::time::sleep(Duration::from_secs_f64(after.parse()?)).await;
+        eprintln!("hanging on purpose");
+        node.stats().set_busy(true);
+        std::future::pending::<()>().await;
     }
     if args.sim {
         let tasks = node.subscriber(keys::TASK_SPEC).await?;

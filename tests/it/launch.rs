@@ -69,6 +69,24 @@ fn status_shows(robot: &str, router: &str, names: &[&str]) -> bool {
             .all(|n| t.lines().any(|l| l.starts_with(n) && l.contains(" yes ")))
 }
 
+/// `asor up PROFILE` on `router` into `run_dir`, without Rerun, its output piped.
+fn spawn_up(profile: &Path, router: &str, run_dir: &Path) -> std::process::Child {
+    asor(&[
+        "up",
+        profile.to_str().unwrap(),
+        "--router",
+        router,
+        "--run-dir",
+        run_dir.to_str().unwrap(),
+        "--rerun",
+        "off",
+    ])
+    .stdout(Stdio::piped())
+    .stderr(Stdio::piped())
+    .spawn()
+    .unwrap()
+}
+
 /// `asor down` of `robot` on `router`, waiting up to 30 s.
 fn down(robot: &str, router: &str) -> std::process::Output {
     run(
@@ -161,20 +179,7 @@ fn up_restarts_a_crash_and_stops_on_down() {
     let port = free_port();
     let router = format!("tcp/127.0.0.1:{port}");
     let robot = format!("it{}", std::process::id());
-    let child = asor(&[
-        "up",
-        profile.to_str().unwrap(),
-        "--router",
-        &router,
-        "--run-dir",
-        run_dir.to_str().unwrap(),
-        "--rerun",
-        "off",
-    ])
-    .stdout(Stdio::piped())
-    .stderr(Stdio::piped())
-    .spawn()
-    .unwrap();
+    let child = spawn_up(&profile, &router, &run_dir);
     let log = run_dir.join("logs/flaky.log");
     let restarted = eventually(Duration::from_secs(60), || {
         std::fs::read_to_string(&log).is_ok_and(|t| t.matches("=== asor up: start").count() >= 2)
@@ -222,20 +227,7 @@ fn a_hung_service_is_killed_and_restarted() {
     let run_dir = dir.join("run");
     let router = format!("tcp/127.0.0.1:{}", free_port());
     let robot = format!("it{}", std::process::id());
-    let child = asor(&[
-        "up",
-        profile.to_str().unwrap(),
-        "--router",
-        &router,
-        "--run-dir",
-        run_dir.to_str().unwrap(),
-        "--rerun",
-        "off",
-    ])
-    .stdout(Stdio::piped())
-    .stderr(Stdio::piped())
-    .spawn()
-    .unwrap();
+    let child = spawn_up(&profile, &router, &run_dir);
     let log = run_dir.join("logs/stuck.log");
     let restarted = eventually(Duration::from_secs(60), || {
         std::fs::read_to_string(&log).is_ok_and(|t| {
@@ -300,22 +292,7 @@ fn children_end_when_the_launcher_is_killed_and_a_fresh_up_starts() {
     let port = free_port();
     let router = format!("tcp/127.0.0.1:{port}");
     let robot = format!("it{}", std::process::id());
-    let up = |run_dir: &Path| {
-        asor(&[
-            "up",
-            profile.to_str().unwrap(),
-            "--router",
-            &router,
-            "--run-dir",
-            run_dir.to_str().unwrap(),
-            "--rerun",
-            "off",
-        ])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap()
-    };
+    let up = |run_dir: &Path| spawn_up(&profile, &router, run_dir);
     let both_alive = || status_shows(&robot, &router, &["one", "two"]);
     let mut first = up(&dir.join("run1"));
     let launcher = first.id();

@@ -172,14 +172,18 @@ fn every_method_builds_with_the_right_shapes() {
 fn gradients_reach_every_trainable_variable() {
     let dev = Device::Cpu;
     for m in Method::ALL {
-        // 64 attention cells: at 16 the near-binary mask can sit entirely in
-        // its flat (clipped or zero) region, where no gradient passes by design.
+        // The exact mask gradient is zero wherever every cell sits in its flat
+        // (closed or clipped) region, which an unseeded init reaches now and
+        // then (CI saw `tfa: att.fc_mix0.bias gradient norm 0`); the wiring is
+        // checked under the straight-through gradient, whose forward is the same.
         let mut cfg = ModelConfig::tiny(m);
         cfg.size = 64;
         let (vm, model) = checkpoint::trainable(&cfg, None, &dev).unwrap();
-        let l = model
-            .losses(&batch(&cfg, 2, 3), &LossOptions::default())
-            .unwrap();
+        let opts = LossOptions {
+            mask_grad: MaskGrad::StraightThrough,
+            ..LossOptions::default()
+        };
+        let l = model.losses(&batch(&cfg, 2, 3), &opts).unwrap();
         let g_net = l.net.backward().unwrap();
         let g_dis = l.dis.backward().unwrap();
         for (name, var) in trainable_vars(&vm, false) {

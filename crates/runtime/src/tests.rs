@@ -234,6 +234,56 @@ async fn latest_only_drops_stale_frames() {
     assert_eq!(stats.counters().received, 2);
 }
 
+/// Publishes up to `n` 192 KiB frames to a subscriber that never reads, for
+/// at most 8 s: how many puts returned, and the longest one.
+async fn puts_beside_a_stuck_reader(robot: &str, delivery: Delivery, n: u64) -> (u64, Duration) {
+    let (a, b) = pair(robot).await;
+    // Declared and never read: its queue fills, then zenoh's receive path
+    // for that session stops, and the link backs up to the publisher.
+    let stuck = b.subscriber(keys::CAMERA_FRAME).await.unwrap();
+    let p = a.publisher(keys::CAMERA_FRAME, delivery).await.unwrap();
+    wait_matched(&p).await;
+    let big = Frame {
+        width: 256,
+        height: 256,
+        rgb: vec![7; 256 * 256 * 3],
+        ..frame(0)
+    };
+    let mut done = 0;
+    let mut longest = Duration::ZERO;
+    let _ = tokio::time::timeout(Duration::from_secs(8), async {
+        for _ in 0..n {
+            let t = std::time::Instant::now();
+            p.put(&big).await.unwrap();
+            longest = longest.max(t.elapsed());
+            done += 1;
+        }
+    })
+    .await;
+    drop(stuck);
+    (done, longest)
+}
+
+/// `arm/state` is published with [`Delivery::Latest`] so that a peer that
+/// subscribes and never reads cannot stall the arm bridge's loop, whose ticks
+/// run the watchdog. Reliable (blocking) puts wait for the stuck queue, up to
+/// zenoh's `wait_before_close` (5 s) before it drops the link; `Latest` ones
+/// wait at most `wait_before_drop` (50 ms for a fragmented message).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_reader_that_never_reads_blocks_reliable_puts_but_not_latest_ones() {
+    let (done, longest) = puts_beside_a_stuck_reader("rt7", Delivery::Latest, 2_000).await;
+    assert_eq!(done, 2_000, "Latest puts blocked behind a stuck reader");
+    assert!(
+        longest < Duration::from_millis(500),
+        "a Latest put took {longest:?}"
+    );
+    let (_, longest) = puts_beside_a_stuck_reader("rt8", Delivery::Reliable, 2_000).await;
+    assert!(
+        longest > Duration::from_secs(1),
+        "reliable puts did not block ({longest:?} at most): the set-up does not congest the link"
+    );
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn health_liveliness_and_shutdown() {
     let (a, b) = pair("rt4").await;

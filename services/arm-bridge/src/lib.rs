@@ -286,7 +286,11 @@ impl Stage for ArmBridge {
             },
             None => Line::Port,
         };
-        let states = node.publisher(keys::ARM_STATE, Delivery::Reliable).await?;
+        // Dropped on congestion: a peer that subscribes and never reads must
+        // not stall this loop, whose ticks run the watchdog (a lost state
+        // costs the lockstep simulator one wait; runtime test
+        // `a_reader_that_never_reads_blocks_reliable_puts_but_not_latest_ones`).
+        let states = node.publisher(keys::ARM_STATE, Delivery::Latest).await?;
         let commands = node.subscriber(keys::MOTOR_COMMAND).await?;
         self.core.init().context("sending the init line")?;
         line.flush().await;

@@ -480,3 +480,126 @@ fn garbage_on_every_topic_is_dropped_and_counted() {
     });
     drop(up);
 }
+
+/// `GET /` of `port` on loopback: the status line and the body.
+fn http_get(port: u16) -> Option<String> {
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect(("127.0.0.1", port)).ok()?;
+    s.set_read_timeout(Some(Duration::from_secs(5))).ok()?;
+    write!(
+        s,
+        "GET / HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n"
+    )
+    .ok()?;
+    let mut body = String::new();
+    s.read_to_string(&mut body).ok()?;
+    Some(body)
+}
+
+/// `asor up --rerun web`: the launcher serves the Rerun web viewer (the
+/// wasm build inside the `rerun` crate) and the services stream to it. The
+/// page is served over HTTP; where Debian's `chromium` and Python's
+/// `websocket-client` are installed, a headless browser opens it while the
+/// pipeline runs, and the page must read the recording itself from the gRPC
+/// feed (≥ 100 kB, not only the viewer's files); its screenshot is kept in
+/// the run directory. Without a browser that part says so and is skipped.
+#[test]
+fn the_web_viewer_is_served_and_a_browser_reads_the_live_recording() {
+    let (web, grpc) = (free_port(), free_port());
+    let (web_s, grpc_s) = (web.to_string(), grpc.to_string());
+    let mut up = Up::start(
+        "pipeline-web",
+        &[
+            "--rerun",
+            "web",
+            "--rerun-web-port",
+            &web_s,
+            "--rerun-grpc-port",
+            &grpc_s,
+            "--episodes",
+            "2",
+            "--task",
+            "push the red bowl from left to right",
+            "--clutter",
+            "2-3",
+            "--max-seconds",
+            "12",
+        ],
+    );
+    let stdout = up.child.as_mut().unwrap().stdout.take().unwrap();
+    let stderr = up.child.as_mut().unwrap().stderr.take().unwrap();
+    std::thread::spawn(move || std::io::copy(&mut { stderr }, &mut std::io::sink()));
+    let lines = std::sync::Arc::new(std::sync::Mutex::new(Vec::<String>::new()));
+    let sink = lines.clone();
+    std::thread::spawn(move || {
+        use std::io::BufRead;
+        for l in std::io::BufReader::new(stdout)
+            .lines()
+            .map_while(Result::ok)
+        {
+            sink.lock().unwrap().push(l);
+        }
+    });
+    let printed = |what: &str| lines.lock().unwrap().iter().any(|l| l.contains(what));
+    let url =
+        format!("http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy");
+    assert!(
+        asor_tests::eventually(Duration::from_secs(60), || printed(&url)),
+        "the launcher did not print {url}: {:?}",
+        lines.lock().unwrap()
+    );
+    let page = http_get(web).unwrap_or_default();
+    assert!(
+        page.starts_with("HTTP/1.1 200") && page.contains("re_viewer"),
+        "the viewer page: {}",
+        &page[..page.len().min(300)]
+    );
+    assert!(
+        asor_tests::eventually(Duration::from_secs(120), || printed("services alive")),
+        "the services did not come up: {:?}",
+        lines.lock().unwrap()
+    );
+
+    let script = repo().join("tests/browser/live_view.py");
+    let have = |cmd: &str, arg: &str| {
+        std::process::Command::new(cmd)
+            .arg(arg)
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .status()
+            .is_ok_and(|s| s.success())
+    };
+    if !have("chromium", "--version") || !have("python3", "--version") {
+        eprintln!("SKIPPED the browser part: Debian's `chromium` is not installed");
+    } else if !std::process::Command::new("python3")
+        .args(["-c", "import websocket"])
+        .status()
+        .is_ok_and(|s| s.success())
+    {
+        eprintln!("SKIPPED the browser part: Python's `websocket-client` is not installed");
+    } else {
+        let shot = up.run_dir.join("web-viewer.png");
+        let out = asor_tests::run(
+            {
+                let mut c = std::process::Command::new("python3");
+                c.arg(&script).arg(&url).arg(&grpc_s).arg(&shot).arg("25");
+                c
+            },
+            Duration::from_secs(120),
+        );
+        let report = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            out.status.success(),
+            "the page did not read the recording: {report}\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        eprintln!("browser: {report}screenshot: {}", shot.display());
+    }
+    // The episodes end; the viewer stays up until a signal.
+    assert!(
+        asor_tests::eventually(Duration::from_secs(300), || printed("stays up")),
+        "{:?}",
+        lines.lock().unwrap()
+    );
+    assert!(http_get(web).is_some_and(|p| p.starts_with("HTTP/1.1 200")));
+}

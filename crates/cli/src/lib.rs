@@ -152,6 +152,32 @@ enum CertsCommand {
         #[arg(long = "host", value_name = "NAME[=ADDR,…]")]
         hosts: Vec<String>,
     },
+    /// Write a `zenohd` configuration for HOST's router (the systemd path,
+    /// where `zenohd` runs instead of the router `asor up` hosts): TLS only
+    /// with router-HOST's certificate, the access control of every host in
+    /// DIR, deny by default.
+    Zenohd {
+        /// The certificate directory (`asor certs init`).
+        dir: PathBuf,
+        /// The host whose router this is (its certificate: router-HOST).
+        #[arg(long)]
+        host: String,
+        /// The robot name.
+        #[arg(long, default_value = "al5d")]
+        robot: String,
+        /// Endpoints to listen on (comma separated; `tcp/` becomes `tls/`).
+        #[arg(long, value_delimiter = ',', default_value = "tcp/127.0.0.1:7447")]
+        listen: Vec<String>,
+        /// Another host's router to dial (comma separated).
+        #[arg(long, value_delimiter = ',')]
+        connect: Vec<String>,
+        /// Where DIR will sit on that host (default: DIR here, made absolute).
+        #[arg(long)]
+        certs_at: Option<PathBuf>,
+        /// The file to write (default: standard output).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Add one certificate (a new host's router: router-HOST) signed by DIR's CA.
     Add {
         /// The directory (holds ca.key).
@@ -276,6 +302,10 @@ struct TrainArgs {
     /// turned on at a --resume.
     #[arg(long)]
     att_rc_pairs: bool,
+    /// Factor on the rendered-pair term (1: the similarity weight); may
+    /// change on --resume.
+    #[arg(long)]
+    att_rc_weight: Option<f64>,
 }
 
 /// `asor eval`.
@@ -611,6 +641,25 @@ fn certs_cmd(c: CertsCommand) -> Result<()> {
                 certs::CA_KEY
             );
         }
+        CertsCommand::Zenohd {
+            dir,
+            host,
+            robot,
+            listen,
+            connect,
+            certs_at,
+            out,
+        } => {
+            let robot = asor_proto::keys::Name::new(&robot).context("--robot")?;
+            let text = certs::zenohd(&dir, &host, &robot, &listen, &connect, certs_at.as_deref())?;
+            match out {
+                Some(p) => {
+                    std::fs::write(&p, text).with_context(|| format!("writing {}", p.display()))?;
+                    println!("wrote {}: run `zenohd -c {}`", p.display(), p.display());
+                }
+                None => print!("{text}"),
+            }
+        }
         CertsCommand::Add {
             dir,
             identity,
@@ -666,6 +715,7 @@ fn train_cmd(a: TrainArgs) -> Result<()> {
             p.att_interleave = a.att_interleave.unwrap_or(0);
             p.att_interleave_every = a.att_interleave_every.unwrap_or(1).max(1);
             p.att_rc_pairs = a.att_rc_pairs;
+            p.att_rc_scale = a.att_rc_weight.unwrap_or(1.0);
             Some(p)
         }
         // A resume without --data keeps the run's settings; only the step
@@ -676,10 +726,14 @@ fn train_cmd(a: TrainArgs) -> Result<()> {
                 || a.att_pretrain > 0
                 || a.att_interleave.is_some()
                 || a.att_interleave_every.is_some()
-                || a.att_rc_pairs) =>
+                || a.att_rc_pairs
+                || a.att_rc_weight.is_some()) =>
         {
             let mut p = train::stored_plan(&a.out)?;
             p.att_rc_pairs |= a.att_rc_pairs;
+            if let Some(w) = a.att_rc_weight {
+                p.att_rc_scale = w;
+            }
             if let Some(k) = a.att_interleave {
                 p.att_interleave = k;
             }

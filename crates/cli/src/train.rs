@@ -118,6 +118,10 @@ pub struct TrainPlan {
     /// [`LossOptions::att_rc_pairs`]); may be turned on at a resume.
     #[serde(default)]
     pub att_rc_pairs: bool,
+    /// Factor on the rendered-pair term ([`LossOptions::att_rc_scale`]);
+    /// may change at a resume.
+    #[serde(default = "one")]
+    pub att_rc_scale: f64,
 }
 
 fn one_u64() -> u64 {
@@ -151,6 +155,7 @@ impl TrainPlan {
             att_clutter_negatives: self.att_clutter_negatives,
             att_classify_masked: self.att_classify_masked,
             att_rc_pairs: self.att_rc_pairs,
+            att_rc_scale: self.att_rc_scale,
         }
     }
 }
@@ -511,6 +516,7 @@ pub fn train(
             same.att_interleave = st.plan.att_interleave;
             same.att_interleave_every = st.plan.att_interleave_every;
             same.att_rc_pairs = st.plan.att_rc_pairs;
+            same.att_rc_scale = st.plan.att_rc_scale;
             // The attention-only steps may grow while no joint step has run.
             if st.step == 0 && p.att_pretrain >= st.att_step {
                 same.att_pretrain = st.plan.att_pretrain;
@@ -550,6 +556,7 @@ pub fn train(
             st.plan.att_interleave = p.att_interleave;
             st.plan.att_interleave_every = p.att_interleave_every;
             st.plan.att_rc_pairs = p.att_rc_pairs;
+            st.plan.att_rc_scale = p.att_rc_scale;
         }
         st.command_lines.push(command_line.to_string());
         (st, Some(ck.clone()))
@@ -1176,5 +1183,6 @@ pub fn default_plan(method: Method, preset: &str, data: &Path) -> Result<TrainPl
         att_interleave: 0,
         att_interleave_every: 1,
         att_rc_pairs: false,
+        att_rc_scale: 1.0,
     })
 }

@@ -222,6 +222,41 @@ fn issue(dir: &Path, ca_key: &KeyPair, name: &str, sans: &[String]) -> Result<()
     write(&k, &key.serialize_pem(), true)
 }
 
+/// A `zenohd` configuration for the router of `host` (robot `robot`), for
+/// the systemd path where `zenohd` runs instead of the router `asor up`
+/// hosts: TLS only with `router-{host}`'s certificate, the grants of every
+/// router certificate in `dir` (deny by default), listening on `listen` and
+/// dialling `connect`. `certs_at` is where the directory will sit on that
+/// host (default: `dir` as given, made absolute).
+pub fn zenohd(
+    dir: &Path,
+    host: &str,
+    robot: &Name,
+    listen: &[String],
+    connect: &[String],
+    certs_at: Option<&Path>,
+) -> Result<String, CertError> {
+    let identity = format!("{ROUTER_PREFIX}{host}");
+    asor_runtime::tls::TlsFiles::find(dir, &identity).map_err(|e| CertError::Bad(e.to_string()))?;
+    let at = match certs_at {
+        Some(p) => p.to_path_buf(),
+        None => std::path::absolute(dir).map_err(io(dir))?,
+    };
+    let files = asor_runtime::tls::TlsFiles {
+        ca: at.join(asor_runtime::tls::CA_FILE),
+        cert: at.join(format!("{identity}.pem")),
+        key: at.join(format!("{identity}.key")),
+    };
+    let acl = asor_runtime::tls::acl_json(robot, &router_hosts(dir)?);
+    let header = format!(
+        "Written by `asor certs zenohd` for host {host}, robot {robot}: run `zenohd -c THIS_FILE`.\n\
+         TLS only (certificate {identity}, CA in {}), access control deny by default.",
+        at.display()
+    );
+    asor_runtime::tls::zenohd_config(&files, listen, connect, &acl, &header)
+        .map_err(|e| CertError::Bad(e.to_string()))
+}
+
 /// The hosts whose router certificates `dir` holds (`router-{host}.pem`).
 pub fn router_hosts(dir: &Path) -> Result<Vec<String>, CertError> {
     let mut out = Vec::new();
@@ -286,6 +321,62 @@ mod tests {
                 .contains("already exists")
         );
         assert!(add(&d, "bad/name", &[]).is_err());
+        let _ = std::fs::remove_dir_all(&d);
+    }
+
+    /// The file `asor certs zenohd` writes starts a real Zenoh router (what
+    /// `zenohd -c FILE` does with the same library), and a service with a
+    /// certificate of the deployment's CA joins it over TLS.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_router_runs_from_the_zenohd_config_and_a_service_joins_it_over_tls() {
+        let d = tmp("zenohd");
+        init(&d, &[Host::parse("robot").unwrap()]).unwrap();
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
+        let ep = format!("tcp/127.0.0.1:{port}");
+        let robot = Name::new("al5d").unwrap();
+        let text = zenohd(&d, "robot", &robot, std::slice::from_ref(&ep), &[], None).unwrap();
+        assert!(text.contains("router-robot.pem") && text.contains("\"deny\""));
+        assert!(
+            zenohd(&d, "nohost", &robot, std::slice::from_ref(&ep), &[], None)
+                .unwrap_err()
+                .to_string()
+                .contains("router-nohost"),
+        );
+        let router = zenoh::open(zenoh::Config::from_json5(&text).unwrap())
+            .await
+            .unwrap();
+        let motor = asor_runtime::RuntimeConfig {
+            connect: vec![ep],
+            tls_dir: Some(d.clone()),
+            ..asor_runtime::RuntimeConfig::loopback("al5d")
+        };
+        let node = tokio::time::timeout(
+            std::time::Duration::from_secs(10),
+            asor_runtime::Node::open(&motor, "motor"),
+        )
+        .await
+        .expect("joining within 10 s")
+        .unwrap();
+        let router_zid = router.info().zid().await;
+        tokio::time::timeout(std::time::Duration::from_secs(10), async {
+            while !node
+                .session()
+                .info()
+                .routers_zid()
+                .await
+                .any(|z| z == router_zid)
+            {
+                tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+            }
+        })
+        .await
+        .expect("the service sees the router over TLS within 10 s");
+        let _ = node.close().await;
+        let _ = router.close().await;
         let _ = std::fs::remove_dir_all(&d);
     }
 

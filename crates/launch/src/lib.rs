@@ -23,7 +23,7 @@ use anyhow::{Context, Result, bail};
 use asor_proto::acl;
 use asor_proto::keys::{self, Name};
 use asor_proto::{Header, TaskMsg, TaskSpec};
-use asor_runtime::{Delivery, Mode, Node, RuntimeConfig, Shutdown, VizTarget};
+use asor_runtime::{Delivery, Mode, Node, RuntimeConfig, Shutdown, VizTarget, WebArgs, WebViewer};
 use children::{ChildHandle, Exited};
 use clap::ValueEnum;
 use profile::{CommonFlags, Profile, ServiceSpec};
@@ -68,9 +68,13 @@ pub struct UpArgs {
     /// router may drive the arm. Loopback endpoints only.
     #[arg(long)]
     pub plain_tcp: bool,
-    /// Where the services' Rerun logs go.
+    /// Where the services' Rerun logs go; `web`: the launcher serves the
+    /// Rerun web viewer and every service streams to it live.
     #[arg(long, value_enum, default_value = "save")]
     pub rerun: VizTarget,
+    /// Where `--rerun web` serves.
+    #[command(flatten)]
+    pub web: WebArgs,
     /// Log images only for every n-th frame.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
     pub image_every: u64,
@@ -194,6 +198,13 @@ pub struct DemoArgs {
     /// The profile.
     #[arg(long, default_value = "deploy/profiles/single-host.json5")]
     pub profile: PathBuf,
+    /// Where the log goes: `save` (one merged `.rrd`), or `web` (watch it
+    /// live in a browser; the viewer stays up after the episodes until Ctrl-C).
+    #[arg(long, value_enum, default_value = "save")]
+    pub rerun: VizTarget,
+    /// Where `--rerun web` serves.
+    #[command(flatten)]
+    pub web: WebArgs,
 }
 
 fn runtime() -> Result<tokio::runtime::Runtime> {
@@ -242,7 +253,8 @@ pub fn demo_cmd(a: DemoArgs) -> Result<()> {
         router_connect: None,
         tls: None,
         plain_tcp: false,
-        rerun: VizTarget::Save,
+        rerun: a.rerun,
+        web: a.web,
         image_every: 1,
         set: Vec::new(),
         episodes: Some(a.episodes),
@@ -384,9 +396,24 @@ pub async fn up(args: UpArgs, mut shutdown: Shutdown) -> Result<Option<PathBuf>>
     let logs = run_dir.join("logs");
     std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
     let recording_id = format!("{}-{}", profile.name, unix_ms());
-    let rerun = VizTarget::to_possible_value(&args.rerun)
-        .map(|v| v.get_name().to_owned())
-        .unwrap_or_else(|| "save".into());
+    // Under `--rerun web` the launcher serves the viewer and the services
+    // stream to it (kept alive to the end of `up`).
+    let web = if args.rerun == VizTarget::Web {
+        let w = WebViewer::serve(&args.web, &recording_id, &recording_id)?;
+        println!("Rerun web viewer: {}", w.url);
+        Some(w)
+    } else {
+        None
+    };
+    let (rerun, rerun_url) = match &web {
+        Some(_) => ("connect".to_owned(), Some(args.web.grpc_url())),
+        None => (
+            VizTarget::to_possible_value(&args.rerun)
+                .map(|v| v.get_name().to_owned())
+                .unwrap_or_else(|| "save".into()),
+            None,
+        ),
+    };
 
     let tls_dir = tls_dir(&profile, run_dir)?;
     // The launcher's own node: the router itself, or a peer of an external one.
@@ -489,6 +516,7 @@ pub async fn up(args: UpArgs, mut shutdown: Shutdown) -> Result<Option<PathBuf>>
         run_dir: run_dir.clone(),
         recording_id: recording_id.clone(),
         rerun: rerun.clone(),
+        rerun_url,
         image_every: args.image_every,
     };
     let mut children: Vec<Child<'_>> = profile
@@ -569,6 +597,13 @@ pub async fn up(args: UpArgs, mut shutdown: Shutdown) -> Result<Option<PathBuf>>
         None
     };
     println!("stopped ({:?})", outcome.why);
+    if let Some(w) = &web
+        && !matches!(outcome.why, Stopped::Signal)
+    {
+        println!("the Rerun web viewer stays up at {} until Ctrl-C", w.url);
+        shutdown.wait().await;
+    }
+    drop(web);
     Ok(rrd)
 }
 

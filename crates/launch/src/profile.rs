@@ -619,6 +619,8 @@ pub struct CommonFlags {
     pub recording_id: String,
     /// `save`, `spawn`, `connect` or `off`.
     pub rerun: String,
+    /// The viewer's gRPC address under `connect`, when the launcher knows it.
+    pub rerun_url: Option<String>,
     /// Images every n-th frame.
     pub image_every: u64,
 }
@@ -648,6 +650,10 @@ pub fn child_args(common: &CommonFlags, service: &ServiceSpec) -> Vec<String> {
         "--image-every".to_owned(),
         common.image_every.to_string(),
     ]);
+    if let Some(u) = &common.rerun_url {
+        a.push("--rerun-url".into());
+        a.push(u.clone());
+    }
     a.extend(service.args.iter().cloned());
     a
 }
@@ -797,6 +803,7 @@ mod tests {
             run_dir: "runs/x".into(),
             recording_id: "rec".into(),
             rerun: "save".into(),
+            rerun_url: None,
             image_every: 3,
         };
         assert_eq!(

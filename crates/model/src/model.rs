@@ -245,6 +245,9 @@ pub struct LossOptions {
     /// rendered objects (shadows, occlusion, lighting) otherwise move it.
     #[serde(default)]
     pub att_rc_pairs: bool,
+    /// Factor on the rendered-pair term (1: the similarity weight, 10).
+    #[serde(default = "one")]
+    pub att_rc_scale: f64,
 }
 
 impl Default for LossOptions {
@@ -260,6 +263,7 @@ impl Default for LossOptions {
             att_clutter_negatives: false,
             att_classify_masked: false,
             att_rc_pairs: false,
+            att_rc_scale: 1.0,
         }
     }
 }
@@ -796,12 +800,15 @@ impl AttentionTerms {
         Ok(())
     }
 
-    /// `cls + mask_terms · (2 · l1_scale · l1 + 10 · (sim + rc_pairs))`.
+    /// `cls + mask_terms · (2 · l1_scale · l1 + 10 · (sim + rc_scale · rc_pairs))`.
     fn weighted(&self, opts: &LossOptions) -> Result<Tensor> {
         let mut t = ((&self.l1 * (weights::ATT_L1 * opts.att_l1_scale * opts.mask_terms))?
             + (&self.cls * weights::ATT_CLASS)?)?;
-        for sim in self.sim.iter().chain(&self.rc_pairs) {
+        if let Some(sim) = &self.sim {
             t = (t + (sim * (weights::ATT_SIMILARITY * opts.mask_terms))?)?;
+        }
+        if let Some(rc) = &self.rc_pairs {
+            t = (t + (rc * (weights::ATT_SIMILARITY * opts.att_rc_scale * opts.mask_terms))?)?;
         }
         Ok(t)
     }

@@ -545,6 +545,7 @@ fn the_attention_losses_are_the_joint_losses_attention_terms_and_train_only_it()
         att_clutter_negatives: false,
         att_classify_masked: false,
         att_rc_pairs: false,
+        att_rc_scale: 1.0,
     };
     let joint = model.losses(&b, &o).unwrap().scalars().unwrap();
     let alone = model.attention_losses(&b, &o).unwrap().unwrap();
@@ -724,6 +725,31 @@ fn rendered_pairs_add_a_similarity_term_that_trains_the_attention() {
             .sum::<f32>();
         assert!(moved > 0.0, "joint {joint}: no gradient into the attention");
     }
+    // The scale weighs the term alone: the attention loss moves by
+    // 10 · (scale − 1) · rc, the same term either way.
+    let at = |o: &LossOptions| {
+        let l = model.attention_losses(&b, o).unwrap().unwrap();
+        let v: f32 = l.net.to_scalar().unwrap();
+        (
+            f64::from(v),
+            get(&l.scalars().unwrap(), "att_rc_pairs").unwrap(),
+        )
+    };
+    let (full, rc1) = at(&with);
+    let (third, rc3) = at(&LossOptions {
+        att_rc_scale: 0.3,
+        ..with
+    });
+    assert!(
+        (rc1 - rc3).abs() <= 1e-6 * rc1.abs().max(1.0),
+        "{rc1} vs {rc3}"
+    );
+    let want = 10.0 * (0.3 - 1.0) * rc1;
+    assert!(
+        ((third - full) - want).abs() <= 1e-3 * want.abs().max(1e-3),
+        "scale 0.3 moved the loss by {} (want {want})",
+        third - full
+    );
     // A twin that is its O_RC frame gives the same masked frame: zero.
     let rc = b
         .images

@@ -34,7 +34,7 @@ pub use episode::{TaskChange, TaskTracker};
 pub use pubsub::{Delivery, Latest, Publisher, RawPublisher, RawSink, RawSubscriber, Subscriber};
 pub use shutdown::{PARENT_PIPE_ENV, Shutdown, ShutdownTrigger, shutdown, shutdown_on_signal};
 pub use stage::{Dropped, Pipe, Ports, ServeArgs, Stage, Wake, main, serve};
-pub use viz::{Viz, VizArgs, VizTarget};
+pub use viz::{Viz, VizArgs, VizTarget, WebArgs, WebViewer};
 
 use asor_proto::keys::{self, Key, Name, NameError, Topic};
 use asor_proto::{Counters, Header, Health, Message};

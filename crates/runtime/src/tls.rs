@@ -174,6 +174,59 @@ pub fn acl_json(robot: &Name, routers: &[String]) -> String {
     .to_string()
 }
 
+/// A `zenohd` configuration (JSON5) for a host's router: mode router on
+/// `listen`, dialling `connect` (another host's router), multicast scouting
+/// off, TLS only with `files` (the host's `router-{host}` identity), the
+/// same message-size bound as every session of the workspace, and the
+/// access control `acl` ([`acl_json`]). What `asor up` sets on the router
+/// it hosts, for the systemd path where `zenohd` runs instead.
+pub fn zenohd_config(
+    files: &TlsFiles,
+    listen: &[String],
+    connect: &[String],
+    acl: &str,
+    header: &str,
+) -> Result<String, RuntimeError> {
+    let acl: Value = serde_json::from_str(acl).map_err(|e| RuntimeError::Config {
+        what: "access control".into(),
+        why: e.to_string(),
+    })?;
+    let tls = |eps: &[String]| to_tls(json!(eps));
+    let p = |p: &Path| p.display().to_string();
+    let c = json!({
+        "mode": "router",
+        "listen": { "endpoints": tls(listen) },
+        "connect": { "endpoints": tls(connect) },
+        "scouting": { "multicast": { "enabled": false } },
+        "transport": { "link": {
+            "protocols": ["tls"],
+            "tls": {
+                "root_ca_certificate": p(&files.ca),
+                "enable_mtls": true,
+                "listen_certificate": p(&files.cert),
+                "listen_private_key": p(&files.key),
+                "connect_certificate": p(&files.cert),
+                "connect_private_key": p(&files.key),
+            },
+            "rx": { "max_message_size": crate::config::MAX_ZENOH_MESSAGE },
+        }},
+        "access_control": acl,
+    });
+    let body = serde_json::to_string_pretty(&c).map_err(|e| RuntimeError::Config {
+        what: "zenohd config".into(),
+        why: e.to_string(),
+    })?;
+    let mut out = String::new();
+    for line in header.lines() {
+        out.push_str("// ");
+        out.push_str(line);
+        out.push('\n');
+    }
+    out.push_str(&body);
+    out.push('\n');
+    Ok(out)
+}
+
 static DENIED: AtomicU64 = AtomicU64::new(0);
 
 /// Messages this process's router refused by its access control so far
@@ -255,6 +308,44 @@ mod tests {
         tracing::trace!(target: ACL_TARGET, "{} is authorized to {} on {}", "motor", "Put", "k");
         tracing::trace!(target: "elsewhere", "x is unauthorized to y");
         assert_eq!(acl_denied() - before, 2);
+    }
+
+    #[test]
+    fn a_zenohd_config_is_tls_only_with_the_acl_and_zenoh_reads_it() {
+        let f = TlsFiles {
+            ca: "/etc/asor/certs/ca.pem".into(),
+            cert: "/etc/asor/certs/router-robot.pem".into(),
+            key: "/etc/asor/certs/router-robot.key".into(),
+        };
+        let acl = acl_json(&Name::new("al5d").unwrap(), &["compute".into()]);
+        let text = zenohd_config(
+            &f,
+            &["tcp/0.0.0.0:7447".into()],
+            &[],
+            &acl,
+            "written by a test\nsecond line",
+        )
+        .unwrap();
+        assert!(text.starts_with("// written by a test\n// second line\n"));
+        let c = zenoh::Config::from_json5(&text).unwrap();
+        let get = |k: &str| c.get_json(k).unwrap();
+        assert_eq!(get("mode"), "\"router\"");
+        let listen: Value = serde_json::from_str(&get("listen/endpoints")).unwrap();
+        let listen = listen.get("router").unwrap_or(&listen).clone();
+        assert_eq!(listen, json!(["tls/0.0.0.0:7447"]));
+        assert_eq!(get("transport/link/protocols"), r#"["tls"]"#);
+        assert_eq!(get("transport/link/tls/enable_mtls"), "true");
+        assert_eq!(
+            get("transport/link/tls/root_ca_certificate"),
+            "\"/etc/asor/certs/ca.pem\""
+        );
+        assert_eq!(
+            get("transport/link/rx/max_message_size"),
+            crate::config::MAX_ZENOH_MESSAGE.to_string()
+        );
+        assert_eq!(get("scouting/multicast/enabled"), "false");
+        assert_eq!(get("access_control/enabled"), "true");
+        assert_eq!(get("access_control/default_permission"), "\"deny\"");
     }
 
     #[test]

@@ -30,8 +30,180 @@ pub enum VizTarget {
     Spawn,
     /// Stream to a running viewer at `--rerun-url`.
     Connect,
+    /// Serve the Rerun web viewer (shipped inside the `rerun` crate) and its
+    /// gRPC feed from this process, at `--rerun-bind` / `--rerun-web-port` /
+    /// `--rerun-grpc-port`; open the printed URL in a browser.
+    Web,
     /// No logging.
     Off,
+}
+
+/// Where `--rerun web` serves the viewer and the log feed.
+#[derive(Debug, Clone, PartialEq, Eq, clap::Args)]
+pub struct WebArgs {
+    /// Address the web viewer and its gRPC feed bind to under `--rerun web`:
+    /// loopback by default, `0.0.0.0` to watch from another machine.
+    #[arg(long, default_value = "127.0.0.1")]
+    pub rerun_bind: String,
+    /// HTTP port of the web viewer under `--rerun web`.
+    #[arg(long, default_value_t = 9090)]
+    pub rerun_web_port: u16,
+    /// gRPC port the web viewer reads the log from under `--rerun web`.
+    #[arg(long, default_value_t = 9876)]
+    pub rerun_grpc_port: u16,
+}
+
+impl Default for WebArgs {
+    fn default() -> Self {
+        WebArgs {
+            rerun_bind: "127.0.0.1".into(),
+            rerun_web_port: 9090,
+            rerun_grpc_port: 9876,
+        }
+    }
+}
+
+impl WebArgs {
+    /// The host a browser or a service dials: the bind address, or loopback
+    /// for an unspecified one (`0.0.0.0`, `::`).
+    fn dial_host(&self) -> String {
+        match self.rerun_bind.parse::<std::net::IpAddr>() {
+            Ok(ip) if ip.is_unspecified() => "127.0.0.1".into(),
+            Ok(std::net::IpAddr::V6(ip)) => format!("[{ip}]"),
+            _ => self.rerun_bind.clone(),
+        }
+    }
+
+    /// The gRPC address other processes stream to (`--rerun connect --rerun-url …`).
+    pub fn grpc_url(&self) -> String {
+        format!(
+            "rerun+http://{}:{}/proxy",
+            self.dial_host(),
+            self.rerun_grpc_port
+        )
+    }
+
+    /// The host a browser on another machine reaches: the bind address, or
+    /// this machine's name when bound to every interface.
+    fn public_host(&self) -> String {
+        match self.rerun_bind.parse::<std::net::IpAddr>() {
+            Ok(ip) if ip.is_unspecified() => std::fs::read_to_string("/proc/sys/kernel/hostname")
+                .ok()
+                .map(|h| h.trim().to_owned())
+                .filter(|h| !h.is_empty())
+                .unwrap_or_else(|| "localhost".into()),
+            _ => self.dial_host(),
+        }
+    }
+
+    /// The page to open: the web viewer, told where the log feed is (both
+    /// at the address a browser reaches, [`WebArgs::public_host`]).
+    pub fn viewer_url(&self) -> String {
+        let host = self.public_host();
+        let feed = format!("rerun+http://{host}:{}/proxy", self.rerun_grpc_port);
+        format!(
+            "http://{host}:{}/?url={}",
+            self.rerun_web_port,
+            percent_encode(&feed)
+        )
+    }
+
+    /// The server's settings: history bounded to a quarter of the memory
+    /// (the oldest data goes first), and, when bound beyond loopback, pages
+    /// of this viewer on any host allowed to read the feed.
+    fn server_options(&self) -> rerun::ServerOptions {
+        let mut o = rerun::ServerOptions {
+            memory_limit: rerun::MemoryLimit::from_fraction_of_total(0.25),
+            ..Default::default()
+        };
+        let loopback = self
+            .rerun_bind
+            .parse::<std::net::IpAddr>()
+            .is_ok_and(|ip| ip.is_loopback());
+        if !loopback {
+            o.cors_allowed_origins
+                .push(format!("http://*:{}", self.rerun_web_port));
+        }
+        o
+    }
+}
+
+/// Percent-encodes what is not unreserved in a URL query value (RFC 3986).
+fn percent_encode(s: &str) -> String {
+    let mut out = String::with_capacity(s.len() * 3);
+    for b in s.bytes() {
+        if b.is_ascii_alphanumeric() || matches!(b, b'-' | b'_' | b'.' | b'~') {
+            out.push(b as char);
+        } else {
+            out.push_str(&format!("%{b:02X}"));
+        }
+    }
+    out
+}
+
+/// The web viewer and its gRPC feed, served while this value lives; other
+/// processes stream to [`WebArgs::grpc_url`].
+pub struct WebViewer {
+    rec: RecordingStream,
+    /// The page to open.
+    pub url: String,
+}
+
+impl std::fmt::Debug for WebViewer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("WebViewer").field("url", &self.url).finish()
+    }
+}
+
+impl WebViewer {
+    /// Starts serving; fails when a port is taken.
+    pub fn serve(web: &WebArgs, recording_id: &str, name: &str) -> Result<WebViewer, RuntimeError> {
+        // Active, not only the default: the feed's first message, so a page
+        // opened at any time shows the shipped layout, not a heuristic one.
+        let rec = builder(recording_id, name)
+            .with_blueprint(blueprint())
+            .buffered()
+            .map_err(|e| viz_err("opening the web viewer's stream", e))?;
+        let sink = rerun::web_viewer::new_sink(
+            false,
+            &web.rerun_bind,
+            web.rerun_web_port.into(),
+            None,
+            web.rerun_grpc_port,
+            web.server_options(),
+        )
+        .map_err(|e| {
+            viz_err(
+                &format!(
+                    "serving the web viewer on {}:{} (gRPC {})",
+                    web.rerun_bind, web.rerun_web_port, web.rerun_grpc_port
+                ),
+                e,
+            )
+        })?;
+        rec.set_sink(sink);
+        Ok(WebViewer {
+            rec,
+            url: web.viewer_url(),
+        })
+    }
+
+    /// The stream the server itself logs on.
+    pub fn recording(&self) -> &RecordingStream {
+        &self.rec
+    }
+}
+
+/// The builder of every stream of one run: one application, one recording
+/// id, a name the viewer lists, and the shipped layout as the default.
+fn builder(recording_id: &str, name: &str) -> rerun::RecordingStreamBuilder {
+    rerun::RecordingStreamBuilder::new(APP_ID)
+        .recording_id(recording_id.to_owned())
+        .recording_name(name.to_owned())
+        // An explicit id turns the properties (the name) off; every process
+        // sends the same ones.
+        .send_properties(true)
+        .with_default_blueprint(blueprint())
 }
 
 /// Rerun flags every service takes.
@@ -43,6 +215,12 @@ pub struct VizArgs {
     /// The viewer's gRPC address for `--rerun connect`.
     #[arg(long, default_value = "rerun+http://127.0.0.1:9876/proxy")]
     pub rerun_url: String,
+    /// Where `--rerun web` serves.
+    #[command(flatten)]
+    pub web: WebArgs,
+    /// The recording's name in the viewer (default: the recording id).
+    #[arg(long)]
+    pub recording_name: Option<String>,
     /// The run directory: `--rerun save` writes `{run_dir}/{service}.rrd`.
     #[arg(long, default_value = "runs/latest")]
     pub run_dir: PathBuf,
@@ -60,6 +238,8 @@ impl Default for VizArgs {
         VizArgs {
             rerun: VizTarget::Save,
             rerun_url: "rerun+http://127.0.0.1:9876/proxy".into(),
+            web: WebArgs::default(),
+            recording_name: None,
             run_dir: PathBuf::from("runs/latest"),
             recording_id: "asor".into(),
             image_every: 1,
@@ -101,9 +281,11 @@ impl Viz {
     /// Opens the stream of `service` as `args` say. The layout
     /// ([`blueprint`]) is sent as the default.
     pub fn open(args: &VizArgs, service: &str) -> Result<Viz, RuntimeError> {
-        let builder = rerun::RecordingStreamBuilder::new(APP_ID)
-            .recording_id(args.recording_id.clone())
-            .with_default_blueprint(blueprint());
+        let name = args
+            .recording_name
+            .clone()
+            .unwrap_or_else(|| args.recording_id.clone());
+        let builder = builder(&args.recording_id, &name);
         let rec = match args.rerun {
             VizTarget::Off => None,
             VizTarget::Save => {
@@ -128,6 +310,11 @@ impl Viz {
                     .connect_grpc_opts(args.rerun_url.clone())
                     .map_err(|e| viz_err(&format!("connecting to {}", args.rerun_url), e))?,
             ),
+            VizTarget::Web => {
+                let w = WebViewer::serve(&args.web, &args.recording_id, &name)?;
+                tracing::info!(url = %w.url, "Rerun web viewer");
+                Some(w.rec)
+            }
         };
         Ok(Viz {
             rec,
@@ -297,4 +484,52 @@ pub fn blueprint() -> rerun::blueprint::Blueprint {
 /// Whether `path` looks like a recording this module writes.
 pub fn is_rrd(path: &Path) -> bool {
     path.extension().is_some_and(|e| e == "rrd")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_web_viewer_url_carries_the_encoded_feed_address() {
+        let w = WebArgs::default();
+        assert_eq!(w.grpc_url(), "rerun+http://127.0.0.1:9876/proxy");
+        assert_eq!(
+            w.viewer_url(),
+            "http://127.0.0.1:9090/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A9876%2Fproxy"
+        );
+        assert!(w.server_options().cors_allowed_origins.is_empty());
+        let any = WebArgs {
+            rerun_bind: "0.0.0.0".into(),
+            rerun_web_port: 9100,
+            rerun_grpc_port: 9200,
+        };
+        // Services on this host dial loopback; other hosts' pages may read.
+        assert_eq!(any.grpc_url(), "rerun+http://127.0.0.1:9200/proxy");
+        assert_eq!(any.server_options().cors_allowed_origins, ["http://*:9100"]);
+        let lan = WebArgs {
+            rerun_bind: "10.0.0.2".into(),
+            ..WebArgs::default()
+        };
+        assert!(
+            lan.viewer_url()
+                .starts_with("http://10.0.0.2:9090/?url=rerun%2Bhttp%3A%2F%2F10.0.0.2%3A9876")
+        );
+    }
+
+    #[test]
+    fn a_taken_port_is_a_clear_error() {
+        let taken = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        let port = taken.local_addr().unwrap().port();
+        let free = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        let grpc = free.local_addr().unwrap().port();
+        drop(free);
+        let w = WebArgs {
+            rerun_web_port: port,
+            rerun_grpc_port: grpc,
+            ..WebArgs::default()
+        };
+        let e = WebViewer::serve(&w, "t", "t").unwrap_err().to_string();
+        assert!(e.contains(&format!("127.0.0.1:{port}")), "{e}");
+    }
 }

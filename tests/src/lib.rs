@@ -27,6 +27,24 @@ pub fn build_bins() -> PathBuf {
         let dir = profile_dir();
         let mut cmd = Command::new(env!("CARGO"));
         cmd.args(["build", "--workspace", "--bins"]);
+        // What `cargo test` sets for this test binary must not reach the
+        // build: build scripts that read e.g. CARGO_MANIFEST_DIR would see
+        // it change and rebuild (ring, then zenoh, rerun and everything
+        // above: minutes, and again at the next plain `cargo build`).
+        for (k, _) in std::env::vars_os() {
+            let k = k.to_string_lossy();
+            let set_by_cargo_test = k == "LD_LIBRARY_PATH"
+                || k == "CARGO_MANIFEST_DIR"
+                || k == "CARGO_MANIFEST_PATH"
+                || k == "CARGO_CRATE_NAME"
+                || k == "CARGO_PRIMARY_PACKAGE"
+                || k == "CARGO_TARGET_TMPDIR"
+                || k.starts_with("CARGO_PKG_")
+                || k.starts_with("CARGO_BIN_");
+            if set_by_cargo_test {
+                cmd.env_remove(k.as_ref());
+            }
+        }
         if dir.file_name().is_some_and(|n| n == "release") {
             cmd.arg("--release");
         }

@@ -75,9 +75,13 @@ pub fn run(
     fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let mut reports = Vec::new();
     let total = cks.len() * plan.tasks.len() * plan.clutter.len() * plan.trials;
-    for (i, ck) in cks.iter().enumerate() {
-        let name = asor_model::checkpoint::read_config(ck)?.method.to_string();
-        let sub = out.join(&name);
+    let methods = cks
+        .iter()
+        .map(|ck| Ok(asor_model::checkpoint::read_config(ck)?.method.to_string()))
+        .collect::<Result<Vec<_>>>()?;
+    let names = report_names(&cks, &methods);
+    for (i, (ck, name)) in cks.iter().zip(&names).enumerate() {
+        let sub = out.join(name);
         let cfg = EvalConfig {
             tasks: plan.tasks.clone(),
             clutter: plan.clutter.clone(),
@@ -93,12 +97,38 @@ pub fn run(
         let report = evaluate_batched(&cfg, || ModelPolicy::load(ck, viz), &|d, _| {
             progress(done_before + d, total)
         })?;
+        let mut report = report;
+        report.policy.clone_from(name);
         report.write_all(&sub)?;
         fs::write(sub.join("checkpoint.txt"), format!("{}\n", ck.display()))?;
         reports.push(report);
     }
     write_comparison(&reports, out)?;
     Ok(reports)
+}
+
+/// Each checkpoint's name in the reports: its method, or, where several
+/// checkpoints share a method, `{method}-{run}` (the run directory's name),
+/// so no report overwrites another's and the paired table tells them apart.
+fn report_names(cks: &[PathBuf], methods: &[String]) -> Vec<String> {
+    methods
+        .iter()
+        .zip(cks)
+        .map(|(m, ck)| {
+            if methods.iter().filter(|o| *o == m).count() == 1 {
+                return m.clone();
+            }
+            let run = if ck.file_name().is_some_and(|n| n == CHECKPOINT_DIR) {
+                ck.parent().unwrap_or(ck)
+            } else {
+                ck
+            };
+            let run = run
+                .file_name()
+                .map_or_else(|| "run".into(), |n| n.to_string_lossy().into_owned());
+            format!("{m}-{run}")
+        })
+        .collect()
 }
 
 fn write_comparison(reports: &[EvalReport], out: &Path) -> Result<()> {
@@ -191,7 +221,21 @@ pub fn mcnemar_exact(b: usize, c: usize) -> f64 {
 
 #[cfg(test)]
 mod tests {
-    use super::mcnemar_exact;
+    use super::{mcnemar_exact, report_names};
+    use std::path::PathBuf;
+
+    #[test]
+    fn checkpoints_of_one_method_get_their_run_names() {
+        let cks: Vec<PathBuf> = ["runs/L-na/checkpoint", "models/na3x", "runs/J11/checkpoint"]
+            .iter()
+            .map(PathBuf::from)
+            .collect();
+        let methods = ["no-attention", "no-attention", "asor-ea"].map(String::from);
+        assert_eq!(
+            report_names(&cks, &methods),
+            ["no-attention-L-na", "no-attention-na3x", "asor-ea"]
+        );
+    }
 
     #[test]
     fn mcnemar_matches_binomial_tails() {

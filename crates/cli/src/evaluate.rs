@@ -94,10 +94,9 @@ pub fn run(
         };
         let viz = plan.record > 0;
         let done_before = i * plan.tasks.len() * plan.clutter.len() * plan.trials;
-        let report = evaluate_batched(&cfg, || ModelPolicy::load(ck, viz), &|d, _| {
+        let mut report = evaluate_batched(&cfg, || ModelPolicy::load(ck, viz), &|d, _| {
             progress(done_before + d, total)
         })?;
-        let mut report = report;
         report.policy.clone_from(name);
         report.write_all(&sub)?;
         fs::write(sub.join("checkpoint.txt"), format!("{}\n", ck.display()))?;

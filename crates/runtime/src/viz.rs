@@ -76,11 +76,12 @@ impl WebArgs {
 
     /// The gRPC address other processes stream to (`--rerun connect --rerun-url …`).
     pub fn grpc_url(&self) -> String {
-        format!(
-            "rerun+http://{}:{}/proxy",
-            self.dial_host(),
-            self.rerun_grpc_port
-        )
+        self.feed_url(&self.dial_host())
+    }
+
+    /// The gRPC feed's address on `host`.
+    fn feed_url(&self, host: &str) -> String {
+        format!("rerun+http://{host}:{}/proxy", self.rerun_grpc_port)
     }
 
     /// The host a browser on another machine reaches: the bind address, or
@@ -100,11 +101,10 @@ impl WebArgs {
     /// at the address a browser reaches, [`WebArgs::public_host`]).
     pub fn viewer_url(&self) -> String {
         let host = self.public_host();
-        let feed = format!("rerun+http://{host}:{}/proxy", self.rerun_grpc_port);
         format!(
             "http://{host}:{}/?url={}",
             self.rerun_web_port,
-            percent_encode(&feed)
+            percent_encode(&self.feed_url(&host))
         )
     }
 

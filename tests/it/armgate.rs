@@ -435,3 +435,96 @@ fn a_200_mib_payload_delays_neither_the_ticks_nor_the_watchdog() {
         let _ = rogue.close().await;
     });
 }
+
+/// A motor process (the stand-in service's `--motor`) on the bridge's bus.
+fn spawn_motor(endpoint: &str, log: &std::path::Path) -> Child {
+    std::process::Command::new(bin("asor-fake-service"))
+        .args(["--service", "motor", "--robot", ROBOT])
+        .args(["--connect", endpoint, "--rerun", "off"])
+        .args(["--motor", &EPISODE.to_string()])
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(log).unwrap())
+        .spawn()
+        .expect("spawning the stand-in motor")
+}
+
+fn percentile(v: &[Duration], p: f64) -> Duration {
+    let mut v = v.to_vec();
+    v.sort();
+    v[((p * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1]
+}
+
+/// The motor process killed with SIGKILL 20 times while it drives the arm,
+/// and started again each time: the bridge holds within its watchdog time
+/// (500 ms, a 100 ms tick, the bus) after every kill, and executes the new
+/// motor's commands again once it alone publishes. Prints the hold latency
+/// and the time until commands flow, p50 / p99 (nearest rank).
+#[test]
+fn hold_latency_and_resume_time_over_twenty_upstream_kills() {
+    const KILLS: usize = 20;
+    let bridge = start_bridge();
+    let dir = scratch("armgate-kills");
+    let cfg = bus(&bridge.endpoint);
+    let rt = runtime();
+    let (holds, resumes) = rt.block_on(async {
+        let driver = join(&cfg, "launcher").await;
+        let drive = drive_task(&driver).await;
+        let states = driver.subscriber(keys::ARM_STATE).await.unwrap();
+        let (mut holds, mut resumes) = (Vec::new(), Vec::new());
+        for i in 0..KILLS {
+            let started = Instant::now();
+            let mut motor = spawn_motor(&bridge.endpoint, &dir.join(format!("motor-{i}.log")));
+            within(
+                &format!("cycle {i}: the new motor's commands run"),
+                Duration::from_secs(30),
+                async {
+                    loop {
+                        let s = states.recv().await.unwrap();
+                        if s.watchdog == WatchdogState::Running && !s.held && s.latency_ns.is_some()
+                        {
+                            break;
+                        }
+                    }
+                },
+            )
+            .await;
+            resumes.push(started.elapsed());
+            let killed = Instant::now();
+            motor.kill().unwrap(); // SIGKILL on Unix
+            motor.wait().unwrap();
+            within(
+                &format!("cycle {i}: the bridge holds"),
+                Duration::from_secs(10),
+                async {
+                    loop {
+                        let s = states.recv().await.unwrap();
+                        if s.watchdog == WatchdogState::Holding {
+                            break;
+                        }
+                    }
+                },
+            )
+            .await;
+            holds.push(killed.elapsed());
+        }
+        drive.abort();
+        let _ = driver.close().await;
+        (holds, resumes)
+    });
+    let ms = |d: Duration| d.as_secs_f64() * 1e3;
+    println!(
+        "{KILLS} upstream kills: hold latency p50 {:.0} ms, p99 {:.0} ms, max {:.0} ms; \
+         commands flow again {:.0} ms p50, {:.0} ms p99 after the new motor starts",
+        ms(percentile(&holds, 0.5)),
+        ms(percentile(&holds, 0.99)),
+        ms(*holds.iter().max().unwrap()),
+        ms(percentile(&resumes, 0.5)),
+        ms(percentile(&resumes, 0.99)),
+    );
+    assert!(
+        percentile(&holds, 1.0) < Duration::from_millis(1500),
+        "a hold came late: {holds:?}"
+    );
+    drop(bridge);
+}

@@ -529,3 +529,251 @@ fn copy_dir(from: &Path, to: &Path) {
         }
     }
 }
+
+/// The joint step a run's checkpoint holds (after putting back a checkpoint
+/// a kill left moved aside, as `--resume` does), or None before the first.
+fn checkpoint_step(run: &Path) -> Option<u64> {
+    let ck = run.join("checkpoint");
+    let old = run.join(".checkpoint.old");
+    let dir = if ck.join("trainer.json").is_file() {
+        ck
+    } else if old.join("trainer.json").is_file() {
+        old
+    } else {
+        return None;
+    };
+    let text = std::fs::read_to_string(dir.join("trainer.json")).unwrap();
+    let v: serde_json::Value = serde_json::from_str(&text)
+        .unwrap_or_else(|e| panic!("{}: torn trainer.json: {e}", dir.display()));
+    let motor = v["motor_done"].as_bool().unwrap();
+    Some(v["step"].as_u64().unwrap() * 2 + u64::from(motor))
+}
+
+#[test]
+fn twenty_sigkills_at_random_moments_lose_nothing_beyond_the_last_checkpoint() {
+    use asor_world::Rng;
+    use std::time::Instant;
+    let root = scratch("learn-sigkill");
+    let cmd = |out: &Path, resume: bool| {
+        let mut args = vec![
+            "train",
+            "--method",
+            "no-attention",
+            "--config",
+            "tiny",
+            "--data",
+            data().to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--steps",
+            "24",
+            "--motor-steps",
+            "12",
+            "--checkpoint-every",
+            "1",
+        ];
+        if resume {
+            args.push("--resume");
+        }
+        asor(&args)
+    };
+    let straight = root.join("straight");
+    let t0 = Instant::now();
+    ok(&run(cmd(&straight, false), T), "uninterrupted run");
+    let whole = t0.elapsed();
+
+    // Kill at a moment drawn uniformly over a tenth of the whole run (a
+    // start, data loading, steps, checkpoint writes and swaps), then resume.
+    let killed = root.join("killed");
+    let mut rng = Rng::new(0x5167);
+    let (mut kills, mut starts) = (0, 0);
+    let mut last: Option<u64> = None;
+    while kills < 20 {
+        starts += 1;
+        assert!(starts < 200, "the run kept finishing before its kill");
+        let resume = checkpoint_step(&killed).is_some();
+        if !resume && killed.exists() {
+            // Killed before its first checkpoint: nothing to keep.
+            std::fs::remove_dir_all(&killed).unwrap();
+        }
+        let mut child = cmd(&killed, resume)
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        let at = whole.mul_f32(0.1 * rng.unit());
+        let deadline = Instant::now() + at;
+        let mut finished = false;
+        while Instant::now() < deadline {
+            if child.try_wait().unwrap().is_some() {
+                finished = true;
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        if finished {
+            // The run ended before this kill: start it over from nothing.
+            std::fs::remove_dir_all(&killed).unwrap();
+            last = None;
+            continue;
+        }
+        child.kill().unwrap(); // SIGKILL on Unix
+        child.wait().unwrap();
+        kills += 1;
+        let now = checkpoint_step(&killed);
+        assert!(
+            now >= last,
+            "kill {kills}: the checkpoint went back from {last:?} to {now:?}"
+        );
+        last = now;
+    }
+    assert!(last.is_some(), "no kill came after a checkpoint");
+    ok(&run(cmd(&killed, true), T), "the resume after 20 kills");
+    for file in ["model.safetensors", "optimizer-net.safetensors"] {
+        let a = std::fs::read(straight.join("checkpoint").join(file)).unwrap();
+        let b = std::fs::read(killed.join("checkpoint").join(file)).unwrap();
+        assert!(a == b, "{file} differs from the uninterrupted run's");
+    }
+}
+
+/// Every file of a checkpoint and the dataset's frames, emptied, cut in
+/// half, cut by a byte and overwritten at the front: `asor train --resume`,
+/// `asor eval` and a fresh `asor train` never panic, and when they stop the
+/// error names the broken file (checkpoint files: `asor-model` wraps every
+/// weights error with its path).
+#[test]
+fn corrupt_or_truncated_checkpoints_and_frames_are_clear_errors() {
+    let root = scratch("learn-corrupt");
+    let good = root.join("good");
+    ok(
+        &train("no-attention", &good, "2", "1", &[]),
+        "the run to break",
+    );
+    type Corrupt = fn(&mut Vec<u8>);
+    let corruptions: [(&str, Corrupt); 4] = [
+        ("emptied", |b| b.clear()),
+        ("halved", |b| b.truncate(b.len() / 2)),
+        ("cut by a byte", |b| {
+            b.pop();
+        }),
+        ("overwritten at the front", |b| {
+            for x in b.iter_mut().take(16) {
+                *x = 0xff;
+            }
+        }),
+    ];
+    let check = |o: &std::process::Output, file: &str, what: &str| {
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!err.contains("panicked"), "{what}: a panic\n{err}");
+        assert!(o.status.code().is_some(), "{what}: killed by a signal");
+        if !o.status.success() {
+            assert!(
+                err.contains(file),
+                "{what}: the error does not name {file}\n{err}"
+            );
+        }
+    };
+    let mut files: Vec<String> = std::fs::read_dir(good.join("checkpoint"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    files.sort();
+    assert!(files.len() >= 4, "{files:?}");
+    let mut stopped = 0;
+    for file in &files {
+        for (how, corrupt) in &corruptions {
+            let what = format!("{file} {how}");
+            let run_dir = root.join("broken");
+            let _ = std::fs::remove_dir_all(&run_dir);
+            copy_dir(&good, &run_dir);
+            let path = run_dir.join("checkpoint").join(file);
+            let mut bytes = std::fs::read(&path).unwrap();
+            corrupt(&mut bytes);
+            std::fs::write(&path, &bytes).unwrap();
+            let o = train("no-attention", &run_dir, "3", "1", &["--resume"]);
+            check(&o, file, &format!("resume, {what}"));
+            stopped += usize::from(!o.status.success());
+            let ck = run_dir.join("checkpoint");
+            let o = run(
+                asor(&[
+                    "eval",
+                    "--checkpoint",
+                    ck.to_str().unwrap(),
+                    "--trials",
+                    "1",
+                    "--tasks",
+                    "push the blue box",
+                    "--clutter",
+                    "none",
+                    "--max-seconds",
+                    "2",
+                    "--out",
+                    root.join("eval").to_str().unwrap(),
+                ]),
+                T,
+            );
+            check(&o, file, &format!("eval, {what}"));
+        }
+    }
+    // Every emptied or halved file stops the resume.
+    assert!(
+        stopped >= 2 * files.len(),
+        "{stopped} of {} stopped",
+        4 * files.len()
+    );
+
+    // Every frame of the demonstrations broken the same way: training stops
+    // on the first one it reads, naming it.
+    for (how, corrupt) in &corruptions {
+        let data_dir = root.join("data");
+        let _ = std::fs::remove_dir_all(&data_dir);
+        copy_dir(data(), &data_dir);
+        let mut n = 0;
+        for ep in std::fs::read_dir(data_dir.join("demos-clean/episodes")).unwrap() {
+            for cam in std::fs::read_dir(ep.unwrap().path()).unwrap() {
+                let cam = cam.unwrap().path();
+                if !cam.is_dir() {
+                    continue;
+                }
+                for f in std::fs::read_dir(&cam).unwrap() {
+                    let f = f.unwrap().path();
+                    let mut bytes = std::fs::read(&f).unwrap();
+                    corrupt(&mut bytes);
+                    std::fs::write(&f, &bytes).unwrap();
+                    n += 1;
+                }
+            }
+        }
+        assert!(n > 0);
+        let out = root.join(format!("run-{}", how.replace(' ', "-")));
+        let o = run(
+            asor(&[
+                "train",
+                "--method",
+                "no-attention",
+                "--config",
+                "tiny",
+                "--data",
+                data_dir.to_str().unwrap(),
+                "--out",
+                out.to_str().unwrap(),
+                "--steps",
+                "2",
+                "--motor-steps",
+                "1",
+            ]),
+            T,
+        );
+        check(&o, ".png", &format!("frames {how}"));
+        // A PNG cut by its last byte (the end chunk's checksum) still holds
+        // every pixel, and the decoder may take it; the others must stop.
+        if *how != "cut by a byte" {
+            let err = String::from_utf8_lossy(&o.stderr);
+            assert!(
+                !o.status.success(),
+                "frames {how}: trained on broken frames"
+            );
+            assert!(err.contains("demos-clean"), "frames {how}: {err}");
+        }
+    }
+}

@@ -306,6 +306,12 @@ struct TrainArgs {
     /// change on --resume.
     #[arg(long)]
     att_rc_weight: Option<f64>,
+    /// Freeze the attention network from this joint step on: it runs as at
+    /// run time and no longer trains (nor do interleaved attention steps),
+    /// while the encoder, generator and motor network go on; may be set or
+    /// changed at a --resume.
+    #[arg(long)]
+    att_freeze_at: Option<u64>,
 }
 
 /// `asor eval`.
@@ -716,6 +722,7 @@ fn train_cmd(a: TrainArgs) -> Result<()> {
             p.att_interleave_every = a.att_interleave_every.unwrap_or(1).max(1);
             p.att_rc_pairs = a.att_rc_pairs;
             p.att_rc_scale = a.att_rc_weight.unwrap_or(1.0);
+            p.att_freeze_at = a.att_freeze_at;
             Some(p)
         }
         // A resume without --data keeps the run's settings; only the step
@@ -727,12 +734,16 @@ fn train_cmd(a: TrainArgs) -> Result<()> {
                 || a.att_interleave.is_some()
                 || a.att_interleave_every.is_some()
                 || a.att_rc_pairs
-                || a.att_rc_weight.is_some()) =>
+                || a.att_rc_weight.is_some()
+                || a.att_freeze_at.is_some()) =>
         {
             let mut p = train::stored_plan(&a.out)?;
             p.att_rc_pairs |= a.att_rc_pairs;
             if let Some(w) = a.att_rc_weight {
                 p.att_rc_scale = w;
+            }
+            if let Some(f) = a.att_freeze_at {
+                p.att_freeze_at = Some(f);
             }
             if let Some(k) = a.att_interleave {
                 p.att_interleave = k;

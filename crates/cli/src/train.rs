@@ -122,6 +122,11 @@ pub struct TrainPlan {
     /// may change at a resume.
     #[serde(default = "one")]
     pub att_rc_scale: f64,
+    /// The joint step from which the attention network is frozen
+    /// ([`LossOptions::att_frozen`]; no interleaved attention steps after
+    /// it); may change at a resume.
+    #[serde(default)]
+    pub att_freeze_at: Option<u64>,
 }
 
 fn one_u64() -> u64 {
@@ -156,7 +161,13 @@ impl TrainPlan {
             att_classify_masked: self.att_classify_masked,
             att_rc_pairs: self.att_rc_pairs,
             att_rc_scale: self.att_rc_scale,
+            att_frozen: false,
         }
+    }
+
+    /// Whether joint step `k` runs behind a frozen attention network.
+    pub fn att_frozen_at(&self, k: u64) -> bool {
+        self.att_freeze_at.is_some_and(|f| k >= f)
     }
 }
 
@@ -517,6 +528,7 @@ pub fn train(
             same.att_interleave_every = st.plan.att_interleave_every;
             same.att_rc_pairs = st.plan.att_rc_pairs;
             same.att_rc_scale = st.plan.att_rc_scale;
+            same.att_freeze_at = st.plan.att_freeze_at;
             // The attention-only steps may grow while no joint step has run.
             if st.step == 0 && p.att_pretrain >= st.att_step {
                 same.att_pretrain = st.plan.att_pretrain;
@@ -557,6 +569,7 @@ pub fn train(
             st.plan.att_interleave_every = p.att_interleave_every;
             st.plan.att_rc_pairs = p.att_rc_pairs;
             st.plan.att_rc_scale = p.att_rc_scale;
+            st.plan.att_freeze_at = p.att_freeze_at;
         }
         st.command_lines.push(command_line.to_string());
         (st, Some(ck.clone()))
@@ -820,7 +833,10 @@ pub fn train(
             k,
             &dev,
         )?;
-        let losses = model.losses(&tb, &plan.loss_options(pretrain + k))?;
+        let frozen = plan.att_frozen_at(k);
+        let mut opts = plan.loss_options(pretrain + k);
+        opts.att_frozen = frozen;
+        let losses = model.losses(&tb, &opts)?;
         let scalars = losses.scalars()?;
         if let Some((name, v)) = scalars.iter().find(|(_, v)| !v.is_finite()) {
             bail!("step {k}: loss {name} is {v}; stopping (the last checkpoint is intact)");
@@ -829,7 +845,7 @@ pub fn train(
         opt_dis.step(&losses.dis.backward()?)?;
         // The attention steps that follow joint step k; a checkpoint is
         // only written after them, so a resume never starts inside them.
-        let due = if (k + 1).is_multiple_of(every) {
+        let due = if (k + 1).is_multiple_of(every) && !frozen {
             interleave
         } else {
             0
@@ -1184,5 +1200,6 @@ pub fn default_plan(method: Method, preset: &str, data: &Path) -> Result<TrainPl
         att_interleave_every: 1,
         att_rc_pairs: false,
         att_rc_scale: 1.0,
+        att_freeze_at: None,
     })
 }

@@ -225,7 +225,17 @@ impl Manifest {
                 format!("not a dataset: no {MANIFEST_FILE}"),
             ));
         }
-        let m: Manifest = fsio::read_json(&path)?;
+        Manifest::parse(&fsio::read_string(&path)?, &path)
+    }
+
+    /// Parses and checks a manifest's JSON text; `path` is only used in
+    /// error messages.
+    pub fn parse(text: &str, path: &Path) -> Result<Manifest> {
+        let path = path.to_owned();
+        let m: Manifest = serde_json::from_str(text).map_err(|error| DataError::Json {
+            path: path.clone(),
+            error,
+        })?;
         if m.format_version > FORMAT_VERSION || m.format_version == 0 {
             return Err(DataError::UnsupportedVersion {
                 path,

@@ -18,8 +18,7 @@ use std::path::{Path, PathBuf};
 
 /// The CA's private key in a certificate directory.
 pub const CA_KEY: &str = "ca.key";
-/// The hosted router's host name when a profile names none.
-pub const LOCAL_HOST: &str = "local";
+pub use asor_profile::LOCAL_HOST;
 /// Days a certificate is valid.
 pub const VALID_DAYS: i64 = 365;
 const CA_NAME: &str = "asor deployment CA";

@@ -15,7 +15,7 @@ mod children;
 pub mod driver;
 pub mod hang;
 pub mod merge;
-pub mod profile;
+pub use asor_profile as profile;
 pub mod status;
 pub mod supervisor;
 

@@ -45,6 +45,7 @@ pub fn save(
     for (file, bytes) in extra {
         write_synced(&tmp.join(file), bytes)?;
     }
+    sync_file(&tmp)?;
     let old = parent.join(format!(".{name}.old"));
     if dir.exists() {
         if old.exists() {
@@ -53,6 +54,9 @@ pub fn save(
         fs::rename(dir, &old).map_err(|e| ModelError::io(dir, e))?;
     }
     fs::rename(&tmp, dir).map_err(|e| ModelError::io(dir, e))?;
+    // The renames are durable before the old checkpoint goes: a power cut
+    // leaves the new one or (moved aside, for `recover`) the old one.
+    sync_file(parent)?;
     if old.exists() {
         fs::remove_dir_all(&old).map_err(|e| ModelError::io(&old, e))?;
     }
@@ -84,6 +88,7 @@ fn write_synced(path: &Path, bytes: &[u8]) -> Result<(), ModelError> {
     sync_file(path)
 }
 
+/// Flushes a file, or a directory's entries, to the disk.
 fn sync_file(path: &Path) -> Result<(), ModelError> {
     fs::File::open(path)
         .and_then(|f| f.sync_all())
@@ -117,9 +122,10 @@ pub fn load(dir: &Path, device: &Device) -> Result<AsorModel, ModelError> {
             std::io::Error::from(std::io::ErrorKind::NotFound),
         ));
     }
-    let tensors = candle_core::safetensors::load(&path, device)?;
+    let tensors =
+        candle_core::safetensors::load(&path, device).map_err(|e| ModelError::weights(&path, e))?;
     let vb = VarBuilder::from_tensors(tensors, DType::F32, device);
-    Ok(AsorModel::new(&cfg, vb, false)?)
+    AsorModel::new(&cfg, vb, false).map_err(|e| ModelError::weights(&path, e))
 }
 
 /// Builds a trainable model (discriminator included) in a fresh `VarMap`,
@@ -136,7 +142,10 @@ pub fn trainable(
         true,
     )?;
     if let Some(dir) = from {
-        varmap.load(weights_path(dir))?;
+        let path = weights_path(dir);
+        varmap
+            .load(&path)
+            .map_err(|e| ModelError::weights(&path, e))?;
     }
     Ok((varmap, model))
 }

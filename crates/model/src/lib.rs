@@ -50,6 +50,14 @@ pub enum ModelError {
         /// The cause.
         source: std::io::Error,
     },
+    /// A weights file did not load (truncated, corrupt, a tensor missing).
+    #[error("{path}: {source}")]
+    Weights {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        source: candle_core::Error,
+    },
     /// A tensor operation failed (shapes, missing weights, …).
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
@@ -58,6 +66,13 @@ pub enum ModelError {
 impl ModelError {
     pub(crate) fn io(path: &Path, source: std::io::Error) -> ModelError {
         ModelError::Io {
+            path: path.to_owned(),
+            source,
+        }
+    }
+
+    pub(crate) fn weights(path: &Path, source: candle_core::Error) -> ModelError {
+        ModelError::Weights {
             path: path.to_owned(),
             source,
         }

@@ -248,6 +248,11 @@ pub struct LossOptions {
     /// Factor on the rendered-pair term (1: the similarity weight, 10).
     #[serde(default = "one")]
     pub att_rc_scale: f64,
+    /// The attention network is frozen: it runs as at run time (running
+    /// statistics), its outputs carry no gradient, and its terms are left
+    /// out; the encoder, generator and motor network train on its masks.
+    #[serde(default)]
+    pub att_frozen: bool,
 }
 
 impl Default for LossOptions {
@@ -264,6 +269,7 @@ impl Default for LossOptions {
             att_classify_masked: false,
             att_rc_pairs: false,
             att_rc_scale: 1.0,
+            att_frozen: false,
         }
     }
 }
@@ -419,6 +425,29 @@ impl AsorModel {
         })
     }
 
+    /// [`AsorModel::vision_with`] in training mode behind a frozen
+    /// attention network: its masks as at run time, detached.
+    fn vision_frozen_attention(
+        &self,
+        x: &Tensor,
+        task13: &Tensor,
+        noise: &Tensor,
+    ) -> Result<Vision> {
+        let (attention, masked) = match self.attend_with(x, task13, Mode::Eval, MaskGrad::Exact)? {
+            Some((a, m)) => (Some(a), Some(m.detach())),
+            None => (None, None),
+        };
+        let input = masked.as_ref().unwrap_or(x);
+        let encoded = self.encode(input, task13, noise, Mode::Train)?;
+        let generated = self.generator.fwd(&encoded.z, Mode::Train)?;
+        Ok(Vision {
+            attention,
+            masked,
+            encoded,
+            generated,
+        })
+    }
+
     /// The motor loss over sequences: `z` `[seqs · T, dz]` (element order as
     /// [`TrainBatch`]), z(t) with the task predicts the command at t+1.
     /// The state starts from zero for every call (the authors carried it
@@ -457,7 +486,11 @@ impl AsorModel {
         let x_all = Tensor::cat(&b.images.iter().map(|(_, t)| t).collect::<Vec<_>>(), 0)?;
         let rep = |t: &Tensor| Tensor::cat(&vec![t; ns], 0);
         let task13 = rep(&b.task13)?;
-        let v = self.vision_with(&x_all, &task13, &b.noise, Mode::Train, opts.mask_grad)?;
+        let v = if opts.att_frozen {
+            self.vision_frozen_attention(&x_all, &task13, &b.noise)?
+        } else {
+            self.vision_with(&x_all, &task13, &b.noise, Mode::Train, opts.mask_grad)?
+        };
         let part = |t: &Tensor, i: usize| t.narrow(0, i * n, n);
         let rec = v.generated.narrow(1, 0, 3)?;
         let mut terms: Vec<(&'static str, Tensor)> = Vec::new();
@@ -537,7 +570,18 @@ impl AsorModel {
         terms.push(("motor", motor));
 
         let mut rec_att_cut = None;
-        if let (Some(att), Some(masked)) = (&v.attention, &v.masked) {
+        if let (true, Some(masked)) = (opts.att_frozen, &v.masked) {
+            // Frozen attention: only the masked-frame reconstruction, which
+            // trains the encoder and the generator.
+            let rec_att_full = v.generated.narrow(1, 3, 3)?;
+            let mut ra = Vec::new();
+            for &(i, _) in &pairs {
+                ra.push(mse(&part(&rec_att_full, i)?, &part(masked, i)?)?);
+            }
+            let rec_att = mean_of(&ra)?;
+            net = (net + (&rec_att * weights::REC_ATT)?)?;
+            terms.push(("rec_att", rec_att));
+        } else if let (Some(att), Some(masked)) = (&v.attention, &v.masked) {
             let att = &self.classified(att, &x_all, masked, opts, Mode::Train)?;
             let mut at = attention_terms(cfg, att, masked, &kinds, n, &shape_all, &colour_all)?;
             if opts.att_negatives || opts.att_clutter_negatives {

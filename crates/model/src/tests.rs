@@ -214,6 +214,48 @@ fn gradients_reach_every_trainable_variable() {
     }
 }
 
+/// A frozen attention network gets no gradient and keeps its running
+/// statistics, while the encoder, generator and motor network still train.
+#[test]
+fn a_frozen_attention_network_neither_trains_nor_moves_its_statistics() {
+    let dev = Device::Cpu;
+    let mut cfg = ModelConfig::tiny(Method::AsorEa);
+    cfg.size = 64;
+    let (vm, model) = checkpoint::trainable(&cfg, None, &dev).unwrap();
+    let stats = |vm: &VarMap| -> Vec<(String, Vec<f32>)> {
+        let data = vm.data().lock().unwrap();
+        let mut v: Vec<_> = data
+            .iter()
+            .filter(|(k, _)| k.starts_with(ATT_PREFIX) && k.contains("running_"))
+            .map(|(k, v)| (k.clone(), v.flatten_all().unwrap().to_vec1().unwrap()))
+            .collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    };
+    let before = stats(&vm);
+    assert!(!before.is_empty());
+    let opts = LossOptions {
+        att_frozen: true,
+        ..LossOptions::default()
+    };
+    let l = model.losses(&batch(&cfg, 2, 3), &opts).unwrap();
+    let g = l.net.backward().unwrap();
+    for (name, var) in trainable_vars(&vm, false) {
+        let got = g.get(var.as_tensor()).is_some();
+        assert_eq!(
+            got,
+            !name.starts_with(ATT_PREFIX),
+            "{name}: gradient {}",
+            if got { "present" } else { "missing" }
+        );
+    }
+    assert!(
+        !l.scalars().unwrap().iter().any(|(n, _)| *n == "att_class"),
+        "the attention terms are left out"
+    );
+    assert_eq!(stats(&vm), before, "the running statistics moved");
+}
+
 fn grad_of(g: &candle_core::backprop::GradStore, v: &Var) -> Option<Vec<f32>> {
     g.get(v.as_tensor())
         .map(|t| t.flatten_all().unwrap().to_vec1().unwrap())
@@ -546,6 +588,7 @@ fn the_attention_losses_are_the_joint_losses_attention_terms_and_train_only_it()
         att_classify_masked: false,
         att_rc_pairs: false,
         att_rc_scale: 1.0,
+        att_frozen: false,
     };
     let joint = model.losses(&b, &o).unwrap().scalars().unwrap();
     let alone = model.attention_losses(&b, &o).unwrap().unwrap();

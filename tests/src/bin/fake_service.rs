@@ -1,12 +1,13 @@
 //! A stand-in pipeline service for the launcher's tests: takes the common
 //! flags every service takes, joins the bus under `--service`, reports
 //! health, logs one scalar to its `.rrd`, and can crash once, hang once,
-//! ignore SIGTERM, or play the simulator (answer each new task with a finished
-//! episode and a few arm states with latencies).
+//! ignore SIGTERM, play the simulator (answer each new task with a finished
+//! episode and a few arm states with latencies), or play the motor (fresh
+//! commands of one episode at 10 Hz).
 
 use asor_proto::keys;
-use asor_proto::{ArmState, Episode, Header, Outcome, WatchdogState};
-use asor_runtime::{Delivery, Node, RuntimeConfig, Viz, VizArgs};
+use asor_proto::{ArmState, Episode, Header, MotorCommand, Outcome, WatchdogState};
+use asor_runtime::{Delivery, Node, RuntimeConfig, Viz, VizArgs, wall_ns};
 use clap::Parser;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -30,6 +31,10 @@ struct Args {
     /// Answer tasks as the simulator would.
     #[arg(long)]
     sim: bool,
+    /// Publish fresh motor commands of this episode every 100 ms, as the
+    /// motor service would.
+    #[arg(long)]
+    motor: Option<u64>,
     /// Hang this long after joining, the first time only (this marker file
     /// remembers): stuck on one event as a stage whose core never returns
     /// (busy in its health reports, token and reports alive).
@@ -122,6 +127,28 @@ async fn main() -> anyhow::Result<()> {
                         min_distance_m: 0.1,
                     };
                     episodes.put(&ep).await?;
+                }
+            }
+        }
+    } else if let Some(episode_id) = args.motor {
+        let commands = node
+            .publisher(keys::MOTOR_COMMAND, Delivery::Reliable)
+            .await?;
+        let mut tick = tokio::time::interval(Duration::from_millis(100));
+        loop {
+            tokio::select! {
+                () = shutdown.wait() => break,
+                _ = tick.tick() => {
+                    let seq = commands.next_seq();
+                    let cmd = MotorCommand {
+                        header: Header {
+                            capture_ns: wall_ns(),
+                            episode_id,
+                            ..node.header(seq)
+                        },
+                        row: [1.0, 0.76, 0.8, 0.7, 0.75, 0.725, 0.0],
+                    };
+                    commands.put(&cmd).await?;
                 }
             }
         }

@@ -33,6 +33,9 @@ use asor_proto::keys::{self, Name};
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
 
+/// The hosted router's host name when a profile names none.
+pub const LOCAL_HOST: &str = "local";
+
 /// The service name a pipeline binary joins the bus as (from
 /// [`asor_proto::keys::SERVICES`], where each service's names are defined).
 pub fn service_of_bin(bin: &str) -> Option<&'static str> {
@@ -460,9 +463,7 @@ impl Profile {
             &f.router_connect,
         )
         .map_err(invalid)?;
-        let host = f
-            .host
-            .unwrap_or_else(|| crate::certs::LOCAL_HOST.to_owned());
+        let host = f.host.unwrap_or_else(|| LOCAL_HOST.to_owned());
         Name::new(&host).map_err(|e| invalid(format!("host {host:?}: {e}")))?;
         check_links(
             f.router.as_deref(),

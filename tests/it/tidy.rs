@@ -148,9 +148,64 @@ fn randomness(path: &str, text: &str) -> Vec<String> {
         .collect()
 }
 
+/// The model's networks and layers, by type name.
+const NETWORKS: [&str; 8] = [
+    "Attention",
+    "Encoder",
+    "Generator",
+    "Discriminator",
+    "Motor",
+    "Mixture",
+    "Lstm",
+    "Mdn",
+];
+
+/// A network of the model defined outside `crates/model` (a copy that can
+/// drift from the one the trainer and the services run). The wire's message
+/// types in `proto` share some names (`Attention`) and are not networks.
+fn network_copies(path: &str, text: &str) -> Vec<String> {
+    if path.starts_with("crates/model/") || path.starts_with("proto/") || path == "tests/it/tidy.rs"
+    {
+        return Vec::new();
+    }
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| {
+            code(l).is_some_and(|c| {
+                let c = c
+                    .trim_start()
+                    .trim_start_matches("pub ")
+                    .trim_start_matches("pub(crate) ");
+                NETWORKS.iter().any(|n| {
+                    c.strip_prefix("struct ")
+                        .and_then(|r| r.strip_prefix(n))
+                        .is_some_and(|r| r.starts_with([' ', '{', '<', '(', ';']))
+                })
+            })
+        })
+        .map(|(i, l)| format!("{path}:{}: {}", i + 1, l.trim()))
+        .collect()
+}
+
 fn check(what: &str, f: fn(&str, &str) -> Vec<String>) {
     let bad: Vec<String> = sources().iter().flat_map(|(p, t)| f(p, t)).collect();
     assert!(bad.is_empty(), "{what}:\n{}", bad.join("\n"));
+}
+
+#[test]
+fn no_network_of_the_model_is_defined_outside_it() {
+    check(
+        "networks of the model defined outside crates/model",
+        network_copies,
+    );
+}
+
+#[test]
+fn a_copied_network_is_caught() {
+    let src = "/// a copy\npub struct Encoder {\n    fc: Lin,\n}\nstruct EncoderArgs;\n";
+    assert_eq!(network_copies("crates/bench/src/nets.rs", src).len(), 1);
+    assert!(network_copies("crates/model/src/nets.rs", src).is_empty());
+    assert!(network_copies("crates/x/src/lib.rs", "// struct Lstm {").is_empty());
 }
 
 #[test]

@@ -564,17 +564,32 @@ impl Conv2d {
 impl Conv2d {
     /// `leaky_relu(self.forward(x), slope)` as one fused op (`slope` 0 = ReLU).
     pub fn forward_act(&self, x: &Tensor, slope: f64) -> Result<Tensor> {
-        conv2d_act(x, &self.weight, self.bias.as_ref(), self.cfg, Some(slope))
+        self.counted(conv2d_act(
+            x,
+            &self.weight,
+            self.bias.as_ref(),
+            self.cfg,
+            Some(slope),
+        ))
     }
     /// `tanh(self.forward(x))` as one fused op.
     pub fn forward_tanh(&self, x: &Tensor) -> Result<Tensor> {
-        conv2d_tanh(x, &self.weight, self.bias.as_ref(), self.cfg)
+        self.counted(conv2d_tanh(x, &self.weight, self.bias.as_ref(), self.cfg))
+    }
+    /// Adds the forward pass's multiply-adds (2 FLOPs each) to
+    /// [`crate::forward_flops`]: every output element is a dot product over
+    /// `in × kh × kw` inputs.
+    fn counted(&self, y: Result<Tensor>) -> Result<Tensor> {
+        let y = y?;
+        let k: usize = self.weight.dims()[1..].iter().product();
+        crate::count_flops(2 * (y.elem_count() * k) as u64);
+        Ok(y)
     }
 }
 
 impl Module for Conv2d {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        conv2d(x, &self.weight, self.bias.as_ref(), self.cfg)
+        self.counted(conv2d(x, &self.weight, self.bias.as_ref(), self.cfg))
     }
 }
 
@@ -645,16 +660,25 @@ impl ConvTranspose2d {
 impl ConvTranspose2d {
     /// `leaky_relu(self.forward(x), slope)` as one fused op (`slope` 0 = ReLU).
     pub fn forward_act(&self, x: &Tensor, slope: f64) -> Result<Tensor> {
+        self.count(x);
         conv_transpose2d_act(x, &self.weight, self.bias.as_ref(), self.cfg, Some(slope))
     }
     /// `tanh(self.forward(x))` as one fused op.
     pub fn forward_tanh(&self, x: &Tensor) -> Result<Tensor> {
+        self.count(x);
         conv_transpose2d_tanh(x, &self.weight, self.bias.as_ref(), self.cfg)
+    }
+    /// Adds the forward pass's FLOPs to [`crate::forward_flops`]: every input
+    /// element is spread over `out × kh × kw` outputs.
+    fn count(&self, x: &Tensor) {
+        let k: usize = self.weight.dims()[1..].iter().product();
+        crate::count_flops(2 * (x.elem_count() * k) as u64);
     }
 }
 
 impl Module for ConvTranspose2d {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.count(x);
         conv_transpose2d(x, &self.weight, self.bias.as_ref(), self.cfg)
     }
 }

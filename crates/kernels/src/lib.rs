@@ -17,7 +17,7 @@
 //!   (itself `RAYON_NUM_THREADS` or the number of cores).
 
 use std::sync::OnceLock;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
 mod conv;
 pub mod cpu;
@@ -33,6 +33,25 @@ pub use ops::{
     BatchStats, add, batch_norm, batch_norm_act, batch_norm_act_stats, leaky_relu, mse, tanh,
 };
 pub use optim::{AdamW, AdamWState};
+
+/// Forward FLOPs of the [`Conv2d`] / [`ConvTranspose2d`] layers since the
+/// last [`reset_forward_flops`], whichever path ran them: what a benchmark
+/// divides by a step's time (backward ≈ twice the forward).
+static FORWARD_FLOPS: AtomicU64 = AtomicU64::new(0);
+
+fn count_flops(n: u64) {
+    FORWARD_FLOPS.fetch_add(n, Ordering::Relaxed);
+}
+
+/// Forward FLOPs of the convolution layers counted since the last reset.
+pub fn forward_flops() -> u64 {
+    FORWARD_FLOPS.load(Ordering::Relaxed)
+}
+
+/// Resets [`forward_flops`].
+pub fn reset_forward_flops() {
+    FORWARD_FLOPS.store(0, Ordering::Relaxed);
+}
 
 /// Errors raised by the kernels (surfaced to candle as `candle_core::Error::Wrapped`).
 #[derive(Debug, thiserror::Error)]

@@ -456,6 +456,10 @@ def main():
             m.dis_loss(d_obj, d_col).backward()
             opt_dis.step()
 
+    model = net if a.net == "vae" else m
+    # The Rust side checks this against the network it times: a twin that
+    # drifted from asor-model's real networks is not compared.
+    print(f"PARAMS {sum(p.numel() for p in model.parameters())}", flush=True)
     step()
     if a.serve:
         # Interleaved timing: the Rust benchmark alternates its own steps with

@@ -1,17 +1,22 @@
-//! `asor-kernels-bench`: times a training step of the VAE and of an
-//! ASOR-EA-shaped step three ways — stock candle, candle with asor-kernels,
-//! and PyTorch (via `bench/torch_step.py`) — and prints medians, ratios to
-//! PyTorch and achieved GFLOP/s against the machine's fp32 peak.
+//! `asor-kernels-bench`: times a training step three ways — stock candle,
+//! candle with asor-kernels, and PyTorch (via `bench/torch_step.py`) — and
+//! prints medians, ratios to PyTorch and achieved GFLOP/s against the
+//! machine's fp32 peak. The steps: the real ASOR-EA and no-attention steps
+//! of `asor train` (`asor-model`'s networks and losses, see `real.rs`), and
+//! the kernels' VAE fixture (`fixtures.rs`). The PyTorch twin reports its
+//! parameter count, and a twin that differs from the network timed here is
+//! left out rather than compared.
 //!
 //! The three are timed in interleaved rounds (ours, PyTorch, stock, ours, …;
 //! PyTorch runs as a long-lived child process taking one step per request),
 //! so on a shared machine all three see the same background load.
 //!
 //! Usage: `asor-kernels-bench [--runs N] [--stock-runs N] [--threads N]
-//! [--nets vae,vae64,ea] [--ea-per-stream N] [--no-torch]`
+//! [--nets vae,vae64,ea,na] [--ea-per-stream N] [--no-torch]`
 
+mod fixtures;
 mod layers;
-mod nets;
+mod real;
 
 use std::io::{BufRead, BufReader, Write};
 use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
@@ -35,7 +40,7 @@ fn parse_args() -> std::result::Result<Args, String> {
         runs: 7,
         stock_runs: 2,
         threads: 2,
-        nets: vec!["vae".into(), "vae64".into(), "ea".into()],
+        nets: vec!["vae".into(), "vae64".into(), "ea".into(), "na".into()],
         ea_per_stream: 8,
         torch: true,
         layers: false,
@@ -193,7 +198,7 @@ fn timed(on: bool, step: &mut Step<'_>) -> Result<(f64, f64)> {
 /// target directory).
 fn torch_script() -> String {
     let built = concat!(env!("CARGO_MANIFEST_DIR"), "/bench/torch_step.py");
-    let here = "crates/kernels/bench/torch_step.py";
+    let here = "crates/bench/bench/torch_step.py";
     if std::path::Path::new(built).exists() || !std::path::Path::new(here).exists() {
         built.to_string()
     } else {
@@ -209,7 +214,7 @@ struct Torch {
 }
 
 impl Torch {
-    fn spawn(a: &Args, extra: &[&str]) -> Option<Self> {
+    fn spawn(a: &Args, extra: &[&str], params: usize) -> Option<Self> {
         if !a.torch {
             println!("   PyTorch column skipped (--no-torch)");
             return None;
@@ -248,6 +253,16 @@ impl Torch {
             }
             if let Some(info) = line.strip_prefix('#') {
                 println!("   torch {}", info.trim());
+            }
+            if let Some(n) = line.strip_prefix("PARAMS ") {
+                let n: usize = n.trim().parse().unwrap_or(0);
+                if n != params {
+                    println!(
+                        "   PyTorch column skipped: its twin has {n} parameters, the network timed here {params} (bench/torch_step.py has drifted from it)"
+                    );
+                    return None;
+                }
+                println!("   torch twin: {n} parameters, as the network timed here");
             }
             if line.starts_with("READY") {
                 return Some(t);
@@ -299,15 +314,22 @@ fn compare(
     name: String,
     mut ours: Step<'_>,
     mut stock: Step<'_>,
-    torch_args: &[&str],
+    torch: Option<(&[&str], usize)>,
 ) -> Result<Row> {
-    nets::reset_flops();
+    asor_kernels::reset_forward_flops();
     timed(true, &mut ours)?;
-    let flops = 3.0 * nets::flops();
+    // Forward FLOPs of the convolution layers, backward counted as twice those.
+    let flops = 3.0 * asor_kernels::forward_flops() as f64;
     if a.stock_runs > 0 {
         timed(false, &mut stock)?;
     }
-    let mut torch = Torch::spawn(a, torch_args);
+    let mut torch = match torch {
+        Some((args, params)) => Torch::spawn(a, args, params),
+        None => {
+            println!("   PyTorch column skipped: bench/torch_step.py has no twin of this step");
+            None
+        }
+    };
     let mut row = Row {
         name,
         flops,
@@ -344,10 +366,11 @@ fn compare(
 fn bench_vae(width: usize, a: &Args) -> Result<Row> {
     let dev = Device::Cpu;
     let vm = VarMap::new();
-    let net = nets::Vae::new(VarBuilder::from_varmap(&vm, DType::F32, &dev), width)?;
+    let net = fixtures::Vae::new(VarBuilder::from_varmap(&vm, DType::F32, &dev), width)?;
     let batch = 32;
     println!("\n== {}", net.describe(batch));
-    let x = nets::filled(-1.0, 1.0, (batch, 3, 64, 64), &dev)?;
+    let x = fixtures::filled(-1.0, 1.0, (batch, 3, 64, 64), &dev)?;
+    let params = vm.all_vars().iter().map(|v| v.elem_count()).sum();
     let make = |ours: bool| -> Result<Step<'_>> {
         let mut opt = Opt::new(vm.all_vars(), 1e-4, ours)?;
         let (net, x) = (&net, &x);
@@ -359,44 +382,47 @@ fn bench_vae(width: usize, a: &Args) -> Result<Row> {
         format!("VAE w{width} b{batch}"),
         make(true)?,
         make(false)?,
-        &["--net", "vae", "--width", &w, "--batch", "32"],
+        Some((&["--net", "vae", "--width", &w, "--batch", "32"], params)),
     )
 }
 
-fn bench_ea(a: &Args) -> Result<Row> {
-    let dev = Device::Cpu;
-    let vm_net = VarMap::new();
-    let vm_dis = VarMap::new();
-    let (w, dz, size, seq) = (32, 64, 64, 4);
-    let per = a.ea_per_stream / seq * seq;
-    let net = nets::Asor::new(
-        VarBuilder::from_varmap(&vm_net, DType::F32, &dev),
-        VarBuilder::from_varmap(&vm_dis, DType::F32, &dev),
-        w,
-        dz,
-        size,
-        per,
-        seq,
-    )?;
-    println!("\n== {}", net.describe());
-    let b = net.batch(&dev)?;
+/// A real training step of `asor train` (ASOR-EA or no-attention) at width
+/// 32, d_z 64, 64² frames: the shapes `bench/torch_step.py --net ea` builds.
+fn bench_real(name: &str, a: &Args) -> Result<Row> {
+    let method = real::method(name).expect("a real step's name");
+    let (w, dz, seq) = (32, 64, 4);
+    let seqs = (a.ea_per_stream / seq).max(1);
+    let step = real::RealStep::new(method, w, dz, seqs)?;
+    println!("\n== {}", step.describe());
+    let (net_vars, dis_vars) = step.vars();
+    let (p_net, p_dis) = step.params();
     let make = |ours: bool| -> Result<Step<'_>> {
-        let mut opt_net = Opt::new(vm_net.all_vars(), 1e-5, ours)?;
-        let mut opt_dis = Opt::new(vm_dis.all_vars(), 1e-5, ours)?;
-        let (net, b) = (&net, &b);
+        let mut opt_net = Opt::new(
+            net_vars.iter().map(|(_, v)| v.clone()).collect(),
+            1e-5,
+            ours,
+        )?;
+        let mut opt_dis = Opt::new(dis_vars.clone(), 1e-5, ours)?;
+        let (step, net_vars) = (&step, &net_vars);
         Ok(Box::new(move || {
-            let (loss_net, loss_dis) = net.losses(b)?;
-            opt_net.step(&loss_net.backward()?)?;
-            opt_dis.step(&loss_dis.backward()?)
+            let l = step.losses()?;
+            opt_net.step(&l.net_grads(net_vars)?)?;
+            opt_dis.step(&l.dis.backward()?)
         }))
     };
-    let p = per.to_string();
+    let per = (seqs * seq).to_string();
+    let torch_args = ["--net", "ea", "--per-stream", per.as_str()];
     compare(
         a,
-        format!("ASOR-EA {per}x5"),
+        format!(
+            "{} {}x{}",
+            step.cfg.method,
+            seqs * seq,
+            asor_model::streams_for(&step.cfg).len()
+        ),
         make(true)?,
         make(false)?,
-        &["--net", "ea", "--per-stream", &p],
+        (name == "ea").then_some((&torch_args[..], p_net + p_dis)),
     )
 }
 
@@ -493,7 +519,7 @@ fn main() -> std::process::ExitCode {
             let width = match n.as_str() {
                 "vae" => 32,
                 "vae64" => 64,
-                "ea" => 0,
+                "ea" | "na" => 0,
                 _ => continue,
             };
             if let Err(e) = layers::run(width, a.runs) {
@@ -529,9 +555,9 @@ fn main() -> std::process::ExitCode {
         let r = match n.as_str() {
             "vae" => bench_vae(32, &a),
             "vae64" => bench_vae(64, &a),
-            "ea" => bench_ea(&a),
+            "ea" | "na" => bench_real(n, &a),
             other => {
-                eprintln!("unknown net {other} (vae, vae64, ea)");
+                eprintln!("unknown net {other} (vae, vae64, ea, na)");
                 return std::process::ExitCode::from(2);
             }
         };

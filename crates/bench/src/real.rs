@@ -5,8 +5,8 @@
 //! Nothing here defines a network.
 
 use asor_model::{
-    AsorModel, DIS_PREFIX, LossOptions, MaskGrad, Method, ModelConfig, TrainBatch, checkpoint,
-    class_labels, negative_tasks, streams_for, task_tensors,
+    AsorModel, LossOptions, MaskGrad, Method, ModelConfig, TrainBatch, checkpoint, class_labels,
+    negative_tasks, streams_for, task_tensors,
 };
 use asor_proto::TaskSpec;
 use candle_core::{Device, Result, Var};
@@ -51,18 +51,7 @@ impl RealStep {
     /// The trainable variables, sorted by name: (everything but D, D), as
     /// the trainer splits them.
     pub fn vars(&self) -> (Vec<(String, Var)>, Vec<Var>) {
-        let data = self.varmap.data().lock().expect("varmap lock");
-        let mut names: Vec<&String> = data.keys().filter(|k| !k.contains("running_")).collect();
-        names.sort();
-        let (mut net, mut dis) = (Vec::new(), Vec::new());
-        for k in names {
-            if k.starts_with(DIS_PREFIX) {
-                dis.push(data[k].clone());
-            } else {
-                net.push((k.clone(), data[k].clone()));
-            }
-        }
-        (net, dis)
+        checkpoint::split_vars(&self.varmap)
     }
 
     /// Trainable parameters: (everything but D, D).

@@ -18,9 +18,9 @@ use anyhow::{Context, Result, bail};
 use asor_augment::{Batch, LiveClutter, Preprocess, Sampler, SamplerConfig, Sources};
 use asor_kernels::{AdamW, AdamWState};
 use asor_model::{
-    ATT_PREFIX, AsorModel, DIS_PREFIX, LossOptions, MaskGrad, Method, Mode, ModelConfig, RcTwins,
-    Stream, StreamNegatives, TrainBatch, absent_paper_task, checkpoint, class_labels,
-    negative_tasks, streams_for, task_tensors,
+    ATT_PREFIX, AsorModel, LossOptions, MaskGrad, Method, Mode, ModelConfig, RcTwins, Stream,
+    StreamNegatives, TrainBatch, absent_paper_task, checkpoint, class_labels, negative_tasks,
+    streams_for, task_tensors,
 };
 use asor_world::Rng;
 use candle_core::{DType, Device, Tensor, Var};
@@ -373,24 +373,6 @@ fn seed_weights(vm: &VarMap, seed: u64) -> Result<()> {
     Ok(())
 }
 
-/// The trainable variables with their names, sorted by name: (everything
-/// but D, D).
-fn split_vars(vm: &VarMap) -> (Vec<(String, Var)>, Vec<Var>) {
-    let data = vm.data().lock().expect("varmap lock");
-    let mut names: Vec<&String> = data.keys().filter(|k| !k.contains("running_")).collect();
-    names.sort();
-    let mut net = Vec::new();
-    let mut dis = Vec::new();
-    for k in names {
-        if k.starts_with(DIS_PREFIX) {
-            dis.push(data[k].clone());
-        } else {
-            net.push((k.clone(), data[k].clone()));
-        }
-    }
-    (net, dis)
-}
-
 fn optimizer(vars: Vec<Var>, lr: f64, wd: f64) -> Result<AdamW> {
     Ok(AdamW::new(
         vars,
@@ -632,7 +614,7 @@ pub fn train(
     fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
 
     let (varmap, model) = init_model(&cfg, plan.seed, from.as_deref(), &dev)?;
-    let (net_vars, dis_vars) = split_vars(&varmap);
+    let (net_vars, dis_vars) = checkpoint::split_vars(&varmap);
     let mut opt_net = optimizer(
         net_vars.iter().map(|(_, v)| v.clone()).collect(),
         plan.lr,

@@ -6,6 +6,7 @@
 use std::fs;
 use std::path::{Path, PathBuf};
 
+use candle_core::Var;
 use candle_core::{DType, Device};
 use candle_nn::{VarBuilder, VarMap};
 
@@ -148,4 +149,23 @@ pub fn trainable(
             .map_err(|e| ModelError::weights(&path, e))?;
     }
     Ok((varmap, model))
+}
+
+/// The trainable variables of a [`trainable`] model with their names,
+/// sorted by name, split as the optimisers take them: (everything but the
+/// discriminator, the discriminator). Running batch-norm statistics are
+/// not trainable.
+pub fn split_vars(vm: &VarMap) -> (Vec<(String, Var)>, Vec<Var>) {
+    let data = vm.data().lock().expect("varmap lock");
+    let mut names: Vec<&String> = data.keys().filter(|k| !k.contains("running_")).collect();
+    names.sort();
+    let (mut net, mut dis) = (Vec::new(), Vec::new());
+    for k in names {
+        if k.starts_with(crate::DIS_PREFIX) {
+            dis.push(data[k].clone());
+        } else {
+            net.push((k.clone(), data[k].clone()));
+        }
+    }
+    (net, dis)
 }

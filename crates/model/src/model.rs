@@ -399,9 +399,11 @@ impl AsorModel {
         noise: &Tensor,
         mode: Mode,
     ) -> Result<Vision> {
-        self.vision_with(x, task13, noise, mode, MaskGrad::Exact)
+        self.vision_with(x, task13, noise, mode, MaskGrad::Exact, false)
     }
 
+    /// `frozen`: the attention runs as at run time (running statistics)
+    /// and its masked frames are detached, behind a frozen network.
     fn vision_with(
         &self,
         x: &Tensor,
@@ -409,37 +411,17 @@ impl AsorModel {
         noise: &Tensor,
         mode: Mode,
         grad: MaskGrad,
+        frozen: bool,
     ) -> Result<Vision> {
-        let (attention, masked) = match self.attend_with(x, task13, mode, grad)? {
+        let att_mode = if frozen { Mode::Eval } else { mode };
+        let (attention, masked) = match self.attend_with(x, task13, att_mode, grad)? {
+            Some((a, m)) if frozen => (Some(a), Some(m.detach())),
             Some((a, m)) => (Some(a), Some(m)),
             None => (None, None),
         };
         let input = masked.as_ref().unwrap_or(x);
         let encoded = self.encode(input, task13, noise, mode)?;
         let generated = self.generator.fwd(&encoded.z, mode)?;
-        Ok(Vision {
-            attention,
-            masked,
-            encoded,
-            generated,
-        })
-    }
-
-    /// [`AsorModel::vision_with`] in training mode behind a frozen
-    /// attention network: its masks as at run time, detached.
-    fn vision_frozen_attention(
-        &self,
-        x: &Tensor,
-        task13: &Tensor,
-        noise: &Tensor,
-    ) -> Result<Vision> {
-        let (attention, masked) = match self.attend_with(x, task13, Mode::Eval, MaskGrad::Exact)? {
-            Some((a, m)) => (Some(a), Some(m.detach())),
-            None => (None, None),
-        };
-        let input = masked.as_ref().unwrap_or(x);
-        let encoded = self.encode(input, task13, noise, Mode::Train)?;
-        let generated = self.generator.fwd(&encoded.z, Mode::Train)?;
         Ok(Vision {
             attention,
             masked,
@@ -486,11 +468,14 @@ impl AsorModel {
         let x_all = Tensor::cat(&b.images.iter().map(|(_, t)| t).collect::<Vec<_>>(), 0)?;
         let rep = |t: &Tensor| Tensor::cat(&vec![t; ns], 0);
         let task13 = rep(&b.task13)?;
-        let v = if opts.att_frozen {
-            self.vision_frozen_attention(&x_all, &task13, &b.noise)?
-        } else {
-            self.vision_with(&x_all, &task13, &b.noise, Mode::Train, opts.mask_grad)?
-        };
+        let v = self.vision_with(
+            &x_all,
+            &task13,
+            &b.noise,
+            Mode::Train,
+            opts.mask_grad,
+            opts.att_frozen,
+        )?;
         let part = |t: &Tensor, i: usize| t.narrow(0, i * n, n);
         let rec = v.generated.narrow(1, 0, 3)?;
         let mut terms: Vec<(&'static str, Tensor)> = Vec::new();

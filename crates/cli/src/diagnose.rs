@@ -112,6 +112,17 @@ pub struct AttentionFigures {
     pub arm_weight: f64,
 }
 
+/// Attention figures of one task's evaluation scenes.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct TaskAttention {
+    /// The task's name.
+    pub task: String,
+    /// On its clean frames.
+    pub clean: AttentionFigures,
+    /// On the same frames with rendered clutter.
+    pub cluttered: AttentionFigures,
+}
+
 /// Latent invariance figures.
 #[derive(Debug, Clone, Default, Serialize, PartialEq)]
 pub struct Invariance {
@@ -159,6 +170,14 @@ pub struct Diagnosis {
     pub attention_rc: Option<AttentionFigures>,
     /// Attention on the evaluation's cluttered scenes (explicit attention only).
     pub attention_eval: Option<AttentionFigures>,
+    /// Attention on the same scenes' clean frames (explicit attention only).
+    #[serde(default)]
+    pub attention_clean: Option<AttentionFigures>,
+    /// Per task (in [`TaskSpec::PAPER`] order): attention on the clean and
+    /// the cluttered frames of its evaluation scenes, so a task whose target
+    /// the mask covers least shows up beside its closed-loop success.
+    #[serde(default)]
+    pub attention_by_task: Vec<TaskAttention>,
     /// Latent invariance.
     pub invariance: Invariance,
     /// Motor NLL.
@@ -188,6 +207,27 @@ impl Diagnosis {
         };
         s.push_str(&att("O_RC", &self.attention_rc));
         s.push_str(&att("eval clutter", &self.attention_eval));
+        s.push_str(&att("eval clean", &self.attention_clean));
+        if !self.attention_by_task.is_empty() {
+            s.push_str(
+                "  per task, mean mask (clean | clutter): target, arm, overall; target inside mask\n",
+            );
+        }
+        for t in &self.attention_by_task {
+            let (c, r) = (&t.clean, &t.cluttered);
+            s.push_str(&format!(
+                "    {:<42} {:.3} {:.3} {:.3} {:5.1} % | {:.3} {:.3} {:.3} {:5.1} %\n",
+                t.task,
+                c.target_weight,
+                c.arm_weight,
+                c.mean_weight,
+                100.0 * c.target_inside,
+                r.target_weight,
+                r.arm_weight,
+                r.mean_weight,
+                100.0 * r.target_inside
+            ));
+        }
         let v = &self.invariance;
         s.push_str(&format!(
             "  invariance over {} pairs: between frames {:.3}; pasted {:.3} (ratio {:.3}); rendered {:.3} (ratio {:.3})\n",
@@ -236,6 +276,23 @@ struct Seen {
     /// Masked frames and reconstructions `[n][3·s·s]`, for pictures.
     masked: Option<Vec<Vec<f32>>>,
     recon: Vec<Vec<f32>>,
+}
+
+impl Seen {
+    /// The masks and classes of frames `idx` (what [`attention_figures`] reads).
+    fn subset(&self, idx: &[usize]) -> Seen {
+        let pick = |v: &Vec<Vec<f32>>| idx.iter().map(|&i| v[i].clone()).collect();
+        Seen {
+            z: Vec::new(),
+            masks: self.masks.as_ref().map(pick),
+            classes: self
+                .classes
+                .as_ref()
+                .map(|c| idx.iter().map(|&i| c[i]).collect()),
+            masked: None,
+            recon: Vec::new(),
+        }
+    }
 }
 
 fn argmax(v: &[f32]) -> usize {
@@ -689,6 +746,30 @@ pub fn diagnose(ck: &Path, data: &Path, out: &Path, plan: &DiagnosePlan) -> Resu
         &pairs.iter().map(|p| &p.rendered).collect::<Vec<_>>(),
         &rendered,
     );
+    let attention_clean =
+        attention_figures(&pairs.iter().map(|p| &p.clean).collect::<Vec<_>>(), &clean);
+    let attention_by_task = if attention_clean.is_some() {
+        TaskSpec::PAPER
+            .iter()
+            .filter_map(|task| {
+                let idx: Vec<usize> = (0..pairs.len()).filter(|&i| tasks[i] == *task).collect();
+                let sub = |seen: &Seen| seen.subset(&idx);
+                Some(TaskAttention {
+                    task: task.to_string(),
+                    clean: attention_figures(
+                        &idx.iter().map(|&i| &pairs[i].clean).collect::<Vec<_>>(),
+                        &sub(&clean),
+                    )?,
+                    cluttered: attention_figures(
+                        &idx.iter().map(|&i| &pairs[i].rendered).collect::<Vec<_>>(),
+                        &sub(&rendered),
+                    )?,
+                })
+            })
+            .collect()
+    } else {
+        Vec::new()
+    };
     let step = (pairs.len() / plan.pictures.max(1)).max(1);
     for (k, i) in (0..pairs.len())
         .step_by(step)
@@ -713,6 +794,8 @@ pub fn diagnose(ck: &Path, data: &Path, out: &Path, plan: &DiagnosePlan) -> Resu
         seed: plan.seed,
         attention_rc,
         attention_eval,
+        attention_clean,
+        attention_by_task,
         invariance,
         motor,
     };

@@ -250,9 +250,11 @@ struct TrainArgs {
     /// Sequences per motor fine-tuning batch.
     #[arg(long, default_value_t = 16)]
     motor_batch: usize,
-    /// Augmented copies of each demonstration in the motor fine-tuning (ASOR methods).
-    #[arg(long, default_value_t = 2)]
-    motor_copies: usize,
+    /// Augmented copies of each demonstration in the motor fine-tuning
+    /// (ASOR methods; 2 unless given). May change at a resume: the motor
+    /// fine-tuning then runs again from the joint steps' motor network.
+    #[arg(long)]
+    motor_copies: Option<usize>,
     /// Target noise σ of the motor fine-tuning (the authors' 0.05; 0 for none).
     #[arg(long, default_value_t = 0.0)]
     motor_target_noise: f64,
@@ -705,7 +707,7 @@ fn train_cmd(a: TrainArgs) -> Result<()> {
             };
             p.cut_rec_att = a.cut_rec_att;
             p.motor_batch = a.motor_batch.max(1);
-            p.motor_copies = a.motor_copies;
+            p.motor_copies = a.motor_copies.unwrap_or(2);
             p.motor_target_noise = a.motor_target_noise;
             p.att_pretrain = a.att_pretrain;
             p.att_seqs = a.att_seqs;
@@ -735,9 +737,13 @@ fn train_cmd(a: TrainArgs) -> Result<()> {
                 || a.att_interleave_every.is_some()
                 || a.att_rc_pairs
                 || a.att_rc_weight.is_some()
-                || a.att_freeze_at.is_some()) =>
+                || a.att_freeze_at.is_some()
+                || a.motor_copies.is_some()) =>
         {
             let mut p = train::stored_plan(&a.out)?;
+            if let Some(k) = a.motor_copies {
+                p.motor_copies = k;
+            }
             p.att_rc_pairs |= a.att_rc_pairs;
             if let Some(w) = a.att_rc_weight {
                 p.att_rc_scale = w;

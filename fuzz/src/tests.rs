@@ -63,6 +63,7 @@ fn proto_seeds() -> Vec<(&'static str, Vec<u8>)> {
             encode(&MotorCommand {
                 header: header("motor"),
                 row: [0.5, 0.25, 0.75, 0.5, 0.5, 0.5, 1.0],
+                confidence: Default::default(),
             }),
         ),
         (

@@ -1,12 +1,12 @@
 //! Every key expression of the pipeline, built here and nowhere else.
 //!
-//! A key is `asor/@v1/{robot}/{publisher}/{topic}`: named by the service that
-//! publishes it, never by its consumer. `@v1` is a verbatim chunk, so nodes of
+//! A key is `asor/@v2/{robot}/{publisher}/{topic}`: named by the service that
+//! publishes it, never by its consumer. `@v2` is a verbatim chunk, so nodes of
 //! another protocol version never hear each other; bump it together with
-//! [`crate::PROTOCOL_VERSION`]. The robot comes early, so `asor/@v1/{robot}/**`
+//! [`crate::PROTOCOL_VERSION`]. The robot comes early, so `asor/@v2/{robot}/**`
 //! records everything one robot does.
 //!
-//! | key (after `asor/@v1/{robot}/`) | payload | publisher | QoS |
+//! | key (after `asor/@v2/{robot}/`) | payload | publisher | QoS |
 //! |---|---|---|---|
 //! | `camera/frame` | [`Frame`] | camera, sim | latest-only |
 //! | `augmentor/frame` | [`Frame`] | augmentor | latest-only |
@@ -27,7 +27,7 @@ use std::fmt;
 use std::marker::PhantomData;
 
 /// The prefix of every key: project and protocol version.
-pub const PREFIX: &str = "asor/@v1";
+pub const PREFIX: &str = "asor/@v2";
 /// Longest robot or service name in bytes.
 pub const MAX_NAME_LEN: usize = 64;
 

@@ -40,11 +40,11 @@ pub use codec::{DecodeError, Kind, Message, decode, encode, peek};
 pub use episode::{Episode, Outcome};
 pub use header::{Header, Origin};
 pub use health::{Counters, Health};
-pub use motor::MotorCommand;
+pub use motor::{Confidence, ConfidenceGate, MotorCommand};
 pub use task::{Action, Colour, ParseTaskError, Shape, TaskMsg, TaskSpec};
 pub use tensor::{DType, Tensor, TensorView};
 pub use vision::{Latent, Reconstruction};
 
 /// Version of the wire and on-disk protocol. Bumped with any incompatible
-/// change, together with the `@v1` chunk of [`keys::PREFIX`].
-pub const PROTOCOL_VERSION: u16 = 1;
+/// change, together with the `@v2` chunk of [`keys::PREFIX`].
+pub const PROTOCOL_VERSION: u16 = 2;

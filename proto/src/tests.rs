@@ -42,6 +42,7 @@ fn latent() -> Latent {
         z: vec![0.5, -1.25, 3.0],
         mean: vec![0.25, -1.0, 2.5],
         logstd: vec![-2.0, -1.5, -3.0],
+        input_error: 0.0,
     }
 }
 
@@ -56,6 +57,7 @@ fn motor() -> MotorCommand {
     MotorCommand {
         header: header("motor", 5),
         row: [1.0, 0.75, 0.8, 0.625, 0.75, 0.675, 0.0],
+        confidence: Default::default(),
     }
 }
 
@@ -163,8 +165,10 @@ fn layout_of_the_envelope_is_stable() {
     assert_eq!(&b[..4], b"ASOR");
     assert_eq!(u16::from_le_bytes([b[4], b[5]]), PROTOCOL_VERSION);
     assert_eq!(b[6], Kind::MotorCommand as u8);
-    // Header: 4 x u64 + u16 length + "motor"; body: 7 x f32.
-    assert_eq!(b.len(), ENVELOPE_LEN + 32 + 2 + 5 + 28);
+    // Header: 4 x u64 + u16 length + "motor"; body: 7 x f32, then the
+    // confidence: spread and input error (2 x f32) and the margin's flag
+    // (no margin: nothing after it).
+    assert_eq!(b.len(), ENVELOPE_LEN + 32 + 2 + 5 + 28 + 8 + 1);
 }
 
 #[test]
@@ -319,6 +323,7 @@ fn impossible_shapes_are_rejected() {
         z: vec![],
         mean: vec![],
         logstd: vec![],
+        input_error: 0.0,
     };
     assert!(matches!(
         decode::<Latent>(&encode(&l)),
@@ -570,21 +575,21 @@ fn keys_are_built_in_one_place() {
     let robot = Name::new("al5d-1").unwrap();
     assert_eq!(
         keys::CAMERA_FRAME.at(&robot).as_str(),
-        "asor/@v1/al5d-1/camera/frame"
+        "asor/@v2/al5d-1/camera/frame"
     );
     assert_eq!(
         keys::MOTOR_COMMAND.at(&robot).to_string(),
-        "asor/@v1/al5d-1/motor/command"
+        "asor/@v2/al5d-1/motor/command"
     );
     let motor = Name::new("motor").unwrap();
     assert_eq!(
         keys::health(&robot, &motor).as_str(),
-        "asor/@v1/al5d-1/motor/health"
+        "asor/@v2/al5d-1/motor/health"
     );
-    assert_eq!(keys::alive(&robot, &motor), "asor/@v1/al5d-1/motor/alive");
-    assert_eq!(keys::alive_all(&robot), "asor/@v1/al5d-1/*/alive");
-    assert_eq!(keys::robot_all(&robot), "asor/@v1/al5d-1/**");
-    assert_eq!(keys::arm_serial(&robot), "asor/@v1/al5d-1/arm/ssc32");
+    assert_eq!(keys::alive(&robot, &motor), "asor/@v2/al5d-1/motor/alive");
+    assert_eq!(keys::alive_all(&robot), "asor/@v2/al5d-1/*/alive");
+    assert_eq!(keys::robot_all(&robot), "asor/@v2/al5d-1/**");
+    assert_eq!(keys::arm_serial(&robot), "asor/@v2/al5d-1/arm/ssc32");
 
     let all = [
         keys::CAMERA_FRAME.at(&robot).to_string(),
@@ -604,7 +609,7 @@ fn keys_are_built_in_one_place() {
     unique.dedup();
     assert_eq!(unique.len(), all.len(), "two topics share a key");
     for k in &all {
-        assert!(k.starts_with("asor/@v1/al5d-1/"));
+        assert!(k.starts_with("asor/@v2/al5d-1/"));
         assert_eq!(k.split('/').count(), 5, "{k}");
     }
 }
@@ -624,8 +629,8 @@ fn services_have_valid_unique_names_and_their_tokens_parse_back() {
     names.sort_unstable();
     names.dedup();
     assert_eq!(names.len(), keys::SERVICES.len());
-    assert_eq!(keys::service_of_alive("asor/@v1/al5d/motor/health"), None);
-    assert_eq!(keys::service_of_alive("asor/@v1/al5d/motor/alive/x"), None);
+    assert_eq!(keys::service_of_alive("asor/@v2/al5d/motor/health"), None);
+    assert_eq!(keys::service_of_alive("asor/@v2/al5d/motor/alive/x"), None);
     assert_eq!(keys::service_of_alive("other/al5d/motor/alive"), None);
 }
 
@@ -645,4 +650,82 @@ fn names_that_would_break_a_key_are_refused() {
     }
     assert_eq!(Name::new(&"x".repeat(65)), Err(NameError::TooLong));
     assert!("arm_bridge-2".parse::<Name>().is_ok());
+}
+
+fn conf(margin: Option<f32>) -> crate::Confidence {
+    crate::Confidence {
+        spread: 0.01,
+        input_error: 0.02,
+        margin,
+    }
+}
+
+#[test]
+fn the_confidence_gate_holds_after_n_low_margins_and_moves_after_n_high_ones() {
+    let mut g = crate::ConfidenceGate::new(0.0, 3);
+    let low = conf(Some(-0.5));
+    let high = conf(Some(0.5));
+    // Two low ones pass; the third starts the hold and is refused.
+    assert!(g.admit(&low) && g.admit(&low));
+    assert!(!g.admit(&low));
+    assert!(g.holding());
+    assert_eq!((g.holds, g.refused), (1, 1));
+    // One high one in between does not end it, nor does a run of two.
+    assert!(!g.admit(&high) && !g.admit(&high));
+    assert!(!g.admit(&low));
+    assert!(!g.admit(&high) && !g.admit(&high));
+    assert!(
+        g.admit(&high),
+        "the third confident command in a row moves the arm"
+    );
+    assert!(!g.holding());
+    assert_eq!((g.holds, g.refused), (1, 6));
+    // Uncalibrated commands pass (and are counted), but not through a hold.
+    assert!(g.admit(&conf(None)));
+    assert_eq!(g.uncalibrated, 1);
+    for _ in 0..3 {
+        g.admit(&low);
+    }
+    assert!(g.holding() && !g.admit(&conf(None)));
+    // A new episode ends the hold.
+    g.reset();
+    assert!(!g.holding() && g.admit(&low));
+    // frames 0: off.
+    let mut off = crate::ConfidenceGate::new(0.0, 0);
+    assert!((0..10).all(|_| off.admit(&low)));
+}
+
+#[test]
+fn the_margin_is_the_weaker_signal_against_its_quantile() {
+    let c = crate::Confidence::calibrated(0.02, 0.01, 0.01, 0.04);
+    // spread twice its quantile: −ln 2; error a quarter: +ln 4.
+    let m = c.margin.unwrap();
+    assert!((m + 2f32.ln()).abs() < 1e-6, "{m}");
+    assert!(
+        crate::Confidence::calibrated(0.0, 0.0, 0.01, 0.04)
+            .margin
+            .unwrap()
+            > 50.0
+    );
+}
+
+#[test]
+fn a_command_carries_its_confidence_and_bad_confidence_is_refused() {
+    for margin in [Some(-1.25), None] {
+        let mut m = motor();
+        m.confidence = conf(margin);
+        let back: MotorCommand = decode(&encode(&m)).unwrap();
+        assert_eq!(back, m);
+    }
+    let mut m = motor();
+    m.confidence.spread = -1.0;
+    assert!(matches!(
+        decode::<MotorCommand>(&encode(&m)),
+        Err(DecodeError::BadShape(_))
+    ));
+    m.confidence.spread = f32::NAN;
+    assert!(matches!(
+        decode::<MotorCommand>(&encode(&m)),
+        Err(DecodeError::NonFinite(_))
+    ));
 }

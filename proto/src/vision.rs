@@ -17,6 +17,11 @@ pub struct Latent {
     pub mean: Vec<f32>,
     /// The posterior log standard deviation.
     pub logstd: Vec<f32>,
+    /// The generator's mean squared error on the frame it encoded (the
+    /// masked frame with explicit attention), from the posterior mean; the
+    /// motor service turns it into part of its [`crate::Confidence`].
+    /// Finite, ≥ 0.
+    pub input_error: f32,
 }
 
 impl Message for Latent {
@@ -30,6 +35,7 @@ impl Message for Latent {
         w.f32s(&self.z);
         w.f32s(&self.mean);
         w.f32s(&self.logstd);
+        w.f32(self.input_error);
     }
 
     fn decode_body(r: &mut Reader<'_>, header: Header) -> Result<Self, DecodeError> {
@@ -41,11 +47,16 @@ impl Message for Latent {
                 "z, mean and logstd must have one non-zero length",
             ));
         }
+        let input_error = r.f32("latent input error")?;
+        if input_error < 0.0 {
+            return Err(DecodeError::BadShape("input error must not be negative"));
+        }
         Ok(Latent {
             header,
             z,
             mean,
             logstd,
+            input_error,
         })
     }
 }

@@ -90,6 +90,7 @@ pub(crate) fn command(seq: u64, capture_ns: u64, episode_id: u64, base: f32) -> 
             ..Header::new("motor")
         },
         row: row(base),
+        confidence: Default::default(),
     }
 }
 

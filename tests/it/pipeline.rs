@@ -363,12 +363,14 @@ fn encoded_garbage() -> Vec<(&'static str, Vec<u8>)> {
     let nan_cmd = encode(&MotorCommand {
         header: Header::new("test"),
         row: [0.5, f32::NAN, 0.7, 0.7, 0.7, 0.7, 0.0],
+        confidence: Default::default(),
     });
     let nan_latent = encode(&Latent {
         header: Header::new("test"),
         z: vec![f32::NAN; 32],
         mean: vec![0.0; 32],
         logstd: vec![0.0; 32],
+        input_error: 0.0,
     });
     let mut truncated = encode(&frame);
     truncated.truncate(20);

@@ -12,7 +12,9 @@ use asor_eval::{
 use asor_proto::TaskSpec;
 use asor_world::Clutter;
 
-use crate::policy::ModelPolicy;
+use asor_model::{CALIBRATION_FILE, Calibration};
+
+use crate::policy::{CameraFault, GateSpec, ModelPolicy};
 use crate::train::CHECKPOINT_DIR;
 
 /// What to run.
@@ -32,6 +34,10 @@ pub struct EvalPlan {
     pub threads: usize,
     /// Time limit per trial, simulated seconds.
     pub max_seconds: f32,
+    /// The confidence gate's (threshold, commands in a row), if applied.
+    pub gate: Option<(f32, u32)>,
+    /// What the camera shows the policy.
+    pub fault: CameraFault,
 }
 
 /// A run directory's checkpoint, or the checkpoint directory itself.
@@ -68,9 +74,28 @@ pub fn run(
         .iter()
         .map(|d| resolve_checkpoint(d))
         .collect::<Result<Vec<_>>>()?;
-    // Fail on a broken checkpoint before any trial runs.
+    // Fail on a broken checkpoint (or a missing calibration) before any
+    // trial runs.
+    let mut gates = Vec::new();
     for ck in &cks {
         ModelPolicy::load(ck, false)?;
+        gates.push(match plan.gate {
+            Some((min, frames)) => {
+                let Some(calibration) = Calibration::load(ck)? else {
+                    bail!(
+                        "{} has no {CALIBRATION_FILE}: run `asor calibrate --checkpoint {}` first",
+                        ck.display(),
+                        ck.display()
+                    );
+                };
+                Some(GateSpec {
+                    calibration,
+                    min,
+                    frames,
+                })
+            }
+            None => None,
+        });
     }
     fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let mut reports = Vec::new();
@@ -80,7 +105,7 @@ pub fn run(
         .map(|ck| Ok(asor_model::checkpoint::read_config(ck)?.method.to_string()))
         .collect::<Result<Vec<_>>>()?;
     let names = report_names(&cks, &methods);
-    for (i, (ck, name)) in cks.iter().zip(&names).enumerate() {
+    for (i, ((ck, name), gate)) in cks.iter().zip(&names).zip(&gates).enumerate() {
         let sub = out.join(name);
         let cfg = EvalConfig {
             tasks: plan.tasks.clone(),
@@ -94,9 +119,14 @@ pub fn run(
         };
         let viz = plan.record > 0;
         let done_before = i * plan.tasks.len() * plan.clutter.len() * plan.trials;
-        let mut report = evaluate_batched(&cfg, || ModelPolicy::load(ck, viz), &|d, _| {
-            progress(done_before + d, total)
-        })?;
+        let load = || {
+            let p = ModelPolicy::load(ck, viz)?.with_fault(plan.fault);
+            Ok(match gate {
+                Some(g) => p.with_gate(g.clone()),
+                None => p,
+            })
+        };
+        let mut report = evaluate_batched(&cfg, load, &|d, _| progress(done_before + d, total))?;
         report.policy.clone_from(name);
         report.write_all(&sub)?;
         fs::write(sub.join("checkpoint.txt"), format!("{}\n", ck.display()))?;

@@ -3,6 +3,7 @@
 //! pasted-versus-rendered gap ASOR relies on; the distributed pipeline's
 //! commands are dispatched to `asor_launch`.
 
+pub mod calibrate;
 pub mod diagnose;
 pub mod evaluate;
 pub mod expert_check;
@@ -121,6 +122,22 @@ enum Command {
         /// (training-mode batch norm) instead of the running averages.
         #[arg(long)]
         batch_stats: bool,
+    },
+    /// Calibrate a checkpoint's confidence on held-out clean
+    /// demonstrations: the 99th percentiles of the motor mixture's spread
+    /// and of the generator's input error, written to `confidence.json`
+    /// beside the weights (the motor service and `asor eval
+    /// --confidence-gate` read it).
+    Calibrate {
+        /// Run or checkpoint directories, comma separated.
+        #[arg(long)]
+        checkpoint: String,
+        /// Held-out seed of the demonstrations' scenes.
+        #[arg(long, default_value_t = calibrate::SEED)]
+        seed: u64,
+        /// Held-out demonstrations per task.
+        #[arg(long, default_value_t = 5)]
+        demos_per_task: usize,
     },
     /// Launch the pipeline of a profile: router, services in order, supervision.
     Up(launch::UpArgs),
@@ -346,6 +363,22 @@ struct EvalArgs {
     /// Time limit per trial in simulated seconds.
     #[arg(long, default_value_t = 120.0)]
     max_seconds: f32,
+    /// Apply the arm bridge's confidence gate in the closed loop (needs
+    /// the checkpoint's `confidence.json`, from `asor calibrate`); the
+    /// trials' CSV counts the steps held and those below the margin.
+    #[arg(long)]
+    confidence_gate: bool,
+    /// The gate's commands in a row (as `asor-arm-bridge --confidence-frames`;
+    /// 0: measure the confidence, never hold).
+    #[arg(long, default_value_t = 3)]
+    confidence_frames: u32,
+    /// The gate's threshold on the margin (as `asor-arm-bridge --confidence-min`).
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    confidence_min: f32,
+    /// What the camera shows the policy instead of the scene (to measure
+    /// the gate on inputs no demonstration looked like).
+    #[arg(long, value_enum, default_value_t = policy::CameraFault::None)]
+    camera_fault: policy::CameraFault,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -619,6 +652,26 @@ pub fn run(args: impl IntoIterator<Item = OsString>) -> Result<()> {
                 .with_context(|| format!("writing {}", out.join("diagnose.md").display()))?;
             Ok(())
         }
+        Command::Calibrate {
+            checkpoint,
+            seed,
+            demos_per_task,
+        } => {
+            for dir in checkpoint.split(',').map(|p| PathBuf::from(p.trim())) {
+                let ck = evaluate::resolve_checkpoint(&dir)?;
+                let c = calibrate::calibrate(&ck, seed, demos_per_task)?;
+                println!(
+                    "{}: {} frames of {} demonstrations; 99th percentiles: spread {:.5}, input error {:.5} (written {})",
+                    ck.display(),
+                    c.frames,
+                    c.episodes,
+                    c.spread_q,
+                    c.input_error_q,
+                    ck.join(asor_model::CALIBRATION_FILE).display()
+                );
+            }
+            Ok(())
+        }
         Command::Up(a) => launch::up_cmd(a),
         Command::Down(a) => launch::down_cmd(a),
         Command::Status(a) => launch::status_cmd(a),
@@ -807,6 +860,10 @@ fn eval_cmd(a: EvalArgs) -> Result<()> {
         record: a.record,
         threads: a.threads,
         max_seconds: a.max_seconds,
+        gate: a
+            .confidence_gate
+            .then_some((a.confidence_min, a.confidence_frames)),
+        fault: a.camera_fault,
     };
     let pb = bar("eval");
     let reports = evaluate::run(&dirs, &plan, &a.out, &|done, total| {

@@ -55,8 +55,8 @@ use asor_augment::{Preprocess, chw_to_rgb};
 use asor_eval::{BatchPolicy, EvalError, Observation, PolicyAction, PolicyViz};
 use asor_model::layers::LstmState;
 use asor_model::nets::MotorState;
-use asor_model::{AsorModel, Mode, checkpoint};
-use asor_proto::TaskSpec;
+use asor_model::{AsorModel, Calibration, Mode, checkpoint};
+use asor_proto::{ConfidenceGate, TaskSpec};
 use candle_core::{DType, Device, Tensor};
 use image::{GrayImage, RgbImage};
 
@@ -127,13 +127,76 @@ const TASK17: usize = 17;
 /// Length of the shape + colour code the attention network and encoder read.
 const TASK13: usize = 13;
 
-/// One lane's episode: its task and its motor state (three LSTM layers'
-/// `h` and `c`, `hidden` values each).
+/// One lane's episode: its task, its motor state (three LSTM layers'
+/// `h` and `c`, `hidden` values each) and its confidence gate.
 #[derive(Debug, Clone)]
 struct Lane {
     task: TaskSpec,
     h: [Vec<f32>; 3],
     c: [Vec<f32>; 3],
+    gate: ConfidenceGate,
+}
+
+/// The arm bridge's confidence gate in the closed loop: the checkpoint's
+/// calibration turns each step's spread and input error into a margin, and
+/// [`ConfidenceGate`] (the bridge's own rule) decides when the arm holds.
+#[derive(Debug, Clone)]
+pub struct GateSpec {
+    /// The checkpoint's calibration.
+    pub calibration: Calibration,
+    /// The gate's threshold on the margin.
+    pub min: f32,
+    /// Commands in a row below it before the arm holds (0: measure the
+    /// confidence, never hold).
+    pub frames: u32,
+}
+
+/// What the camera shows the policy instead of the scene, for measuring
+/// the confidence gate on inputs no demonstration looked like.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum CameraFault {
+    /// The scene as rendered.
+    #[default]
+    None,
+    /// A black frame (a dead or unplugged camera).
+    Black,
+    /// A covered lens: a uniform dark brown frame.
+    Cover,
+    /// The table and everything behind it replaced by a coloured
+    /// checkerboard (a background no demonstration had); the arm and the
+    /// objects as rendered.
+    Background,
+}
+
+impl CameraFault {
+    /// `frame` as the policy sees it under the fault (`sim` renders the ids
+    /// the background needs).
+    pub fn apply(self, frame: &RgbImage, sim: &asor_world::Sim) -> RgbImage {
+        match self {
+            CameraFault::None => frame.clone(),
+            CameraFault::Black => RgbImage::new(frame.width(), frame.height()),
+            CameraFault::Cover => {
+                RgbImage::from_pixel(frame.width(), frame.height(), image::Rgb([52, 40, 31]))
+            }
+            CameraFault::Background => {
+                let ids = sim.render_ids(frame.width());
+                let mut out = frame.clone();
+                let w = frame.width();
+                for (i, px) in out.pixels_mut().enumerate() {
+                    let id = ids.get(i).copied().unwrap_or(asor_world::render::NO_ID);
+                    if id == asor_world::view::TABLE_ID || id == asor_world::render::NO_ID {
+                        let (x, y) = (i as u32 % w, i as u32 / w);
+                        *px = if (x / 4 + y / 4) % 2 == 0 {
+                            image::Rgb([30, 160, 60])
+                        } else {
+                            image::Rgb([200, 40, 170])
+                        };
+                    }
+                }
+                out
+            }
+        }
+    }
 }
 
 /// A checkpoint run over up to [`LANES`] episodes at once.
@@ -144,6 +207,8 @@ pub struct ModelPolicy {
     viz: bool,
     rows: usize,
     lanes: Vec<Option<Lane>>,
+    gate: Option<GateSpec>,
+    fault: CameraFault,
 }
 
 fn policy_err(e: impl std::fmt::Display) -> EvalError {
@@ -179,7 +244,22 @@ impl ModelPolicy {
             viz,
             rows,
             lanes: vec![None; LANES.div_ceil(rows) * rows],
+            gate: None,
+            fault: CameraFault::None,
         }
+    }
+
+    /// Measures each step's confidence and holds the arm as the arm
+    /// bridge's gate would ([`GateSpec`]).
+    pub fn with_gate(mut self, gate: GateSpec) -> ModelPolicy {
+        self.gate = Some(gate);
+        self
+    }
+
+    /// Shows the policy `fault` instead of the scene.
+    pub fn with_fault(mut self, fault: CameraFault) -> ModelPolicy {
+        self.fault = fault;
+        self
     }
 
     /// Rows of every forward pass.
@@ -251,11 +331,18 @@ impl ModelPolicy {
             .try_into()
             .map_err(|_| candle_core::Error::Msg("three motor layers".into()))?;
         let mut ms = MotorState(layers);
-        let rows: Vec<f32> = self
-            .model
-            .motor_step(&t17, &e.mean, &mut ms)?
-            .flatten_all()?
-            .to_vec1()?;
+        let (rows, spread) = self.model.motor_step_spread(&t17, &e.mean, &mut ms)?;
+        let rows: Vec<f32> = rows.flatten_all()?.to_vec1()?;
+        // The confidence's raw signals, when a gate is on (the generator
+        // runs only then or for pictures: the command does not depend on it).
+        let signals = match &self.gate {
+            Some(_) => {
+                let generated = self.model.generator.fwd(&e.z, Mode::Eval)?;
+                let err: Vec<f32> = self.model.input_error(input, &generated)?.to_vec1()?;
+                Some((spread.to_vec1::<f32>()?, err))
+            }
+            None => None,
+        };
         if rows.len() != rows_n * 7 {
             candle_core::bail!("the motor network gave {} values", rows.len());
         }
@@ -279,17 +366,30 @@ impl ModelPolicy {
         for (r, &(l, _)) in steps.iter().enumerate() {
             let mut row = [0f32; 7];
             row.copy_from_slice(&rows[r * 7..(r + 1) * 7]);
+            let confidence = match (&self.gate, &signals) {
+                (Some(g), Some((sp, err))) => Some(g.calibration.confidence(sp[r], err[r])),
+                _ => None,
+            };
+            let mut hold = false;
             if let Some(Some(lane)) = self.lanes.get_mut(l) {
                 for (layer, (h, c)) in new_state.iter().enumerate() {
                     lane.h[layer].copy_from_slice(&h[r * hd..(r + 1) * hd]);
                     lane.c[layer].copy_from_slice(&c[r * hd..(r + 1) * hd]);
+                }
+                if let Some(c) = &confidence {
+                    hold = !lane.gate.admit(c);
                 }
             }
             let viz = match &pictures {
                 Some(p) => p.row(r, s, att_side),
                 None => PolicyViz::default(),
             };
-            out.push(PolicyAction { row, viz });
+            out.push(PolicyAction {
+                row,
+                viz,
+                hold,
+                confidence,
+            });
         }
         Ok(out)
     }
@@ -379,10 +479,15 @@ impl BatchPolicy for ModelPolicy {
             .lanes
             .get_mut(lane)
             .ok_or_else(|| EvalError::Policy(format!("no lane {lane}")))?;
+        let gate = match &self.gate {
+            Some(g) => ConfidenceGate::new(g.min, g.frames),
+            None => ConfidenceGate::new(0.0, 0),
+        };
         *slot = Some(Lane {
             task,
             h: std::array::from_fn(|_| vec![0.0; hd]),
             c: std::array::from_fn(|_| vec![0.0; hd]),
+            gate,
         });
         Ok(())
     }
@@ -396,6 +501,15 @@ impl BatchPolicy for ModelPolicy {
             if l >= seen.len() || std::mem::replace(&mut seen[l], true) {
                 return Err(EvalError::Policy(format!("lane {l} twice or out of range")));
             }
+        }
+        if self.fault != CameraFault::None {
+            let seen: Vec<RgbImage> = steps
+                .iter()
+                .map(|(_, o)| self.fault.apply(o.frame, o.sim))
+                .collect();
+            let frames: Vec<(usize, &RgbImage)> =
+                steps.iter().map(|(l, _)| *l).zip(seen.iter()).collect();
+            return self.forward(&frames).map_err(policy_err);
         }
         let frames: Vec<(usize, &RgbImage)> = steps.iter().map(|(l, o)| (*l, o.frame)).collect();
         self.forward(&frames).map_err(policy_err)

@@ -61,6 +61,7 @@ impl Policy for ExpertPolicy {
         Ok(PolicyAction {
             row: a.pulses.to_dataset_row(a.open),
             viz: PolicyViz::default(),
+            ..PolicyAction::default()
         })
     }
 }

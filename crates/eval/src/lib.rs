@@ -147,6 +147,11 @@ pub struct PolicyAction {
     pub row: [f32; 7],
     /// Pictures for the recording (ignored when the trial is not recorded).
     pub viz: PolicyViz,
+    /// The confidence gate holds the arm: the row is not executed, the arm
+    /// is commanded to stay where it is (what the arm bridge does).
+    pub hold: bool,
+    /// The policy's confidence in the row, if it measures one.
+    pub confidence: Option<asor_proto::Confidence>,
 }
 
 /// A closed-loop controller of the arm.
@@ -283,6 +288,13 @@ pub struct TrialResult {
     pub dx_m: f32,
     /// Whether the gripper held the target at the end.
     pub held: bool,
+    /// Policy steps the confidence gate held the arm.
+    #[serde(default)]
+    pub gate_held_steps: u64,
+    /// Policy steps whose confidence margin was below 0 (the 1st
+    /// percentile of the calibration frames), held or not.
+    #[serde(default)]
+    pub low_confidence_steps: u64,
 }
 
 /// Success counts of one (task, clutter) cell.

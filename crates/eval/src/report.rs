@@ -28,7 +28,7 @@ fn csv_field(s: &str) -> String {
 }
 
 /// Header of [`EvalReport::csv`].
-pub const TRIALS_HEADER: &str = "policy,task,sentence,clutter,clutter_count,trial,seed,success,seconds,reason,rejected_commands,policy_steps,tool_travel_m,lift_m,dx_m,held";
+pub const TRIALS_HEADER: &str = "policy,task,sentence,clutter,clutter_count,trial,seed,success,seconds,reason,rejected_commands,policy_steps,tool_travel_m,lift_m,dx_m,held,gate_held_steps,low_confidence_steps";
 
 /// Header of [`EvalReport::cells_csv`].
 pub const CELLS_HEADER: &str =
@@ -147,7 +147,7 @@ impl EvalReport {
         for t in &self.trials {
             let _ = writeln!(
                 s,
-                "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+                "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
                 csv_field(&self.policy),
                 t.task.slug(),
                 csv_field(&t.task.to_string()),
@@ -163,7 +163,9 @@ impl EvalReport {
                 t.tool_travel_m,
                 t.lift_m,
                 t.dx_m,
-                t.held
+                t.held,
+                t.gate_held_steps,
+                t.low_confidence_steps
             );
         }
         s

@@ -115,6 +115,8 @@ struct Episode {
     k: u32,
     bad_rows: u64,
     policy_steps: u64,
+    gate_held_steps: u64,
+    low_confidence_steps: u64,
     travel: f32,
     tool: [f32; 3],
     /// The frame of step `k` while the episode waits for a command.
@@ -169,6 +171,8 @@ impl Episode {
             k: 0,
             bad_rows: 0,
             policy_steps: 0,
+            gate_held_steps: 0,
+            low_confidence_steps: 0,
             travel: 0.0,
             tool,
             frame: None,
@@ -239,11 +243,25 @@ impl Episode {
             ));
         };
         self.policy_steps += 1;
-        match Pulses::from_dataset_row(&action.row) {
-            Some(p) => {
-                self.sim.command(&p);
+        if action
+            .confidence
+            .and_then(|c| c.margin)
+            .is_some_and(|m| m < 0.0)
+        {
+            self.low_confidence_steps += 1;
+        }
+        if action.hold {
+            // The arm bridge's hold: the servos stay where they are.
+            self.gate_held_steps += 1;
+            let here = self.sim.joints().to_pulses();
+            self.sim.command(&here);
+        } else {
+            match Pulses::from_dataset_row(&action.row) {
+                Some(p) => {
+                    self.sim.command(&p);
+                }
+                None => self.bad_rows += 1,
             }
-            None => self.bad_rows += 1,
         }
         self.acted = true;
         if let Some(rec) = recorder {
@@ -271,6 +289,8 @@ impl Episode {
             lift_m: o.lift,
             dx_m: o.dx,
             held: o.held,
+            gate_held_steps: self.gate_held_steps,
+            low_confidence_steps: self.low_confidence_steps,
         }
     }
 }

@@ -57,6 +57,7 @@ impl Policy for HoldHome {
         Ok(PolicyAction {
             row: Joints::home().to_pulses().to_dataset_row(1.0),
             viz: PolicyViz::default(),
+            ..PolicyAction::default()
         })
     }
 }
@@ -90,6 +91,7 @@ impl Policy for NanPolicy {
         Ok(PolicyAction {
             row,
             viz: PolicyViz::default(),
+            ..PolicyAction::default()
         })
     }
 }
@@ -134,6 +136,7 @@ impl Policy for Wander {
                 masked: Some(f.clone()),
                 reconstruction: Some(image::imageops::flip_horizontal(f)),
             },
+            ..PolicyAction::default()
         })
     }
 }

@@ -76,6 +76,7 @@ impl Policy for Walk {
         Ok(PolicyAction {
             row: self.row,
             viz: PolicyViz::default(),
+            ..PolicyAction::default()
         })
     }
 }

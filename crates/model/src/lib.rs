@@ -12,6 +12,7 @@
 //! other devices); the weights are the same either way.
 
 pub mod checkpoint;
+mod confidence;
 mod config;
 pub mod layers;
 mod model;
@@ -24,6 +25,7 @@ use candle_core::{Device, Tensor};
 
 use asor_proto::{Colour, Shape, TaskSpec};
 
+pub use confidence::{CALIBRATION_FILE, Calibration, quantile};
 pub use config::{Method, ModelConfig};
 pub use layers::Mode;
 pub use model::{

@@ -802,6 +802,36 @@ impl AsorModel {
     ) -> Result<Tensor> {
         self.motor.step(task17, z, state)?.mode_mean()
     }
+
+    /// [`AsorModel::motor_step`] with the mixture's spread `[b]`
+    /// ([`crate::nets::Mixture::spread`]).
+    pub fn motor_step_spread(
+        &self,
+        task17: &Tensor,
+        z: &Tensor,
+        state: &mut MotorState,
+    ) -> Result<(Tensor, Tensor)> {
+        let mix = self.motor.step(task17, z, state)?;
+        Ok((mix.mode_mean()?, mix.spread()?))
+    }
+
+    /// The generator's mean squared error `[b]` on the frames the encoder
+    /// read: `generated` (the generator's output) against `input` (the
+    /// masked frame with explicit attention, which the generator's second
+    /// three channels reconstruct; else the frame, its first three).
+    pub fn input_error(&self, input: &Tensor, generated: &Tensor) -> Result<Tensor> {
+        let first = if self.config().method.explicit_attention() {
+            3
+        } else {
+            0
+        };
+        generated
+            .narrow(1, first, 3)?
+            .sub(input)?
+            .sqr()?
+            .flatten_from(1)?
+            .mean(1)
+    }
 }
 
 /// The attention network's terms of one batch (unweighted).

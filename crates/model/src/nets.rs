@@ -581,6 +581,17 @@ impl Mixture {
         ll.log_sum_exp(D::Minus1)?.neg()
     }
 
+    /// The mixture's spread `[b]`: the root mean square over the 7 outputs
+    /// of its standard deviation, `sqrt(Σ_k π_k (σ_k² + mean_d (μ_kd − μ̄_d)²))`
+    /// with `μ̄ = Σ_k π_k μ_k` (the within- and between-component variance).
+    pub fn spread(&self) -> Result<Tensor> {
+        let pi = self.log_pi.exp()?; // [b, K]
+        let mean = self.mu.broadcast_mul(&pi.unsqueeze(1)?)?.sum(2)?; // [b, 7]
+        let between = self.mu.broadcast_sub(&mean.unsqueeze(2)?)?.sqr()?.mean(1)?; // [b, K]
+        let var = (self.sigma.sqr()? + between)?;
+        (var * pi)?.sum(1)?.sqrt()
+    }
+
     /// The authors' deterministic readout: the mean of the most probable
     /// component, `[b, 7]`.
     pub fn mode_mean(&self) -> Result<Tensor> {

@@ -4,7 +4,7 @@
 
 use candle_core::{Device, Tensor};
 
-use asor_proto::TaskSpec;
+use asor_proto::{Confidence, TaskSpec};
 
 use crate::layers::Mode;
 use crate::model::AsorModel;
@@ -24,6 +24,9 @@ pub struct StepOutput {
     pub reconstruction: Vec<f32>,
     /// The latent mean.
     pub latent: Vec<f32>,
+    /// The mixture's spread and the generator's error on its input
+    /// (uncalibrated [`Confidence`]: see [`crate::Calibration`]).
+    pub confidence: Confidence,
 }
 
 /// A task's one-hot codes on the model's device, made once per episode.
@@ -67,6 +70,8 @@ pub struct VisionStep {
     pub log_std: Vec<f32>,
     /// The reconstruction of the frame, CHW in [-1, 1].
     pub reconstruction: Vec<f32>,
+    /// The generator's mean squared error on `input` ([`AsorModel::input_error`]).
+    pub input_error: f32,
 }
 
 fn check_values(what: &str, v: &[f32], want: usize) -> Result<(), ModelError> {
@@ -116,10 +121,12 @@ impl AsorModel {
         let zeros = Tensor::zeros((1, cfg.dz), candle_core::DType::F32, dev)?;
         let e = self.encode(&x, &task.t13, &zeros, Mode::Eval)?;
         let generated = self.generator.fwd(&e.z, Mode::Eval)?;
+        let input_error = self.input_error(&x, &generated)?.to_vec1::<f32>()?[0];
         Ok(VisionStep {
             mean: e.mean.flatten_all()?.to_vec1()?,
             log_std: e.log_std.flatten_all()?.to_vec1()?,
             reconstruction: generated.narrow(1, 0, 3)?.flatten_all()?.to_vec1()?,
+            input_error,
         })
     }
 
@@ -136,15 +143,23 @@ impl AsorModel {
         task: &TaskCode,
         state: &mut MotorState,
     ) -> Result<[f32; 7], ModelError> {
+        Ok(self.motor_row_spread(z, task, state)?.0)
+    }
+
+    /// [`AsorModel::motor_row`] with the mixture's spread.
+    pub fn motor_row_spread(
+        &self,
+        z: &[f32],
+        task: &TaskCode,
+        state: &mut MotorState,
+    ) -> Result<([f32; 7], f32), ModelError> {
         check_values("latent", z, self.config().dz)?;
         let z = Tensor::from_slice(z, (1, z.len()), self.device())?;
-        let row: Vec<f32> = self
-            .motor_step(&task.t17, &z, state)?
-            .flatten_all()?
-            .to_vec1()?;
+        let (row, spread) = self.motor_step_spread(&task.t17, &z, state)?;
+        let row: Vec<f32> = row.flatten_all()?.to_vec1()?;
         let mut out = [0f32; 7];
         out.copy_from_slice(&row);
-        Ok(out)
+        Ok((out, spread.to_vec1::<f32>()?[0]))
     }
 }
 
@@ -192,9 +207,14 @@ impl Runner {
         let att = self.model.attention_step(chw, task)?;
         let input = att.as_ref().map_or(chw, |a| &a.masked[..]);
         let v = self.model.vision_step(input, task)?;
-        let row = self.model.motor_row(&v.mean, task, state)?;
+        let (row, spread) = self.model.motor_row_spread(&v.mean, task, state)?;
         Ok(StepOutput {
             row,
+            confidence: Confidence {
+                spread,
+                input_error: v.input_error,
+                margin: None,
+            },
             attention: att.as_ref().map(|a| a.map.clone()),
             masked: att.map(|a| a.masked),
             reconstruction: v.reconstruction,

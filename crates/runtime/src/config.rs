@@ -46,7 +46,7 @@ impl Mode {
 /// fields here then override what they set.
 #[derive(Debug, Clone, PartialEq, Eq, clap::Args)]
 pub struct RuntimeConfig {
-    /// Robot name: the key chunk after `asor/@v1/`.
+    /// Robot name: the key chunk after `asor/@v2/`.
     #[arg(long, default_value = "al5d")]
     pub robot: String,
     /// A Zenoh JSON5 session config, read before the flags below.

@@ -181,7 +181,7 @@ impl std::fmt::Debug for Node {
 
 impl Node {
     /// Opens a session for `service` and declares its liveliness token at
-    /// `asor/@v1/{robot}/{service}/alive`.
+    /// `asor/@v2/{robot}/{service}/alive`.
     pub async fn open(cfg: &RuntimeConfig, service: &str) -> Result<Node, RuntimeError> {
         let robot = cfg.robot()?;
         let service = Name::new(service)?;

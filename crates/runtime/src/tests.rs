@@ -132,6 +132,7 @@ async fn every_message_type_crosses_the_bus() {
             z: vec![0.1; 64],
             mean: vec![0.2; 64],
             logstd: vec![-1.0; 64],
+            input_error: 0.0,
         },
     )
     .await;
@@ -152,6 +153,7 @@ async fn every_message_type_crosses_the_bus() {
         MotorCommand {
             header: header("motor"),
             row: [1.0, 0.75, 0.8, 0.7, 0.75, 0.725, 0.0],
+            confidence: Default::default(),
         },
     )
     .await;
@@ -187,6 +189,7 @@ async fn garbage_is_counted_as_malformed_and_the_subscriber_goes_on() {
     let good = MotorCommand {
         header: header("motor"),
         row: [0.0, 0.75, 0.75, 0.625, 0.75, 0.675, 0.0],
+        confidence: Default::default(),
     };
     let mut nan = good.clone();
     nan.row[2] = f32::NAN;

@@ -294,6 +294,27 @@ impl Sim {
         frame
     }
 
+    /// What each pixel of [`Sim::render`] at `size`² shows now
+    /// ([`render::Frame::ids`]), drawn with a renderer of its own so that a
+    /// caller holding the simulator shared can ask (the evaluation's camera
+    /// faults); the simulator's frame count and buffers are untouched.
+    pub fn render_ids(&self, size: u32) -> Vec<u16> {
+        let poses = self.link_poses();
+        let objects: Vec<Pose> = (0..self.start.len()).map(|i| self.object_pose(i)).collect();
+        view::draw(
+            &mut Renderer::new(),
+            size,
+            &self.spec.look,
+            &self.arm_meshes,
+            Some(&poses),
+            &self.meshes,
+            &self.materials,
+            &objects,
+            self.frames_rendered,
+        )
+        .ids
+    }
+
     /// Whether object `i` rests on the table top (not fallen off).
     pub fn on_table(&self, i: usize) -> bool {
         let p = self.object_pose(i).translation;

@@ -6,7 +6,7 @@
 
 use crate::SERVICE;
 use crate::gate::{Gate, GateCounters, Refused, SourceHold};
-use asor_proto::{ArmState, Header, MotorCommand, Origin, WatchdogState};
+use asor_proto::{ArmState, ConfidenceGate, Header, MotorCommand, Origin, WatchdogState};
 use asor_ssc32::{
     Bridge, BridgeConfig, BridgeCounters, ByteSink, Dropped, GroupMove, WatchdogAction,
 };
@@ -99,12 +99,19 @@ pub struct Report {
 
 /// Why a command was not executed: the gate refused it, or the bridge
 /// dropped its row. Either way nothing was written.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Rejected {
     /// Not fresh, not of this episode, replayed, or a second publisher's.
     Gate(Refused),
     /// Malformed, non-finite or wholly unsafe.
     Row(Dropped),
+    /// The confidence gate holds the arm ([`ConfidenceGate`]).
+    LowConfidence {
+        /// The command's margin (`None`: uncalibrated, refused only while a hold lasts).
+        margin: Option<f32>,
+        /// The gate's threshold.
+        min: f32,
+    },
 }
 
 impl std::fmt::Display for Rejected {
@@ -112,6 +119,16 @@ impl std::fmt::Display for Rejected {
         match self {
             Rejected::Gate(r) => r.fmt(f),
             Rejected::Row(d) => d.fmt(f),
+            Rejected::LowConfidence { margin, min } => match margin {
+                Some(m) => write!(
+                    f,
+                    "holding for low confidence: margin {m:.3} (the gate moves again after enough at or above {min})"
+                ),
+                None => write!(
+                    f,
+                    "holding for low confidence (this command carries no margin)"
+                ),
+            },
         }
     }
 }
@@ -120,6 +137,8 @@ impl std::fmt::Display for Rejected {
 #[derive(Debug)]
 pub struct Core<S> {
     gate: Gate,
+    confidence: ConfidenceGate,
+    hold_write_errors: u64,
     bridge: Bridge,
     sink: S,
     last: Header,
@@ -133,6 +152,8 @@ impl<S: ByteSink> Core<S> {
     pub fn new(cfg: BridgeConfig, sink: S) -> Core<S> {
         Core {
             gate: Gate::new(cfg.watchdog_timeout),
+            confidence: ConfidenceGate::new(0.0, 0),
+            hold_write_errors: 0,
             bridge: Bridge::new(cfg),
             sink,
             last: Header::new(SERVICE.name),
@@ -172,9 +193,30 @@ impl<S: ByteSink> Core<S> {
         self.gate.hold()
     }
 
-    /// A new episode (or task): commands of other episodes are refused.
+    /// A new episode (or task): commands of other episodes are refused,
+    /// and a hold for low confidence ends.
     pub fn set_episode(&mut self, episode: u64) {
+        if self.gate.episode() != Some(episode) {
+            self.confidence.reset();
+        }
         self.gate.set_episode(episode);
+    }
+
+    /// Holds the arm after `frames` commands in a row whose confidence
+    /// margin is below `min` ([`ConfidenceGate`]; `frames == 0`: off, the
+    /// default).
+    pub fn set_confidence_gate(&mut self, min: f32, frames: u32) {
+        self.confidence = ConfidenceGate::new(min, frames);
+    }
+
+    /// The confidence gate (its counters, and whether it holds).
+    pub fn confidence_gate(&self) -> &ConfidenceGate {
+        &self.confidence
+    }
+
+    /// Hold lines for low confidence that the sink failed to take.
+    pub fn hold_write_errors(&self) -> u64 {
+        self.hold_write_errors
     }
 
     /// The latencies measured so far.
@@ -197,7 +239,9 @@ impl<S: ByteSink> Core<S> {
             header,
             pulses,
             joints: joints_from_pulses(pulses),
-            held: watchdog != WatchdogState::Running || self.gate.hold().is_some(),
+            held: watchdog != WatchdogState::Running
+                || self.gate.hold().is_some()
+                || self.confidence.holding(),
             watchdog,
             latency_ns,
         }
@@ -217,6 +261,19 @@ impl<S: ByteSink> Core<S> {
         self.gate
             .admit(now, wall_ns, origin, &cmd.header)
             .map_err(Rejected::Gate)?;
+        let was_holding = self.confidence.holding();
+        if !self.confidence.admit(&cmd.confidence) {
+            if !was_holding {
+                // The hold starts: the servos settle where they are now.
+                if self.hold_line().is_some() {
+                    self.hold_write_errors += 1;
+                }
+            }
+            return Err(Rejected::LowConfidence {
+                margin: cmd.confidence.margin,
+                min: self.confidence.min(),
+            });
+        }
         let e = self.bridge.command(now, &cmd.row).map_err(Rejected::Row)?;
         let write_error = if e.wire.is_empty() {
             None
@@ -241,22 +298,24 @@ impl<S: ByteSink> Core<S> {
         self.gate.tick(now);
         let action = self.bridge.tick(now);
         let held = action == WatchdogAction::Hold;
-        let write_error = if held {
-            let cfg = self.bridge.config();
-            let target = self.bridge.target();
-            let line = GroupMove::new(
-                (0..target.len()).map(|ch| (ch as u8, cfg.calibration.apply(ch, target[ch]))),
-                Some(cfg.move_time_ms),
-            );
-            self.sink.send(line.format().as_bytes()).err()
-        } else {
-            None
-        };
+        let write_error = if held { self.hold_line() } else { None };
         Report {
             state: self.state(None),
             held,
             write_error,
         }
+    }
+
+    /// Sends the current targets again (every channel, the configured move
+    /// time), so the servos settle where the last safe command put them.
+    fn hold_line(&mut self) -> Option<std::io::Error> {
+        let cfg = self.bridge.config();
+        let target = self.bridge.target();
+        let line = GroupMove::new(
+            (0..target.len()).map(|ch| (ch as u8, cfg.calibration.apply(ch, target[ch]))),
+            Some(cfg.move_time_ms),
+        );
+        self.sink.send(line.format().as_bytes()).err()
     }
 
     /// The latency of the last executed command.

@@ -100,6 +100,17 @@ pub struct Args {
     /// command however fast it runs.
     #[arg(long, value_enum, default_value = "wall")]
     pub arm_clock: ArmClockArg,
+    /// Hold the arm when this many commands in a row carry a confidence
+    /// margin below `--confidence-min` (and move again after as many at or
+    /// above it); 0 turns the gate off. Commands of an uncalibrated
+    /// checkpoint (no margin) pass.
+    #[arg(long, default_value_t = 3)]
+    pub confidence_frames: u32,
+    /// The confidence gate's threshold on the margin. 0: the 1st
+    /// percentile of in-distribution frames of the checkpoint's
+    /// calibration (`asor calibrate`).
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pub confidence_min: f32,
     #[command(flatten)]
     pub serve: ServeArgs,
 }
@@ -169,6 +180,26 @@ impl Line {
 /// it lasts (its value: publishers seen within the watchdog time); `asor
 /// status` shows it among the bridge's extras.
 pub const SOURCE_HOLD_EXTRA: &str = "hold:second_motor_publishing";
+
+/// The extra counter that names a hold for low confidence while it lasts
+/// (its value: low-confidence commands in a row); `asor status` shows it.
+pub const CONFIDENCE_HOLD_EXTRA: &str = "hold:low_confidence";
+
+fn report_confidence(stats: &Stats, g: &asor_proto::ConfidenceGate, write_errors: u64) {
+    if g.holding() {
+        stats.set_extra(CONFIDENCE_HOLD_EXTRA, u64::from(g.low_run()));
+    } else {
+        stats.remove_extra(CONFIDENCE_HOLD_EXTRA);
+    }
+    for (name, v) in [
+        ("confidence_holds", g.holds),
+        ("dropped_low_confidence", g.refused),
+        ("commands_without_confidence", g.uncalibrated),
+        ("confidence_hold_write_errors", write_errors),
+    ] {
+        stats.set_extra(name, v);
+    }
+}
 
 fn report_counters(stats: &Stats, c: &BridgeCounters, g: &GateCounters, hold: Option<SourceHold>) {
     let s = |a: &std::sync::atomic::AtomicU64, v| a.store(v, Ordering::Relaxed);
@@ -351,6 +382,11 @@ impl Stage for ArmBridge {
             &self.core.gate_counters(),
             self.core.source_hold(),
         );
+        report_confidence(
+            stats,
+            self.core.confidence_gate(),
+            self.core.hold_write_errors(),
+        );
     }
 
     fn finish(&mut self) -> anyhow::Result<()> {
@@ -395,7 +431,9 @@ fn rejected(m: &MotorCommand, origin: Option<Origin>, e: Rejected) -> asor_runti
     match e {
         Rejected::Gate(Refused::NoEpisode) => D::NoTask,
         Rejected::Gate(Refused::OtherEpisode { got, current }) => D::OtherEpisode { got, current },
-        Rejected::Gate(Refused::SecondSource { .. }) => D::Held(what()),
+        Rejected::Gate(Refused::SecondSource { .. }) | Rejected::LowConfidence { .. } => {
+            D::Held(what())
+        }
         Rejected::Gate(_) | Rejected::Row(_) => D::Unsafe(what()),
     }
 }
@@ -415,9 +453,16 @@ pub async fn run(args: Args, shutdown: Shutdown) -> anyhow::Result<()> {
             (Box::new(buf.clone()), Some(buf))
         }
     };
-    tracing::info!(backend = ?args.backend, "arm bridge");
+    tracing::info!(
+        backend = ?args.backend,
+        confidence_frames = args.confidence_frames,
+        confidence_min = args.confidence_min,
+        "arm bridge"
+    );
+    let mut core = Core::new(cfg, sink);
+    core.set_confidence_gate(args.confidence_min, args.confidence_frames);
     let bridge = ArmBridge {
-        core: Core::new(cfg, sink),
+        core,
         buf,
         run_dir: args.serve.viz.run_dir.clone(),
         watchdog_ms: args.watchdog_ms,

@@ -25,6 +25,7 @@ fn cmd(frame_id: u64, capture_ns: u64, row: [f32; 7]) -> MotorCommand {
             ..Header::new("motor")
         },
         row,
+        confidence: Default::default(),
     }
 }
 
@@ -407,4 +408,84 @@ fn the_gate_remembers_a_bounded_number_of_publishers() {
     }
     assert_eq!(g.counters().source_holds, 1);
     assert_eq!(g.hold().unwrap().sources, gate::MAX_SOURCES);
+}
+
+/// `cmd` with a confidence margin.
+fn sure(frame_id: u64, margin: f32) -> MotorCommand {
+    let mut c = cmd(
+        frame_id,
+        frame_id * 100 * MS_NS,
+        row(0.76 + frame_id as f32 * 0.001),
+    );
+    c.confidence = asor_proto::Confidence {
+        spread: 0.01,
+        input_error: 0.01,
+        margin: Some(margin),
+    };
+    c
+}
+
+#[test]
+fn low_confidence_holds_the_arm_where_it_is_and_confident_commands_move_it_again() {
+    let mut core = core();
+    core.set_confidence_gate(0.0, 3);
+    let at = |k: u64| (ms(k * 100), k * 100 * MS_NS + MS_NS);
+    let (t, w) = at(1);
+    core.command(t, w, A, &sure(1, 1.0)).unwrap();
+    let before = core.bridge().target();
+    core.sink_mut().clear();
+    // Two unsure commands still move the arm; the third starts the hold:
+    // refused, and the current targets are written again.
+    for k in 2..=3 {
+        let (t, w) = at(k);
+        core.command(t, w, A, &sure(k, -0.2)).unwrap();
+    }
+    core.sink_mut().clear();
+    let held_at = core.bridge().target();
+    let (t, w) = at(4);
+    let e = core.command(t, w, A, &sure(4, -0.2)).unwrap_err();
+    assert!(matches!(e, Rejected::LowConfidence { .. }), "{e}");
+    assert!(e.to_string().contains("low confidence"), "{e}");
+    let g = GroupMove::parse(core.sink()).unwrap();
+    let line: Vec<u16> = g.targets.iter().map(|t| t.pulse).collect();
+    assert_eq!(line, held_at.to_vec(), "the hold line repeats the targets");
+    assert_ne!(held_at, before, "the first two unsure commands did move it");
+    assert!(core.confidence_gate().holding());
+    let (t, _) = at(5);
+    assert!(core.tick(t).state.held, "the state says held");
+    // Confident commands: the first two are still refused, the third moves.
+    for k in 6..=7 {
+        let (t, w) = at(k);
+        assert!(core.command(t, w, A, &sure(k, 0.5)).is_err());
+    }
+    assert_eq!(core.bridge().target(), held_at);
+    let (t, w) = at(8);
+    core.command(t, w, A, &sure(8, 0.5)).unwrap();
+    assert_ne!(core.bridge().target(), held_at);
+    let g = core.confidence_gate();
+    assert_eq!((g.holds, g.refused), (1, 3));
+    // A new episode ends a hold at once.
+    for k in 9..=11 {
+        let (t, w) = at(k);
+        let _ = core.command(t, w, A, &sure(k, -1.0));
+    }
+    assert!(core.confidence_gate().holding());
+    core.set_episode(5);
+    assert!(!core.confidence_gate().holding());
+}
+
+#[test]
+fn the_confidence_gate_is_off_by_default_in_the_core_and_uncalibrated_commands_pass() {
+    let mut core = core();
+    for k in 1..=5u64 {
+        core.command(ms(k * 100), k * 100 * MS_NS + MS_NS, A, &sure(k, -5.0))
+            .unwrap();
+    }
+    core.set_confidence_gate(0.0, 3);
+    for k in 6..=10u64 {
+        let c = cmd(k, k * 100 * MS_NS, row(0.76));
+        core.command(ms(k * 100), k * 100 * MS_NS + MS_NS, A, &c)
+            .unwrap();
+    }
+    assert_eq!(core.confidence_gate().uncalibrated, 5);
 }

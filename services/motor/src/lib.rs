@@ -5,9 +5,9 @@
 //! [`Core`] is the pure part (no bus, no clock); its [`Stage`] declaration
 //! is the rest, which [`asor_runtime::serve`] runs.
 
-use asor_model::{AsorModel, TaskCode, checkpoint, nets::MotorState};
+use asor_model::{AsorModel, Calibration, TaskCode, checkpoint, nets::MotorState};
 use asor_proto::keys::{self, MOTOR_COMMAND, Service, VISION_LATENT};
-use asor_proto::{Header, Latent, MotorCommand, TaskSpec};
+use asor_proto::{Confidence, Header, Latent, MotorCommand, TaskSpec};
 use asor_runtime::{
     CheckpointArgs, Delivery, Dropped, Node, Now, Pipe, Shutdown, Stage, Stats, Viz,
 };
@@ -26,9 +26,11 @@ pub const CHANNELS: [&str; 7] = [
     "gripper", "joint1", "joint2", "joint3", "joint4", "joint5", "joint6",
 ];
 
-/// The stage's state: the model, the task and the recurrent state.
+/// The stage's state: the model (with its confidence calibration, if the
+/// checkpoint has one), the task and the recurrent state.
 pub struct Core {
     model: AsorModel,
+    calibration: Option<Calibration>,
     episode: Option<(TaskCode, MotorState)>,
     steps: u64,
     resets: u64,
@@ -36,10 +38,12 @@ pub struct Core {
 }
 
 impl Core {
-    /// A stage around a loaded model.
-    pub fn new(model: AsorModel) -> Core {
+    /// A stage around a loaded model; without a calibration its commands
+    /// carry no confidence margin (the arm bridge's gate lets them pass).
+    pub fn new(model: AsorModel, calibration: Option<Calibration>) -> Core {
         Core {
             model,
+            calibration,
             episode: None,
             steps: 0,
             resets: 0,
@@ -79,14 +83,26 @@ impl Core {
                 l.z.len()
             )));
         }
-        let row = self
+        let (row, spread) = self
             .model
-            .motor_row(&l.z, code, state)
+            .motor_row_spread(&l.z, code, state)
             .map_err(|e| Dropped::Model(e.to_string()))?;
         self.steps += 1;
         let header = Header::derived(&l.header, SERVICE.name, self.seq);
         self.seq += 1;
-        Ok(MotorCommand { header, row })
+        let confidence = match &self.calibration {
+            Some(c) => c.confidence(spread, l.input_error),
+            None => Confidence {
+                spread,
+                input_error: l.input_error,
+                margin: None,
+            },
+        };
+        Ok(MotorCommand {
+            header,
+            row,
+            confidence,
+        })
     }
 }
 
@@ -113,6 +129,15 @@ impl Stage for Core {
             .map(|(n, v)| (*n, f64::from(v)))
             .collect();
         viz.scalars(&c.header, "motor/command", &values);
+        let k = &c.confidence;
+        let mut conf = vec![
+            ("spread", f64::from(k.spread)),
+            ("input_error", f64::from(k.input_error)),
+        ];
+        if let Some(m) = k.margin {
+            conf.push(("margin", f64::from(m)));
+        }
+        viz.scalars(&c.header, "motor/confidence", &conf);
     }
 
     fn report(&self, stats: &Stats) {
@@ -122,6 +147,21 @@ impl Stage for Core {
 
 /// Runs the service until `shutdown`.
 pub async fn run(args: CheckpointArgs, shutdown: Shutdown) -> anyhow::Result<()> {
-    args.serve(|d| checkpoint::load(d, &Device::Cpu), Core::new, shutdown)
-        .await
+    args.serve(
+        |d| {
+            let model = checkpoint::load(d, &Device::Cpu)?;
+            let calibration = Calibration::load(d)?;
+            if calibration.is_none() {
+                tracing::warn!(
+                    checkpoint = %d.display(),
+                    "no confidence.json: commands carry no confidence margin \
+                     (asor calibrate writes one)"
+                );
+            }
+            Ok::<_, asor_model::ModelError>((model, calibration))
+        },
+        |(model, calibration)| Core::new(model, calibration),
+        shutdown,
+    )
+    .await
 }

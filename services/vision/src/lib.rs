@@ -88,6 +88,7 @@ impl Core {
                 z: v.mean.clone(),
                 mean: v.mean,
                 logstd: v.log_std,
+                input_error: v.input_error,
             },
             reconstruction: Reconstruction {
                 header,

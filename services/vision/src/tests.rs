@@ -69,6 +69,7 @@ fn latent_statistics() {
         z: vec![1.0, -3.0],
         mean: vec![1.0, -3.0],
         logstd: vec![0.0, 0.0],
+        input_error: 0.0,
     };
     assert_eq!(latent_stats(&l), (2.0, 1.0));
 }

@@ -147,6 +147,7 @@ async fn main() -> anyhow::Result<()> {
                             ..node.header(seq)
                         },
                         row: [1.0, 0.76, 0.8, 0.7, 0.75, 0.725, 0.0],
+                        confidence: Default::default(),
                     };
                     commands.put(&cmd).await?;
                 }

@@ -290,7 +290,25 @@ impl Node {
     /// A latest-only subscriber: a message not read before the next one
     /// arrives is dropped and counted as stale.
     pub async fn latest<M: Message>(&self, topic: Topic<M>) -> Result<Latest<M>, RuntimeError> {
-        Latest::declare(&self.session, topic.at(&self.robot), self.stats.clone()).await
+        self.recent(topic, 1).await
+    }
+
+    /// A subscriber that keeps the newest `capacity` unread messages (at
+    /// least 1) and hands them on oldest first: older unread ones are
+    /// dropped and counted as stale. Like [`Node::latest`] it never holds
+    /// up a publisher, and it rides out a reader's pause of a few messages.
+    pub async fn recent<M: Message>(
+        &self,
+        topic: Topic<M>,
+        capacity: usize,
+    ) -> Result<Latest<M>, RuntimeError> {
+        Latest::declare(
+            &self.session,
+            topic.at(&self.robot),
+            capacity,
+            self.stats.clone(),
+        )
+        .await
     }
 
     /// This service's health report now; `in_hz` and `out_hz` are the rates

@@ -3,6 +3,7 @@
 use crate::{RuntimeError, Stats, zerr};
 use asor_proto::keys::Key;
 use asor_proto::{Message, Origin, decode, encode};
+use std::collections::VecDeque;
 use std::marker::PhantomData;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -186,15 +187,20 @@ impl<M: Message> Subscriber<M> {
     }
 }
 
-#[derive(Debug, Default)]
+#[derive(Debug)]
 struct Slot {
-    latest: Mutex<Option<(String, Vec<u8>)>>,
+    /// Unread payloads with their keys, oldest first, at most `capacity`.
+    unread: Mutex<VecDeque<(String, Vec<u8>)>>,
+    capacity: usize,
     notify: Notify,
 }
 
-/// Receives only the newest message on a key: one that is not read before
-/// the next arrives is dropped (not decoded) and counted as stale. For camera
-/// frames, where an old frame is worse than none.
+/// Receives only the newest messages on a key: by default the newest one
+/// (one that is not read before the next arrives is dropped, not decoded,
+/// and counted as stale), or the newest `capacity` ([`Latest::recv`] hands
+/// them on oldest first). For camera frames, where an old frame is worse
+/// than none, and for readers that must never hold up a publisher: the
+/// callback never blocks, whatever the reader does.
 pub struct Latest<M> {
     _inner: zenoh::pubsub::Subscriber<()>,
     slot: Arc<Slot>,
@@ -206,6 +212,7 @@ impl<M> std::fmt::Debug for Latest<M> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Latest")
             .field("key", &self._inner.key_expr().as_str())
+            .field("capacity", &self.slot.capacity)
             .finish()
     }
 }
@@ -214,25 +221,30 @@ impl<M: Message> Latest<M> {
     pub(crate) async fn declare(
         session: &zenoh::Session,
         key: Key<M>,
+        capacity: usize,
         stats: Arc<Stats>,
     ) -> Result<Latest<M>, RuntimeError> {
-        let slot = Arc::new(Slot::default());
+        let capacity = capacity.max(1);
+        let slot = Arc::new(Slot {
+            unread: Mutex::new(VecDeque::with_capacity(capacity)),
+            capacity,
+            notify: Notify::new(),
+        });
         let (s, st) = (slot.clone(), stats.clone());
-        // The callback runs on Zenoh's thread: it only swaps bytes into the
+        // The callback runs on Zenoh's thread: it only moves bytes into the
         // slot and wakes the reader, never blocks and never calls Zenoh.
         let inner = session
             .declare_subscriber(key.as_str().to_owned())
             .callback(move |sample| {
                 let bytes = sample.payload().to_bytes().into_owned();
                 let key = sample.key_expr().as_str().to_owned();
-                let old = s
-                    .latest
-                    .lock()
-                    .unwrap_or_else(|p| p.into_inner())
-                    .replace((key, bytes));
-                if old.is_some() {
+                let mut unread = s.unread.lock().unwrap_or_else(|p| p.into_inner());
+                if unread.len() >= s.capacity {
+                    unread.pop_front();
                     Stats::add(&st.dropped_stale, 1);
                 }
+                unread.push_back((key, bytes));
+                drop(unread);
                 s.notify.notify_one();
             })
             .await
@@ -245,7 +257,8 @@ impl<M: Message> Latest<M> {
         })
     }
 
-    /// The newest message that decodes, waiting for one if none is new.
+    /// The oldest unread message that decodes, waiting for one if none is
+    /// unread (with capacity 1: the newest).
     pub async fn recv(&self) -> M {
         loop {
             if let Some(m) = self.try_recv() {
@@ -255,16 +268,21 @@ impl<M: Message> Latest<M> {
         }
     }
 
-    /// The newest message if one arrived since the last read and decodes.
+    /// The oldest unread message if one arrived since the last read and
+    /// decodes (malformed ones are dropped and counted on the way).
     pub fn try_recv(&self) -> Option<M> {
-        let taken = self
-            .slot
-            .latest
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .take();
-        let (key, bytes) = taken?;
-        decode_counted(&self.stats, &key, &bytes)
+        loop {
+            let taken = self
+                .slot
+                .unread
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .pop_front();
+            let (key, bytes) = taken?;
+            if let Some(m) = decode_counted(&self.stats, &key, &bytes) {
+                return Some(m);
+            }
+        }
     }
 }
 

@@ -234,6 +234,36 @@ async fn latest_only_drops_stale_frames() {
     assert_eq!(stats.counters().received, 2);
 }
 
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn recent_keeps_the_newest_few_oldest_first() {
+    let (a, b) = pair("rt3r").await;
+    let recent = b.recent(keys::CAMERA_FRAME, 3).await.unwrap();
+    let p = a
+        .publisher(keys::CAMERA_FRAME, Delivery::Reliable)
+        .await
+        .unwrap();
+    wait_matched(&p).await;
+    for seq in 0..5 {
+        p.put(&frame(seq)).await.unwrap();
+    }
+    let stats = b.stats().clone();
+    until("two stale frames", || {
+        stats.dropped_stale.load(Ordering::Relaxed) == 2
+    })
+    .await;
+    for want in 2..5 {
+        assert_eq!(within("a kept frame", recent.recv()).await.header.seq, want);
+    }
+    assert!(recent.try_recv().is_none());
+    // A malformed one among them is counted and skipped.
+    p.put(&frame(5)).await.unwrap();
+    p.put_raw(vec![0xAB; 10]).await.unwrap();
+    p.put(&frame(6)).await.unwrap();
+    assert_eq!(within("frame 5", recent.recv()).await.header.seq, 5);
+    assert_eq!(within("frame 6", recent.recv()).await.header.seq, 6);
+    assert_eq!(stats.dropped_malformed.load(Ordering::Relaxed), 1);
+}
+
 /// Publishes up to `n` 192 KiB frames to a subscriber that never reads, for
 /// at most 8 s: how many puts returned, and the longest one.
 async fn puts_beside_a_stuck_reader(robot: &str, delivery: Delivery, n: u64) -> (u64, Duration) {

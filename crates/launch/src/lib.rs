@@ -14,8 +14,10 @@ pub mod certs;
 mod children;
 pub mod driver;
 pub mod hang;
+pub mod inputs;
 pub mod merge;
 pub use asor_profile as profile;
+pub mod recorder;
 pub mod status;
 pub mod supervisor;
 
@@ -96,6 +98,13 @@ pub struct UpArgs {
     /// Simulated time limit per episode (passed to the sim service; the driver waits 3x + 60 s).
     #[arg(long)]
     pub max_seconds: Option<f64>,
+    /// Do not record the pipeline's inputs. By default the frames the policy
+    /// reads, each with the command that answered it, and the episodes'
+    /// tasks go to RUN_DIR/inputs, a dataset `asor replay` runs another
+    /// checkpoint on (a PNG of about 9 KB a frame at 64², written off the pipeline's
+    /// path: the recorder drops what it cannot keep up with, and counts it).
+    #[arg(long)]
+    pub no_record: bool,
     /// Directory of the service binaries (default: next to the `asor` executable).
     #[arg(long, hide = true)]
     pub bin_dir: Option<PathBuf>,
@@ -262,6 +271,7 @@ pub fn demo_cmd(a: DemoArgs) -> Result<()> {
         clutter: Some(a.clutter),
         seed: Some(a.seed),
         max_seconds: Some(a.max_seconds),
+        no_record: false,
         bin_dir: None,
     };
     let rrd = runtime()?.block_on(async {
@@ -541,6 +551,12 @@ pub async fn up(args: UpArgs, mut shutdown: Shutdown) -> Result<Option<PathBuf>>
         }
     }
 
+    // The recorder listens before the first service starts.
+    let recording = if args.no_record {
+        None
+    } else {
+        Some(inputs::Recording::start(&node, run_dir.join(inputs::INPUTS_DIR)).await?)
+    };
     let result = supervise(
         &node,
         &profile,
@@ -555,10 +571,24 @@ pub async fn up(args: UpArgs, mut shutdown: Shutdown) -> Result<Option<PathBuf>>
         &mut shutdown,
     )
     .await;
+    // The services are stopped: what they sent is in.
+    let recorded = match recording {
+        Some(r) => match r.finish().await {
+            Ok(report) => Some(report),
+            Err(e) => {
+                tracing::warn!(error = %e, "recording the inputs failed");
+                None
+            }
+        },
+        None => None,
+    };
     if let Ok(n) = Arc::try_unwrap(node) {
         let _ = n.close().await;
     }
     let outcome = result?;
+    if let Some(r) = &recorded {
+        println!("{}", r.line());
+    }
 
     if let Some((rows, mut lat)) = outcome.episodes {
         let task = task.unwrap_or(TaskSpec::PAPER[0]);

@@ -9,6 +9,7 @@ mod launch;
 mod learn;
 mod pipeline;
 mod premise;
+mod replay;
 mod rrd;
 mod secure;
 mod tidy;

@@ -16,7 +16,7 @@ const PROFILE: &str = "deploy/profiles/single-host.json5";
 /// The profile's robot name.
 const ROBOT: &str = "al5d";
 
-fn repo() -> PathBuf {
+pub(crate) fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
         .parent()
         .unwrap()
@@ -24,16 +24,16 @@ fn repo() -> PathBuf {
 }
 
 /// A running `asor up`, stopped (and its children with it) when dropped.
-struct Up {
+pub(crate) struct Up {
     child: Option<Child>,
     router: String,
-    run_dir: PathBuf,
+    pub(crate) run_dir: PathBuf,
     plain_tcp: bool,
 }
 
 impl Up {
     /// Each test has its own router port, so its processes meet only each other.
-    fn start(name: &str, extra: &[&str]) -> Up {
+    pub(crate) fn start(name: &str, extra: &[&str]) -> Up {
         let run_dir = scratch(name);
         let router = format!("tcp/127.0.0.1:{}", free_port());
         let mut args = vec![
@@ -84,7 +84,7 @@ impl Up {
     }
 
     /// Waits for the launcher to exit by itself and returns its stdout.
-    fn wait(mut self, timeout: Duration) -> (bool, String, String) {
+    pub(crate) fn wait(mut self, timeout: Duration) -> (bool, String, String) {
         let child = self.child.take().unwrap();
         let out = asor_tests::wait_with_deadline(child, timeout);
         (

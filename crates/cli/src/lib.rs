@@ -11,6 +11,7 @@ pub mod inspect;
 pub mod policy;
 pub mod premise;
 pub mod record;
+pub mod replay;
 pub mod rrd;
 pub mod train;
 
@@ -133,6 +134,32 @@ enum Command {
     /// The pipeline's main job: the single-host profile with the shipped
     /// checkpoint runs a few episodes in clutter and writes one recording.
     Demo(launch::DemoArgs),
+    /// Run a recorded run's inputs (`asor up` / `asor demo` write them to
+    /// RUN/inputs) or a dataset's episodes through a checkpoint, and compare
+    /// its commands with the recorded ones (or another checkpoint's) per
+    /// joint.
+    Replay {
+        /// A run directory (its inputs/), or an episodic dataset directory.
+        run: PathBuf,
+        /// The checkpoint to run (or a training run holding one).
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// Compare with this checkpoint's commands instead of the recorded ones.
+        #[arg(long)]
+        against: Option<PathBuf>,
+        /// Episode indices to replay, comma separated (default: all).
+        #[arg(long, value_delimiter = ',')]
+        episodes: Vec<usize>,
+        /// Every N-th row of an episode (1: every row, a recorded run's rows
+        /// being the policy's steps; a demonstration's rows are 0.1 s apart,
+        /// the policy steps every `step_size` of them, 5 for the shipped
+        /// checkpoints).
+        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
+        stride: u64,
+        /// Output directory: replay.json, replay.md, replay.rrd.
+        #[arg(long, default_value = "runs/replay")]
+        out: PathBuf,
+    },
     /// The deployment's certificates (mutual TLS, access control by name).
     Certs {
         #[command(subcommand)]
@@ -624,6 +651,32 @@ pub fn run(args: impl IntoIterator<Item = OsString>) -> Result<()> {
         Command::Status(a) => launch::status_cmd(a),
         Command::Task(a) => launch::task_cmd(a),
         Command::Demo(a) => launch::demo_cmd(a),
+        Command::Replay {
+            run,
+            checkpoint,
+            against,
+            episodes,
+            stride,
+            out,
+        } => {
+            let a = replay::ReplayArgs {
+                run,
+                checkpoint,
+                against,
+                episodes,
+                stride: usize::try_from(stride).context("--stride")?,
+                out,
+            };
+            let r = replay::run(&a)?;
+            print!("{}", r.table());
+            println!(
+                "wrote {}, {} and {}",
+                a.out.join("replay.json").display(),
+                a.out.join("replay.md").display(),
+                a.out.join("replay.rrd").display()
+            );
+            Ok(())
+        }
         Command::Certs { command } => certs_cmd(command),
     }
 }

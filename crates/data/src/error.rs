@@ -40,6 +40,14 @@ pub enum DataError {
         /// The underlying error.
         error: image::ImageError,
     },
+    /// A Parquet file could not be written (or an Arrow array for it built).
+    #[error("cannot write Parquet {}: {error}", path.display())]
+    Parquet {
+        /// The Parquet file.
+        path: PathBuf,
+        /// The underlying error.
+        error: parquet::errors::ParquetError,
+    },
     /// A CSV file has a malformed line.
     #[error("{}:{line}: {message}", path.display())]
     Csv {

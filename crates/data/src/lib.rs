@@ -8,6 +8,7 @@
 //! * [`cutouts`]: the RGBA cut-out library; [`mod@paste`]: the authors' paste
 //!   augmentation.
 //! * [`import`]: importer for the authors' public layout.
+//! * [`lerobot`]: export of an episodic dataset in the LeRobot format.
 //!
 //! Layout of an episodic dataset (kinds `demos`, `imported`):
 //!
@@ -27,6 +28,7 @@ pub mod error;
 mod fsio;
 pub mod import;
 pub mod layout;
+pub mod lerobot;
 pub mod manifest;
 pub mod paste;
 pub mod reader;
@@ -41,6 +43,7 @@ pub use cutouts::{Cutout, CutoutLibrary, CutoutWriter};
 pub use episode::{EpisodeMeta, SceneObject};
 pub use error::{DataError, Result};
 pub use import::{ImportOptions, ImportReport, import_authors};
+pub use lerobot::{LeRobotOptions, LeRobotReport, export_lerobot};
 pub use manifest::{DatasetKind, Manifest, ManifestHeader};
 pub use paste::{PasteJitter, grid_cell_origin, paste, paste_in_cell};
 pub use reader::{Dataset, Episode, SequenceStart};

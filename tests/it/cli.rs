@@ -183,3 +183,70 @@ fn records_every_set_and_reads_them_back() {
     // Hard alpha: only fully transparent or fully opaque pixels.
     assert!(c.rgba.pixels().all(|p| p[3] == 0 || p[3] == 255));
 }
+
+#[test]
+fn export_lerobot_writes_the_recorded_episodes_and_refuses_bad_input() {
+    let dir = scratch("cli-export");
+    let demos = dir.join("od");
+    let o = run(
+        asor(&[
+            "sim",
+            "record",
+            "--tasks",
+            "pick up the red bowl",
+            "--episodes",
+            "1",
+            "--size",
+            "32",
+            "--out",
+            demos.to_str().unwrap(),
+        ]),
+        T,
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let frames = asor_data::Dataset::open(&demos).unwrap().total_steps();
+
+    let out = dir.join("lerobot");
+    let export = |data: &std::path::Path, format: &str| {
+        run(
+            asor(&[
+                "sim",
+                "export",
+                "--format",
+                format,
+                data.to_str().unwrap(),
+                out.to_str().unwrap(),
+            ]),
+            T,
+        )
+    };
+    let o = export(&dir.join("missing"), "lerobot");
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("no such dataset directory"),
+        "{}",
+        stderr(&o)
+    );
+    let o = export(&demos, "rlds");
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("lerobot"), "{}", stderr(&o));
+    assert!(!out.exists(), "a refused export must not create its output");
+
+    let o = export(&demos, "lerobot");
+    assert!(o.status.success(), "{}", stderr(&o));
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("meta/info.json")).unwrap())
+            .unwrap();
+    assert_eq!(info["codebase_version"], "v3.0");
+    assert_eq!(info["total_episodes"], 1);
+    assert_eq!(info["total_frames"], frames);
+    assert_eq!(
+        info["features"]["observation.images.camera"]["shape"],
+        serde_json::json!([32, 32, 3])
+    );
+    assert!(out.join("data/chunk-000/file-000.parquet").is_file());
+
+    let o = export(&demos, "lerobot");
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("not empty"), "{}", stderr(&o));
+}

@@ -360,6 +360,12 @@ enum Set {
     RealClutter,
 }
 
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum ExportFormat {
+    /// The LeRobot dataset format, codebase version v3.0 (`LeRobotDataset(repo_id, root=OUT)`).
+    Lerobot,
+}
+
 #[derive(Debug, Subcommand)]
 enum SimCommand {
     /// Record a dataset.
@@ -446,6 +452,26 @@ enum SimCommand {
         /// Image size in pixels (square).
         #[arg(long, default_value_t = 64, value_parser = parse_size)]
         size: u32,
+    },
+    /// Write an episodic dataset in another tool's format (LeRobot v3.0:
+    /// parquet frames with embedded PNG images, meta/info.json, tasks, episodes, stats).
+    Export {
+        /// Target format.
+        #[arg(long, value_enum)]
+        format: ExportFormat,
+        /// Episodic dataset directory (demos or imported).
+        data: PathBuf,
+        /// Output directory (must be missing or empty).
+        out: PathBuf,
+        /// Export only the first N episodes.
+        #[arg(long)]
+        episodes: Option<usize>,
+        /// `robot_type` recorded in meta/info.json.
+        #[arg(long, default_value = asor_data::lerobot::ROBOT_TYPE)]
+        robot_type: String,
+        /// Start a new data file when the next episode would take one past this size (MB).
+        #[arg(long, default_value_t = asor_data::lerobot::DATA_FILE_MB)]
+        file_mb: u64,
     },
     /// Measure how separable pasted cut-outs are from rendered objects.
     Premise {
@@ -979,6 +1005,37 @@ fn sim(command: SimCommand) -> Result<()> {
             for s in &r.skipped {
                 println!("skipped {}/{}: {}", s.task_code, s.demo, s.reason);
             }
+            Ok(())
+        }
+        SimCommand::Export {
+            format: ExportFormat::Lerobot,
+            data,
+            out,
+            episodes,
+            robot_type,
+            file_mb,
+        } => {
+            if file_mb == 0 {
+                bail!("--file-mb must be at least 1");
+            }
+            let opts = asor_data::LeRobotOptions {
+                robot_type,
+                max_episodes: episodes,
+                data_file_bytes: file_mb.saturating_mul(1024 * 1024),
+            };
+            let t = Instant::now();
+            let r = asor_data::export_lerobot(&data, &out, &opts)
+                .with_context(|| format!("exporting {} to LeRobot", data.display()))?;
+            println!(
+                "wrote a LeRobot v3.0 dataset of {} episodes ({} frames, {} tasks, {} fps, {} data files) to {} in {:.1} s",
+                r.episodes,
+                r.frames,
+                r.tasks.len(),
+                r.fps,
+                r.data_files,
+                out.display(),
+                t.elapsed().as_secs_f32()
+            );
             Ok(())
         }
         SimCommand::Premise { pairs, size, seed } => {

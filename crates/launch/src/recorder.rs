@@ -390,6 +390,7 @@ mod tests {
         MotorCommand {
             header: header(seq, episode, id),
             row: [id as f32, 0.5, 0.5, 0.5, 0.5, 0.5, 0.0],
+            confidence: Default::default(),
         }
     }
 

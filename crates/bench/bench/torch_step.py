@@ -282,6 +282,12 @@ class Asor:
         self.joints = torch.rand(n // seq, seq, 7)
         self.noise = torch.randn(5 * n, dz)
 
+    def parameters(self):
+        # Every network's, the discriminator's included (the count the
+        # benchmark checks against asor-model's).
+        for m in (self.att, self.enc, self.gen, self.dis, self.mdn):
+            yield from m.parameters()
+
     def net_params(self):
         return [p for m in (self.att, self.enc, self.gen, self.mdn) for p in m.parameters() if p.requires_grad]
 

@@ -331,18 +331,18 @@ impl ModelPolicy {
             .try_into()
             .map_err(|_| candle_core::Error::Msg("three motor layers".into()))?;
         let mut ms = MotorState(layers);
-        let (rows, spread) = self.model.motor_step_spread(&t17, &e.mean, &mut ms)?;
-        let rows: Vec<f32> = rows.flatten_all()?.to_vec1()?;
-        // The confidence's raw signals, when a gate is on (the generator
-        // runs only then or for pictures: the command does not depend on it).
-        let signals = match &self.gate {
+        // The confidence's raw signals only when a gate is on (the mixture's
+        // spread and the generator's error; the command depends on neither).
+        let (rows, signals) = match &self.gate {
             Some(_) => {
+                let (rows, spread) = self.model.motor_step_spread(&t17, &e.mean, &mut ms)?;
                 let generated = self.model.generator.fwd(&e.z, Mode::Eval)?;
                 let err: Vec<f32> = self.model.input_error(input, &generated)?.to_vec1()?;
-                Some((spread.to_vec1::<f32>()?, err))
+                (rows, Some((spread.to_vec1::<f32>()?, err)))
             }
-            None => None,
+            None => (self.model.motor_step(&t17, &e.mean, &mut ms)?, None),
         };
+        let rows: Vec<f32> = rows.flatten_all()?.to_vec1()?;
         if rows.len() != rows_n * 7 {
             candle_core::bail!("the motor network gave {} values", rows.len());
         }

@@ -277,19 +277,11 @@ impl Sim {
 
     /// Renders the camera image at `size`² with the episode's look.
     pub fn render(&mut self, size: u32) -> render::Frame {
-        let poses = self.link_poses();
-        let objects: Vec<Pose> = (0..self.start.len()).map(|i| self.object_pose(i)).collect();
-        let frame = view::draw(
-            &mut self.renderer,
-            size,
-            &self.spec.look,
-            &self.arm_meshes,
-            Some(&poses),
-            &self.meshes,
-            &self.materials,
-            &objects,
-            self.frames_rendered,
-        );
+        // Taken out for the draw (an empty renderer allocates nothing) and
+        // put back with its buffers.
+        let mut renderer = std::mem::take(&mut self.renderer);
+        let frame = self.draw(&mut renderer, size);
+        self.renderer = renderer;
         self.frames_rendered += 1;
         frame
     }
@@ -299,10 +291,16 @@ impl Sim {
     /// caller holding the simulator shared can ask (the evaluation's camera
     /// faults); the simulator's frame count and buffers are untouched.
     pub fn render_ids(&self, size: u32) -> Vec<u16> {
+        self.draw(&mut Renderer::new(), size).ids
+    }
+
+    /// The scene as it is now, drawn by `renderer` with the sensor noise of
+    /// the next frame.
+    fn draw(&self, renderer: &mut Renderer, size: u32) -> render::Frame {
         let poses = self.link_poses();
         let objects: Vec<Pose> = (0..self.start.len()).map(|i| self.object_pose(i)).collect();
         view::draw(
-            &mut Renderer::new(),
+            renderer,
             size,
             &self.spec.look,
             &self.arm_meshes,
@@ -312,7 +310,6 @@ impl Sim {
             &objects,
             self.frames_rendered,
         )
-        .ids
     }
 
     /// Whether object `i` rests on the table top (not fallen off).

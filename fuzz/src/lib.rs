@@ -13,11 +13,12 @@ use std::path::Path;
 use std::str::FromStr;
 
 use asor_proto::{
-    ArmState, Attention, Episode, Frame, Health, Latent, Message, MotorCommand, Origin,
-    Reconstruction, TaskMsg, TaskSpec, TensorView, decode, encode, peek,
+    ArmState, Attention, Episode, Frame, Handover, Health, Latent, Message, MotorCommand, Origin,
+    Reconstruction, ReplaceReport, ReplaceRequest, TaskMsg, TaskSpec, TensorView, decode, encode,
+    peek,
 };
 
-/// A wire message as each of the nine kinds, the envelope alone, a bare
+/// A wire message as each of the twelve kinds, the envelope alone, a bare
 /// tensor and an origin: whatever decodes must encode to the same bytes.
 pub fn proto(data: &[u8]) {
     fn exact<M: Message + std::fmt::Debug>(data: &[u8]) {
@@ -35,6 +36,9 @@ pub fn proto(data: &[u8]) {
     exact::<ArmState>(data);
     exact::<Health>(data);
     exact::<Episode>(data);
+    exact::<Handover>(data);
+    exact::<ReplaceRequest>(data);
+    exact::<ReplaceReport>(data);
     if let Ok(t) = TensorView::parse(data) {
         assert_eq!(
             t.to_owned().to_bytes(),

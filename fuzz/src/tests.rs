@@ -38,6 +38,7 @@ fn proto_seeds() -> Vec<(&'static str, Vec<u8>)> {
         capture_ns: 1_700_000_000_000,
         frame_id: 9,
         episode_id: 2,
+        model: 0x5eed,
         source: source.into(),
     };
     let task = TaskSpec::new(asor_proto::Action::Push, Shape::Box, Colour::Blue);
@@ -64,6 +65,24 @@ fn proto_seeds() -> Vec<(&'static str, Vec<u8>)> {
                 header: header("motor"),
                 row: [0.5, 0.25, 0.75, 0.5, 0.5, 0.5, 1.0],
                 confidence: Default::default(),
+            }),
+        ),
+        (
+            "handover",
+            encode(&asor_proto::Handover {
+                header: header("launcher"),
+                stage: asor_proto::HandoverStage::Switch,
+                from: Some(asor_proto::Origin([1; 16])),
+                to: asor_proto::Origin([2; 16]),
+            }),
+        ),
+        (
+            "replace",
+            encode(&asor_proto::ReplaceRequest {
+                header: header("replace"),
+                request: 7,
+                services: vec!["motor".into()],
+                set: vec!["checkpoint=models/asor-ea-cpu".into()],
             }),
         ),
         (

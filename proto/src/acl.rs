@@ -8,12 +8,13 @@
 //! |---|---|---|
 //! | each pipeline service | its own keys (`{robot}/{service}/**`: topics, health, liveliness token) | its input and `task/spec` |
 //! | `launcher` | `task/spec`, `launcher/**` | everything of the robot |
-//! | `operator` (`asor task`, `asor down`, `asor status`) | `task/spec`, `launcher/down`, its liveliness tokens | everything of the robot |
+//! | `operator` (`asor task`, `asor down`, `asor status`, `asor replace`) | `task/spec`, `launcher/down`, `launcher/replace`, its liveliness tokens | everything of the robot |
 //! | `router-{host}` (another host's router) | everything of the robot | everything of the robot |
 //!
 //! So only the motor publishes `motor/command`, only the arm bridge writes
 //! `arm/ssc32`, and only the launcher and an operator send `task/spec` and
-//! `launcher/down`.
+//! `launcher/down`; only the launcher tells the arm bridge which motor
+//! instance drives the arm (`launcher/handover`).
 
 use crate::keys::{self, Name, Service, TASK_SPEC};
 
@@ -50,7 +51,10 @@ pub fn inputs(service: Service, robot: &Name) -> Vec<String> {
         n if n == keys::ATTENTION.name => vec![k(keys::AUGMENTOR_FRAME.at(robot).as_str())],
         n if n == keys::VISION.name => vec![k(keys::ATTENTION_MAP.at(robot).as_str())],
         n if n == keys::MOTOR.name => vec![k(keys::VISION_LATENT.at(robot).as_str())],
-        n if n == keys::ARM.name => vec![k(keys::MOTOR_COMMAND.at(robot).as_str())],
+        n if n == keys::ARM.name => vec![
+            k(keys::MOTOR_COMMAND.at(robot).as_str()),
+            k(keys::launcher_handover(robot).as_str()),
+        ],
         _ => Vec::new(),
     }
 }
@@ -79,7 +83,12 @@ pub fn grants(robot: &Name, routers: &[String]) -> Vec<Grant> {
     });
     out.push(Grant {
         identity: OPERATOR.to_owned(),
-        publishes: vec![task, keys::launcher_down(robot), keys::alive_all(robot)],
+        publishes: vec![
+            task,
+            keys::launcher_down(robot),
+            keys::launcher_replace(robot).as_str().to_owned(),
+            keys::alive_all(robot),
+        ],
         subscribes: vec![all.clone()],
     });
     for r in routers {
@@ -149,6 +158,19 @@ mod tests {
                 who == LAUNCHER || who == OPERATOR,
                 "{who}"
             );
+            assert_eq!(
+                may_publish(&g, who, keys::launcher_replace(&r).as_str()),
+                who == LAUNCHER || who == OPERATOR,
+                "{who}"
+            );
+            // Only the launcher says which motor drives the arm, and
+            // reports on replacements.
+            for k in [
+                keys::launcher_handover(&r).as_str().to_owned(),
+                keys::launcher_replace_report(&r).as_str().to_owned(),
+            ] {
+                assert_eq!(may_publish(&g, who, &k), who == LAUNCHER, "{who} {k}");
+            }
         }
         // Nobody else, and another host's router relays.
         assert!(!may_publish(&g, "intruder", &command));
@@ -162,7 +184,11 @@ mod tests {
         for s in keys::SERVICES {
             let name = Name::new(s.name).unwrap();
             assert!(may_publish(&g, s.name, keys::health(&r, &name).as_str()));
-            assert!(may_publish(&g, s.name, &keys::alive(&r, &name)));
+            assert!(may_publish(
+                &g,
+                s.name,
+                &keys::alive(&r, &name, &crate::Origin([1; 16]))
+            ));
             let mine = grant(&g, s.name);
             let inputs = inputs(s, &r);
             assert!(!inputs.is_empty(), "{}: an input", s.name);
@@ -186,7 +212,7 @@ mod tests {
         assert!(may_publish(
             &g,
             OPERATOR,
-            &keys::alive(&r, &Name::new("status-1").unwrap())
+            &keys::alive(&r, &Name::new("status-1").unwrap(), &crate::Origin([2; 16]))
         ));
         assert!(!may_publish(&g, OPERATOR, keys::ARM_STATE.at(&r).as_str()));
     }

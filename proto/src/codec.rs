@@ -4,8 +4,9 @@
 //!
 //! ```text
 //! magic "ASOR" (4) | version u16 | kind u8 | header | body
-//! header = seq u64 | capture_ns u64 | frame_id u64 | episode_id u64 | source str
+//! header = seq u64 | capture_ns u64 | frame_id u64 | episode_id u64 | model u64 | source str
 //! str    = len u16 | UTF-8 bytes            (len <= MAX_NAME)
+//! text   = len u32 | UTF-8 bytes            (len <= MAX_TEXT)
 //! tensor = dtype u8 | rank u8 | dims u32 x rank | byte_len u32 | raw little-endian bytes
 //! ```
 //!
@@ -34,6 +35,8 @@ pub const MAX_RANK: usize = 6;
 pub const MAX_IMAGE_SIDE: u32 = 4096;
 /// Longest name (source, service, counter) in bytes.
 pub const MAX_NAME: usize = 128;
+/// Longest text (an operator's flag value, a report) in bytes.
+pub const MAX_TEXT: usize = 16 << 10;
 /// Longest float vector (latents) in elements.
 pub const MAX_VECTOR: usize = 1 << 16;
 /// Length of the fixed envelope before the header fields.
@@ -126,11 +129,17 @@ pub enum Kind {
     Health = 8,
     /// [`crate::Episode`].
     Episode = 9,
+    /// [`crate::Handover`].
+    Handover = 10,
+    /// [`crate::ReplaceRequest`].
+    Replace = 11,
+    /// [`crate::ReplaceReport`].
+    ReplaceReport = 12,
 }
 
 impl Kind {
     /// Every kind, in tag order.
-    pub const ALL: [Kind; 9] = [
+    pub const ALL: [Kind; 12] = [
         Kind::Frame,
         Kind::Task,
         Kind::Attention,
@@ -140,6 +149,9 @@ impl Kind {
         Kind::ArmState,
         Kind::Health,
         Kind::Episode,
+        Kind::Handover,
+        Kind::Replace,
+        Kind::ReplaceReport,
     ];
 
     /// The kind of a tag byte.
@@ -287,6 +299,17 @@ impl Writer {
         self.bytes(&s.as_bytes()[..end]);
     }
 
+    /// A text with a `u32` length. Longer texts are cut at a character
+    /// boundary to [`MAX_TEXT`] bytes, which the decoder accepts.
+    pub fn text(&mut self, s: &str) {
+        let mut end = s.len().min(MAX_TEXT);
+        while !s.is_char_boundary(end) {
+            end -= 1;
+        }
+        self.u32(end as u32);
+        self.bytes(&s.as_bytes()[..end]);
+    }
+
     /// A float vector with a `u32` length.
     pub fn f32s(&mut self, v: &[f32]) {
         self.u32(v.len() as u32);
@@ -402,6 +425,19 @@ impl<'a> Reader<'a> {
                 what: "string",
                 got: n as u64,
                 max: MAX_NAME as u64,
+            });
+        }
+        std::str::from_utf8(self.take(n)?).map_err(|_| DecodeError::BadUtf8)
+    }
+
+    /// A text of at most [`MAX_TEXT`] bytes, borrowed.
+    pub fn text(&mut self) -> Result<&'a str, DecodeError> {
+        let n = self.u32()? as usize;
+        if n > MAX_TEXT {
+            return Err(DecodeError::TooLarge {
+                what: "text",
+                got: n as u64,
+                max: MAX_TEXT as u64,
             });
         }
         std::str::from_utf8(self.take(n)?).map_err(|_| DecodeError::BadUtf8)

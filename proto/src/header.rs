@@ -23,6 +23,13 @@ pub struct Header {
     pub frame_id: u64,
     /// Episode id; a new id means a new task, and consumers reset their state.
     pub episode_id: u64,
+    /// Id of the checkpoint whose networks made this message (or the input
+    /// it derives from): a stage that runs a checkpoint stamps its own
+    /// ([`model_id`]), a derived header keeps its parent's, 0 means none.
+    /// A stage that runs a checkpoint takes no input stamped by another,
+    /// so a frame is never processed by a mixed pair (during `asor
+    /// replace`, two checkpoints' stages run side by side).
+    pub model: u64,
     /// Name of the publishing service (at most [`crate::codec::MAX_NAME`] bytes).
     pub source: String,
 }
@@ -36,12 +43,13 @@ impl Header {
             capture_ns: 0,
             frame_id: 0,
             episode_id: 0,
+            model: 0,
             source: source.into(),
         }
     }
 
-    /// A header for a message derived from `parent`: same frame, capture time
-    /// and episode, with this publisher's source and sequence number.
+    /// A header for a message derived from `parent`: same frame, capture time,
+    /// episode and model, with this publisher's source and sequence number.
     pub fn derived(parent: &Header, source: impl Into<String>, seq: u64) -> Header {
         Header {
             version: PROTOCOL_VERSION,
@@ -49,6 +57,7 @@ impl Header {
             capture_ns: parent.capture_ns,
             frame_id: parent.frame_id,
             episode_id: parent.episode_id,
+            model: parent.model,
             source: source.into(),
         }
     }
@@ -58,6 +67,7 @@ impl Header {
         w.u64(self.capture_ns);
         w.u64(self.frame_id);
         w.u64(self.episode_id);
+        w.u64(self.model);
         w.str(&self.source);
     }
 
@@ -68,9 +78,27 @@ impl Header {
             capture_ns: r.u64()?,
             frame_id: r.u64()?,
             episode_id: r.u64()?,
+            model: r.u64()?,
             source: r.str()?.to_owned(),
         })
     }
+}
+
+/// The id of a checkpoint in [`Header::model`]: FNV-1a (64 bit) over its
+/// files' bytes in the order given (`config.json`, then the weights), never
+/// 0 (0 means no checkpoint).
+pub fn model_id<'a>(files: impl IntoIterator<Item = &'a [u8]>) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for f in files {
+        for &b in f {
+            h ^= u64::from(b);
+            h = h.wrapping_mul(0x0100_0000_01b3);
+        }
+        // A file boundary, so moving bytes between files changes the id.
+        h ^= 0xff;
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    h.max(1)
 }
 
 /// Who published a message: the publishing session's id, 16 bytes (Zenoh's
@@ -95,6 +123,17 @@ impl Origin {
             value: b.len().min(u32::MAX as usize) as u32,
         })?;
         Ok(Origin(a))
+    }
+
+    /// The origin of a session id as Zenoh prints it (hex, most
+    /// significant digit first, at most 32 digits): what `--instance` takes.
+    pub fn from_hex(s: &str) -> Option<Origin> {
+        if s.is_empty() || s.len() > 32 || !s.bytes().all(|b| b.is_ascii_hexdigit()) {
+            return None;
+        }
+        u128::from_str_radix(s, 16)
+            .ok()
+            .map(|v| Origin(v.to_le_bytes()))
     }
 }
 

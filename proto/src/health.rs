@@ -43,6 +43,9 @@ pub struct Health {
     pub counters: Counters,
     /// Service-specific counters by name (at most [`MAX_EXTRA`]).
     pub extra: Vec<(String, u64)>,
+    /// What the instance runs, by name (at most [`MAX_EXTRA`]): e.g.
+    /// `checkpoint` (its directory) and `model` (its id, hex).
+    pub labels: Vec<(String, String)>,
 }
 
 impl Message for Health {
@@ -74,6 +77,12 @@ impl Message for Health {
             w.str(name);
             w.u64(*v);
         }
+        let labels = &self.labels[..self.labels.len().min(MAX_EXTRA)];
+        w.u8(labels.len() as u8);
+        for (name, v) in labels {
+            w.str(name);
+            w.text(v);
+        }
     }
 
     fn decode_body(r: &mut Reader<'_>, header: Header) -> Result<Self, DecodeError> {
@@ -102,6 +111,19 @@ impl Message for Health {
             let name = r.str()?.to_owned();
             extra.push((name, r.u64()?));
         }
+        let n = r.u8()? as usize;
+        if n > MAX_EXTRA {
+            return Err(DecodeError::TooLarge {
+                what: "labels",
+                got: n as u64,
+                max: MAX_EXTRA as u64,
+            });
+        }
+        let mut labels = Vec::with_capacity(n);
+        for _ in 0..n {
+            let name = r.str()?.to_owned();
+            labels.push((name, r.text()?.to_owned()));
+        }
         Ok(Health {
             header,
             service,
@@ -110,6 +132,7 @@ impl Message for Health {
             out_hz,
             counters,
             extra,
+            labels,
         })
     }
 }

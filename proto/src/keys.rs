@@ -1,12 +1,12 @@
 //! Every key expression of the pipeline, built here and nowhere else.
 //!
-//! A key is `asor/@v2/{robot}/{publisher}/{topic}`: named by the service that
-//! publishes it, never by its consumer. `@v2` is a verbatim chunk, so nodes of
+//! A key is `asor/@v3/{robot}/{publisher}/{topic}`: named by the service that
+//! publishes it, never by its consumer. `@v3` is a verbatim chunk, so nodes of
 //! another protocol version never hear each other; bump it together with
-//! [`crate::PROTOCOL_VERSION`]. The robot comes early, so `asor/@v2/{robot}/**`
+//! [`crate::PROTOCOL_VERSION`]. The robot comes early, so `asor/@v3/{robot}/**`
 //! records everything one robot does.
 //!
-//! | key (after `asor/@v2/{robot}/`) | payload | publisher | QoS |
+//! | key (after `asor/@v3/{robot}/`) | payload | publisher | QoS |
 //! |---|---|---|---|
 //! | `camera/frame` | [`Frame`] | camera, sim | latest-only |
 //! | `augmentor/frame` | [`Frame`] | augmentor | latest-only |
@@ -18,16 +18,20 @@
 //! | `task/spec` | [`TaskMsg`] | task driver | reliable, block |
 //! | `arm/ssc32` | raw SSC-32 ASCII lines (no envelope) | arm bridge (`sim` backend) | reliable, block |
 //! | `{service}/health` | [`Health`] | every service | best effort |
-//! | `{service}/alive` | liveliness token | every service | |
+//! | `{service}/alive/{instance}` | liveliness token (`instance`: the session's [`Origin`]) | every service | |
+//! | `launcher/replace` | [`ReplaceRequest`] | operator (`asor replace`) | reliable |
+//! | `launcher/replace/report` | [`ReplaceReport`] | launcher | reliable |
+//! | `launcher/handover` | [`Handover`] | launcher | reliable |
 
 use crate::{
-    ArmState, Attention, Episode, Frame, Health, Latent, MotorCommand, Reconstruction, TaskMsg,
+    ArmState, Attention, Episode, Frame, Handover, Health, Latent, MotorCommand, Origin,
+    Reconstruction, ReplaceReport, ReplaceRequest, TaskMsg,
 };
 use std::fmt;
 use std::marker::PhantomData;
 
 /// The prefix of every key: project and protocol version.
-pub const PREFIX: &str = "asor/@v2";
+pub const PREFIX: &str = "asor/@v3";
 /// Longest robot or service name in bytes.
 pub const MAX_NAME_LEN: usize = 64;
 
@@ -254,17 +258,45 @@ pub fn health_all(robot: &Name) -> Key<Health> {
     Key::new(format!("{PREFIX}/{robot}/*/health"))
 }
 
-/// The liveliness-token key of one service.
-pub fn alive(robot: &Name, service: &Name) -> String {
-    format!("{PREFIX}/{robot}/{service}/alive")
+/// The liveliness-token key of one instance of a service: two instances
+/// of a service (during `asor replace`) hold two tokens.
+pub fn alive(robot: &Name, service: &Name, instance: &Origin) -> String {
+    format!("{PREFIX}/{robot}/{service}/alive/{instance}")
+}
+
+/// The liveliness-token keys of every instance of one service (a wildcard).
+pub fn alive_of(robot: &Name, service: &Name) -> String {
+    format!("{PREFIX}/{robot}/{service}/alive/*")
+}
+
+/// The service and instance chunks of a liveliness-token key made by [`alive`].
+pub fn parse_alive(key: &str) -> Option<(&str, &str)> {
+    let rest = key.strip_prefix(PREFIX)?.strip_prefix('/')?;
+    let mut parts = rest.split('/');
+    let (_robot, service, alive, instance) =
+        (parts.next()?, parts.next()?, parts.next()?, parts.next()?);
+    (alive == "alive" && !instance.is_empty() && parts.next().is_none())
+        .then_some((service, instance))
 }
 
 /// The service chunk of a liveliness-token key made by [`alive`].
 pub fn service_of_alive(key: &str) -> Option<&str> {
-    let rest = key.strip_prefix(PREFIX)?.strip_prefix('/')?;
-    let mut parts = rest.split('/');
-    let (_robot, service, alive) = (parts.next()?, parts.next()?, parts.next()?);
-    (alive == "alive" && parts.next().is_none()).then_some(service)
+    parse_alive(key).map(|(s, _)| s)
+}
+
+/// Where `asor replace` asks the launcher of `robot` to replace services.
+pub fn launcher_replace(robot: &Name) -> Key<ReplaceRequest> {
+    Key::new(format!("{PREFIX}/{robot}/launcher/replace"))
+}
+
+/// Where the launcher answers replace requests.
+pub fn launcher_replace_report(robot: &Name) -> Key<ReplaceReport> {
+    Key::new(format!("{PREFIX}/{robot}/launcher/replace/report"))
+}
+
+/// Where the launcher tells the arm bridge which motor instance drives the arm.
+pub fn launcher_handover(robot: &Name) -> Key<Handover> {
+    Key::new(format!("{PREFIX}/{robot}/launcher/handover"))
 }
 
 /// A key outside the pipeline's topics for raw-byte benchmarks
@@ -273,9 +305,10 @@ pub fn bench_raw(robot: &Name, topic: &str) -> String {
     format!("{PREFIX}/{robot}/raw/{topic}")
 }
 
-/// The liveliness-token keys of every service of one robot (a wildcard).
+/// The liveliness-token keys of every instance of every service of one
+/// robot (a wildcard).
 pub fn alive_all(robot: &Name) -> String {
-    format!("{PREFIX}/{robot}/*/alive")
+    format!("{PREFIX}/{robot}/*/alive/*")
 }
 
 /// Everything one service of one robot publishes: its topics, health and

@@ -13,7 +13,8 @@
 //! - `vision`: [`Latent`], [`Reconstruction`];
 //! - `motor`: [`MotorCommand`];
 //! - `arm` bridge / `sim`: [`ArmState`];
-//! - every service: [`Health`].
+//! - every service: [`Health`];
+//! - the launcher: [`Handover`], [`ReplaceReport`]; an operator: [`ReplaceRequest`].
 #![deny(missing_docs)]
 
 pub mod acl;
@@ -21,6 +22,7 @@ pub mod arm;
 pub mod attention;
 pub mod camera;
 pub mod codec;
+pub mod control;
 pub mod episode;
 pub mod header;
 pub mod health;
@@ -37,8 +39,9 @@ pub use arm::{ArmState, WatchdogState};
 pub use attention::Attention;
 pub use camera::Frame;
 pub use codec::{DecodeError, Kind, Message, decode, encode, peek};
+pub use control::{Handover, HandoverStage, ReplaceReport, ReplaceRequest};
 pub use episode::{Episode, Outcome};
-pub use header::{Header, Origin};
+pub use header::{Header, Origin, model_id};
 pub use health::{Counters, Health};
 pub use motor::{Confidence, ConfidenceGate, MotorCommand};
 pub use task::{Action, Colour, ParseTaskError, Shape, TaskMsg, TaskSpec};
@@ -46,5 +49,5 @@ pub use tensor::{DType, Tensor, TensorView};
 pub use vision::{Latent, Reconstruction};
 
 /// Version of the wire and on-disk protocol. Bumped with any incompatible
-/// change, together with the `@v2` chunk of [`keys::PREFIX`].
-pub const PROTOCOL_VERSION: u16 = 2;
+/// change, together with the `@v3` chunk of [`keys::PREFIX`].
+pub const PROTOCOL_VERSION: u16 = 3;

@@ -12,7 +12,39 @@ fn header(source: &str, seq: u64) -> Header {
         capture_ns: 1_700_000_000_123_456_789,
         frame_id: 42 + seq,
         episode_id: 7,
+        model: 0x0123_4567_89ab_cdef,
         source: source.to_owned(),
+    }
+}
+
+fn handover(from: Option<Origin>) -> Handover {
+    Handover {
+        header: header("launcher", 4),
+        stage: HandoverStage::Switch,
+        from,
+        to: Origin([7; Origin::LEN]),
+    }
+}
+
+fn replace_request() -> ReplaceRequest {
+    ReplaceRequest {
+        header: header("replace", 1),
+        request: 99,
+        services: vec!["vision".into(), "motor".into()],
+        set: vec![
+            "checkpoint=models/no-attention-cpu".into(),
+            "motor.confidence-min=-1".into(),
+        ],
+    }
+}
+
+fn replace_report() -> ReplaceReport {
+    ReplaceReport {
+        header: header("launcher", 5),
+        request: 99,
+        done: true,
+        ok: true,
+        text: "replaced vision, motor: gap 12 ms\n".repeat(20),
     }
 }
 
@@ -92,6 +124,7 @@ fn health() -> Health {
             clamped: 4,
         },
         extra: vec![("lstm_resets".into(), 2)],
+        labels: vec![("checkpoint".into(), "models/asor-ea-cpu".into())],
     }
 }
 
@@ -141,7 +174,79 @@ fn samples() -> Vec<(Kind, Vec<u8>, Check)> {
         rt(arm_state(None)),
         rt(health()),
         rt(episode()),
+        rt(handover(Some(Origin([3; Origin::LEN])))),
+        rt(handover(None)),
+        rt(replace_request()),
+        rt(replace_report()),
     ]
+}
+
+#[test]
+fn an_origin_prints_as_the_hex_it_parses_from() {
+    // Ids of an even number of digits, the first not 0 (what the launcher
+    // gives its children, 32 digits), print back as they were given.
+    for s in [
+        "ab",
+        "f00dfeed00000000000000000000000a",
+        "10000000000000000000000000000000",
+    ] {
+        assert_eq!(Origin::from_hex(s).unwrap().to_string(), s);
+    }
+    assert_eq!(
+        Origin::from_hex("abc").unwrap(),
+        Origin::from_hex("0abc").unwrap()
+    );
+    for bad in ["", "xyz", "100000000000000000000000000000000", "-1", "+1"] {
+        assert_eq!(Origin::from_hex(bad), None, "{bad}");
+    }
+}
+
+#[test]
+fn a_bad_handover_stage_or_flag_is_refused() {
+    let mut b = encode(&handover(None));
+    let at = b.len() - Origin::LEN - 2;
+    b[at] = 9;
+    assert!(matches!(
+        decode::<Handover>(&b),
+        Err(DecodeError::BadValue {
+            what: "handover stage",
+            value: 9
+        })
+    ));
+    let mut b = encode(&handover(None));
+    let at = b.len() - Origin::LEN - 1;
+    b[at] = 2;
+    assert!(matches!(
+        decode::<Handover>(&b),
+        Err(DecodeError::BadValue { .. })
+    ));
+}
+
+#[test]
+fn a_text_over_the_limit_is_cut_on_write_and_refused_on_read() {
+    let long = "é".repeat(codec::MAX_TEXT);
+    let mut w = Writer::default();
+    w.text(&long);
+    let b = w.into_inner();
+    let mut r = Reader::new(&b);
+    let t = r.text().unwrap();
+    assert!(t.len() <= codec::MAX_TEXT && long.starts_with(t));
+    let mut w = Writer::default();
+    w.u32(codec::MAX_TEXT as u32 + 1);
+    let b = w.into_inner();
+    assert!(matches!(
+        Reader::new(&b).text(),
+        Err(DecodeError::TooLarge { .. })
+    ));
+}
+
+#[test]
+fn the_model_id_depends_on_every_byte_and_the_file_boundary_and_is_never_0() {
+    let a = model_id([b"{}".as_slice(), b"weights".as_slice()]);
+    assert_eq!(a, model_id([b"{}".as_slice(), b"weights".as_slice()]));
+    assert_ne!(a, model_id([b"{}".as_slice(), b"weightt".as_slice()]));
+    assert_ne!(a, model_id([b"{}w".as_slice(), b"eights".as_slice()]));
+    assert_ne!(model_id(std::iter::empty()), 0);
 }
 
 #[test]
@@ -165,10 +270,10 @@ fn layout_of_the_envelope_is_stable() {
     assert_eq!(&b[..4], b"ASOR");
     assert_eq!(u16::from_le_bytes([b[4], b[5]]), PROTOCOL_VERSION);
     assert_eq!(b[6], Kind::MotorCommand as u8);
-    // Header: 4 x u64 + u16 length + "motor"; body: 7 x f32, then the
+    // Header: 5 x u64 + u16 length + "motor"; body: 7 x f32, then the
     // confidence: spread and input error (2 x f32) and the margin's flag
     // (no margin: nothing after it).
-    assert_eq!(b.len(), ENVELOPE_LEN + 32 + 2 + 5 + 28 + 8 + 1);
+    assert_eq!(b.len(), ENVELOPE_LEN + 40 + 2 + 5 + 28 + 8 + 1);
 }
 
 #[test]
@@ -339,10 +444,9 @@ fn oversized_payloads_are_rejected_before_allocating() {
     w.u16(PROTOCOL_VERSION);
     w.u8(Kind::Frame as u8);
     let mut h = Writer::default();
-    h.u64(0);
-    h.u64(0);
-    h.u64(0);
-    h.u64(0);
+    for _ in 0..5 {
+        h.u64(0);
+    }
     h.str("camera");
     let head = [w.into_inner(), h.into_inner()].concat();
 
@@ -406,7 +510,7 @@ fn oversized_payloads_are_rejected_before_allocating() {
     ));
 
     // A string length over the limit.
-    let mut b = head[..ENVELOPE_LEN + 32].to_vec();
+    let mut b = head[..ENVELOPE_LEN + 40].to_vec();
     b.extend_from_slice(&((MAX_NAME + 1) as u16).to_le_bytes());
     assert!(matches!(
         decode::<Frame>(&b),
@@ -417,7 +521,7 @@ fn oversized_payloads_are_rejected_before_allocating() {
 #[test]
 fn bad_utf8_and_bad_enum_values_are_rejected() {
     let mut b = encode(&motor());
-    let at = ENVELOPE_LEN + 32 + 2; // first byte of "motor"
+    let at = ENVELOPE_LEN + 40 + 2; // first byte of "motor"
     b[at] = 0xFF;
     assert_eq!(decode::<MotorCommand>(&b), Err(DecodeError::BadUtf8));
 
@@ -528,6 +632,9 @@ fn decode_any(b: &[u8]) -> Result<(), DecodeError> {
         Kind::ArmState => decode::<ArmState>(b).map(drop),
         Kind::Health => decode::<Health>(b).map(drop),
         Kind::Episode => decode::<Episode>(b).map(drop),
+        Kind::Handover => decode::<crate::Handover>(b).map(drop),
+        Kind::Replace => decode::<crate::ReplaceRequest>(b).map(drop),
+        Kind::ReplaceReport => decode::<crate::ReplaceReport>(b).map(drop),
     }
 }
 
@@ -575,21 +682,33 @@ fn keys_are_built_in_one_place() {
     let robot = Name::new("al5d-1").unwrap();
     assert_eq!(
         keys::CAMERA_FRAME.at(&robot).as_str(),
-        "asor/@v2/al5d-1/camera/frame"
+        "asor/@v3/al5d-1/camera/frame"
     );
     assert_eq!(
         keys::MOTOR_COMMAND.at(&robot).to_string(),
-        "asor/@v2/al5d-1/motor/command"
+        "asor/@v3/al5d-1/motor/command"
     );
     let motor = Name::new("motor").unwrap();
     assert_eq!(
         keys::health(&robot, &motor).as_str(),
-        "asor/@v2/al5d-1/motor/health"
+        "asor/@v3/al5d-1/motor/health"
     );
-    assert_eq!(keys::alive(&robot, &motor), "asor/@v2/al5d-1/motor/alive");
-    assert_eq!(keys::alive_all(&robot), "asor/@v2/al5d-1/*/alive");
-    assert_eq!(keys::robot_all(&robot), "asor/@v2/al5d-1/**");
-    assert_eq!(keys::arm_serial(&robot), "asor/@v2/al5d-1/arm/ssc32");
+    let me = Origin([0xab; Origin::LEN]);
+    assert_eq!(
+        keys::alive(&robot, &motor, &me),
+        format!("asor/@v3/al5d-1/motor/alive/{}", "ab".repeat(Origin::LEN))
+    );
+    assert_eq!(keys::alive_all(&robot), "asor/@v3/al5d-1/*/alive/*");
+    assert_eq!(
+        keys::alive_of(&robot, &motor),
+        "asor/@v3/al5d-1/motor/alive/*"
+    );
+    assert_eq!(
+        keys::launcher_replace(&robot).as_str(),
+        "asor/@v3/al5d-1/launcher/replace"
+    );
+    assert_eq!(keys::robot_all(&robot), "asor/@v3/al5d-1/**");
+    assert_eq!(keys::arm_serial(&robot), "asor/@v3/al5d-1/arm/ssc32");
 
     let all = [
         keys::CAMERA_FRAME.at(&robot).to_string(),
@@ -602,14 +721,15 @@ fn keys_are_built_in_one_place() {
         keys::TASK_SPEC.at(&robot).to_string(),
         keys::arm_serial(&robot),
         keys::health(&robot, &motor).to_string(),
-        keys::alive(&robot, &motor),
+        keys::launcher_handover(&robot).to_string(),
+        keys::launcher_replace(&robot).to_string(),
     ];
     let mut unique = all.to_vec();
     unique.sort();
     unique.dedup();
     assert_eq!(unique.len(), all.len(), "two topics share a key");
     for k in &all {
-        assert!(k.starts_with("asor/@v2/al5d-1/"));
+        assert!(k.starts_with("asor/@v3/al5d-1/"));
         assert_eq!(k.split('/').count(), 5, "{k}");
     }
 }
@@ -621,17 +741,26 @@ fn services_have_valid_unique_names_and_their_tokens_parse_back() {
     for s in keys::SERVICES {
         let name = Name::new(s.name).unwrap();
         assert!(s.bin.starts_with("asor-"), "{}", s.bin);
+        let me = Origin([1; Origin::LEN]);
         assert_eq!(
-            keys::service_of_alive(&keys::alive(&robot, &name)),
-            Some(s.name)
+            keys::parse_alive(&keys::alive(&robot, &name, &me)),
+            Some((s.name, me.to_string().as_str()))
         );
     }
     names.sort_unstable();
     names.dedup();
     assert_eq!(names.len(), keys::SERVICES.len());
-    assert_eq!(keys::service_of_alive("asor/@v2/al5d/motor/health"), None);
-    assert_eq!(keys::service_of_alive("asor/@v2/al5d/motor/alive/x"), None);
-    assert_eq!(keys::service_of_alive("other/al5d/motor/alive"), None);
+    assert_eq!(keys::service_of_alive("asor/@v3/al5d/motor/health"), None);
+    assert_eq!(keys::service_of_alive("asor/@v3/al5d/motor/alive"), None);
+    assert_eq!(
+        keys::service_of_alive("asor/@v3/al5d/motor/alive/x/y"),
+        None
+    );
+    assert_eq!(
+        keys::service_of_alive("asor/@v3/al5d/motor/alive/x"),
+        Some("motor")
+    );
+    assert_eq!(keys::service_of_alive("other/al5d/motor/alive/x"), None);
 }
 
 #[test]

@@ -9,6 +9,7 @@ mod launch;
 mod learn;
 mod pipeline;
 mod premise;
+mod replace;
 mod replay;
 mod rrd;
 mod secure;

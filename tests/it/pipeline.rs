@@ -26,7 +26,7 @@ pub(crate) fn repo() -> PathBuf {
 /// A running `asor up`, stopped (and its children with it) when dropped.
 pub(crate) struct Up {
     child: Option<Child>,
-    router: String,
+    pub(crate) router: String,
     pub(crate) run_dir: PathBuf,
     plain_tcp: bool,
 }
@@ -72,7 +72,7 @@ impl Up {
     /// The test's session: under the profile's TLS it presents the
     /// operator's certificate of the run's CA (so it may watch everything
     /// and send tasks, not commands); with `--plain-tcp`, no certificate.
-    fn bus(&self) -> RuntimeConfig {
+    pub(crate) fn bus(&self) -> RuntimeConfig {
         let certs = self.run_dir.join("certs");
         let tls = !self.plain_tcp;
         RuntimeConfig {
@@ -115,7 +115,7 @@ impl Drop for Up {
     }
 }
 
-fn rt() -> tokio::runtime::Runtime {
+pub(crate) fn rt() -> tokio::runtime::Runtime {
     tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()

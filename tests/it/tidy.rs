@@ -66,7 +66,7 @@ fn key_strings(path: &str, text: &str) -> Vec<String> {
     if path == "proto/src/keys.rs" || path == "proto/src/tests.rs" || path == "tests/it/tidy.rs" {
         return Vec::new();
     }
-    offending(path, text, &["\"asor/", "@v2/", "keys::PREFIX"])
+    offending(path, text, &["\"asor/", "@v3/", "keys::PREFIX"])
 }
 
 /// The files that may hold `unsafe`, and why.
@@ -420,15 +420,15 @@ fn the_codemap_names_every_workspace_crate_and_no_other() {
 
 #[test]
 fn a_key_formatted_outside_proto_keys_is_caught() {
-    let src = "fn k(r: &str) -> String {\n    format!(\"asor/@v2/{r}/raw/frame\")\n}\n";
+    let src = "fn k(r: &str) -> String {\n    format!(\"asor/@v3/{r}/raw/frame\")\n}\n";
     assert_eq!(
         key_strings("crates/runtime/src/bin/b.rs", src),
-        ["crates/runtime/src/bin/b.rs:2: format!(\"asor/@v2/{r}/raw/frame\")"]
+        ["crates/runtime/src/bin/b.rs:2: format!(\"asor/@v3/{r}/raw/frame\")"]
     );
     let by_name = "let p = asor_proto::keys::PREFIX;";
     assert_eq!(key_strings("crates/x/src/lib.rs", by_name).len(), 1);
     assert!(key_strings("proto/src/keys.rs", src).is_empty());
-    assert!(key_strings("crates/x/src/lib.rs", "/// keys look like `asor/@v2/...`").is_empty());
+    assert!(key_strings("crates/x/src/lib.rs", "/// keys look like `asor/@v3/...`").is_empty());
 }
 
 #[test]

@@ -146,6 +146,11 @@ enum Command {
     Down(launch::DownArgs),
     /// The services of a robot: alive, rates, drop counters.
     Status(launch::StatusArgs),
+    /// Replace services of the running pipeline, one step, while the robot
+    /// runs: `asor replace motor --set checkpoint=DIR` starts the new
+    /// attention, vision and motor of that checkpoint beside the old ones,
+    /// hands the arm to the new motor, then stops the old instances.
+    Replace(launch::ReplaceArgs),
     /// Publish a task (the episode driver's job, by hand).
     Task(launch::TaskArgs),
     /// The pipeline's main job: the single-host profile with the shipped
@@ -728,6 +733,7 @@ pub fn run(args: impl IntoIterator<Item = OsString>) -> Result<()> {
         Command::Up(a) => launch::up_cmd(a),
         Command::Down(a) => launch::down_cmd(a),
         Command::Status(a) => launch::status_cmd(a),
+        Command::Replace(a) => launch::replace_cmd(a),
         Command::Task(a) => launch::task_cmd(a),
         Command::Demo(a) => launch::demo_cmd(a),
         Command::Replay {

@@ -18,6 +18,7 @@ pub mod inputs;
 pub mod merge;
 pub use asor_profile as profile;
 pub mod recorder;
+pub mod replace;
 pub mod status;
 pub mod supervisor;
 
@@ -163,6 +164,25 @@ pub struct StatusArgs {
     /// Seconds to listen to health reports.
     #[arg(long, default_value_t = 2.0)]
     pub seconds: f64,
+}
+
+/// `asor replace`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ReplaceArgs {
+    /// The services, by their profile names (comma-separated or repeated).
+    #[arg(value_delimiter = ',', required = true)]
+    pub services: Vec<String>,
+    /// Change a flag of the new instances: FLAG=VALUE (each named service
+    /// whose profile args have it, else each named service) or
+    /// SERVICE.FLAG=VALUE; repeatable. A new `checkpoint` replaces every
+    /// stage of the old checkpoint together.
+    #[arg(long = "set", value_name = "[SERVICE.]FLAG=VALUE")]
+    pub set: Vec<String>,
+    /// Seconds to wait for the launcher's answer.
+    #[arg(long, default_value_t = 180.0)]
+    pub wait: f64,
+    #[command(flatten)]
+    pub bus: RuntimeConfig,
 }
 
 /// `asor task`.
@@ -534,11 +554,13 @@ pub async fn up(args: UpArgs, mut shutdown: Shutdown) -> Result<Option<PathBuf>>
         .iter()
         .map(|s| Child {
             program: s.bin.program(&bins),
+            args: s.args.clone(),
             argv: profile::child_args(&common, s),
             log: logs.join(format!("{}.log", s.name)),
             spec: s,
             handle: None,
             generation: 0,
+            instance: String::new(),
         })
         .collect();
     for c in &children {
@@ -560,6 +582,7 @@ pub async fn up(args: UpArgs, mut shutdown: Shutdown) -> Result<Option<PathBuf>>
     let result = supervise(
         &node,
         &profile,
+        &common,
         &mut children,
         task.map(|t| {
             (
@@ -656,29 +679,40 @@ type DriverResult = Result<(Vec<driver::EpisodeRow>, Vec<u64>)>;
 struct Child<'p> {
     spec: &'p ServiceSpec,
     program: PathBuf,
+    /// The service's own args (the profile's, after `asor replace`'s changes).
+    args: Vec<String>,
+    /// The whole command line but `--instance`.
     argv: Vec<String>,
     log: PathBuf,
     handle: Option<ChildHandle>,
     /// Which start is the current one (1 for the first).
     generation: u32,
+    /// The current start's instance id (`--instance`, its bus origin).
+    instance: String,
 }
 
 impl Child<'_> {
     /// Starts the child again (service `index` of the profile).
     fn spawn(&mut self, index: usize, exits: &mpsc::UnboundedSender<Exited>) -> Result<()> {
         self.generation += 1;
-        let h = children::spawn(
+        self.instance = replace::new_instance(unix_ns().into());
+        let h = start_child(
             index,
             self.generation,
             &self.program,
             &self.argv,
+            &self.instance,
             &self.log,
-            exits.clone(),
-        )
-        .map_err(|e| anyhow::anyhow!("starting {}: {e}", self.program.display()))?;
-        tracing::info!(service = %self.spec.name, pid = h.pid, start = self.generation, "started");
+            exits,
+        )?;
+        tracing::info!(service = %self.spec.name, pid = h.pid, start = self.generation, instance = %self.instance, "started");
         self.handle = Some(h);
         Ok(())
+    }
+
+    /// The current instance's origin on the bus.
+    fn origin(&self) -> Option<asor_proto::Origin> {
+        asor_proto::Origin::from_hex(&self.instance)
     }
 
     /// Takes in an exit; whether it was the current start's (an older
@@ -700,6 +734,22 @@ impl Child<'_> {
             children::log_tail(&self.log, 15)
         )
     }
+}
+
+/// Starts `program` with `argv` and `--instance instance`.
+fn start_child(
+    index: usize,
+    generation: u32,
+    program: &Path,
+    argv: &[String],
+    instance: &str,
+    log: &Path,
+    exits: &mpsc::UnboundedSender<Exited>,
+) -> Result<ChildHandle> {
+    let mut argv = argv.to_vec();
+    argv.extend(["--instance".to_owned(), instance.to_owned()]);
+    children::spawn(index, generation, program, &argv, log, exits.clone())
+        .map_err(|e| anyhow::anyhow!("starting {}: {e}", program.display()))
 }
 
 /// Stops the children in `order`: SIGTERM, then SIGKILL after [`STOP_GRACE`].
@@ -739,6 +789,7 @@ enum Drive {
 async fn supervise(
     node: &Arc<Node>,
     profile: &Profile,
+    common: &CommonFlags,
     kids: &mut [Child<'_>],
     episodes: Option<(TaskSpec, u64, f64)>,
     shutdown: &mut Shutdown,
@@ -753,11 +804,25 @@ async fn supervise(
         .map_err(|e| anyhow::anyhow!("liveliness subscriber: {e}"))?;
     let down = node.raw_subscriber(keys::launcher_down(robot)).await?;
     let health = node.subscriber_at(keys::health_all(robot)).await?;
+    let requests = node.subscriber_at(keys::launcher_replace(robot)).await?;
+    let bus = ReplaceBus {
+        reports: node
+            .publisher_at(keys::launcher_replace_report(robot), Delivery::Reliable)
+            .await?,
+        handovers: node
+            .publisher_at(keys::launcher_handover(robot), Delivery::Reliable)
+            .await?,
+    };
+    let mut deferred: std::collections::VecDeque<Exited> = std::collections::VecDeque::new();
     let (exit_tx, mut exit_rx) = mpsc::unbounded_channel::<Exited>();
     let mut sv = Supervisor::new(kids.iter().map(|c| (c.spec.restart, c.spec.ready_timeout)));
     let mut hangs = hang::HangWatch::new(kids.iter().map(|c| c.spec.hang_timeout));
     let mut hang_tick = tokio::time::interval(Duration::from_millis(500));
-    let mut alive: BTreeSet<String> = BTreeSet::new();
+    // Instances alive, by service.
+    let mut alive: BTreeMap<String, BTreeSet<String>> = BTreeMap::new();
+    let is_alive = |alive: &BTreeMap<String, BTreeSet<String>>, n: &str| {
+        alive.get(n).is_some_and(|s| !s.is_empty())
+    };
     let index_of: BTreeMap<String, usize> = kids
         .iter()
         .enumerate()
@@ -774,7 +839,7 @@ async fn supervise(
             match action {
                 Action::Spawn(i) => {
                     let name = &kids[i].spec.name;
-                    if !sv.started_up() && alive.contains(name.as_str()) {
+                    if !sv.started_up() && is_alive(&alive, name.as_str()) {
                         failed = Some(anyhow::anyhow!(
                             "a `{name}` of robot {robot} is already on the bus (another launcher, or a leftover process?)"
                         ));
@@ -822,6 +887,13 @@ async fn supervise(
             .next_deadline()
             .unwrap_or_else(|| now + Duration::from_secs(3600));
         let running = matches!(drive, Drive::Running(_));
+        // Exits that came in during a replacement, as if they came now.
+        if let Some(e) = deferred.pop_front() {
+            if let Err(e) = on_exit(kids, &mut sv, &e) {
+                break Err(e);
+            }
+            continue;
+        }
         tokio::select! {
             () = shutdown.wait() => break Ok(Stopped::Signal),
             r = down.recv() => match r {
@@ -833,46 +905,58 @@ async fn supervise(
             },
             s = alive_sub.recv_async() => {
                 let Ok(s) = s else { break Err(anyhow::anyhow!("liveliness subscriber closed")) };
-                let Some(name) = keys::service_of_alive(s.key_expr().as_str()) else { continue };
-                let name = name.to_owned();
+                let Some((name, instance)) = keys::parse_alive(s.key_expr().as_str()) else { continue };
+                let (name, instance) = (name.to_owned(), instance.to_owned());
                 let idx = index_of.get(&name).copied();
                 match s.kind() {
                     SampleKind::Put => {
-                        if let Some(i) = idx && kids[i].handle.is_some() {
+                        if let Some(i) = idx && kids[i].handle.is_some() && kids[i].instance == instance {
                             if sv.started_up() {
-                                tracing::info!(service = %name, "alive again");
+                                tracing::info!(service = %name, %instance, "alive again");
                             } else {
-                                tracing::info!(service = %name, after_s = t0.elapsed().as_secs_f64(), "alive");
+                                tracing::info!(service = %name, %instance, after_s = t0.elapsed().as_secs_f64(), "alive");
                             }
                             sv.alive(i);
                         }
-                        alive.insert(name);
+                        alive.entry(name).or_default().insert(instance);
                     }
                     SampleKind::Delete => {
-                        if idx.is_some() && sv.started_up() {
-                            tracing::warn!(service = %name, "left the bus");
+                        if let Some(i) = idx && sv.started_up() && kids[i].instance == instance {
+                            tracing::warn!(service = %name, %instance, "left the bus");
                         }
-                        alive.remove(&name);
+                        if let Some(set) = alive.get_mut(&name) {
+                            set.remove(&instance);
+                        }
                     }
                 }
             }
             e = exit_rx.recv() => {
                 let Some(e) = e else { continue };
-                let kid = &mut kids[e.index];
-                if !kid.exited(&e) { continue }
-                let status = e.status.map_or("unknown status".to_owned(), |s| s.to_string());
-                let (name, log) = (&kid.spec.name, kid.log.display());
-                match sv.exited(e.index, Instant::now()) {
-                    Exit::Restart { after, attempt } => tracing::warn!(
-                        service = %name, %status, restart = attempt,
-                        in_s = after.as_secs_f64(), %log, "exited; restarting"
-                    ),
-                    Exit::StayDown => tracing::warn!(
-                        service = %name, %status, %log,
-                        "exited; not restarted (restart: false)"
-                    ),
-                    Exit::Fail => break Err(kid.startup_error(&format!("exited during start-up ({status})"))),
-                    Exit::Stopping => {}
+                if let Err(e) = on_exit(kids, &mut sv, &e) {
+                    break Err(e);
+                }
+            }
+            r = requests.recv() => {
+                let Ok(req) = r else { break Err(anyhow::anyhow!("replace-request subscriber closed")) };
+                if !sv.started_up() {
+                    bus.say(&req, true, false, "the pipeline is still starting; ask again once it runs").await;
+                    continue;
+                }
+                let mut ctx = ReplaceCtx {
+                    common,
+                    bus: &bus,
+                    health: &health,
+                    exits: &mut exit_rx,
+                    exit_tx: &exit_tx,
+                    deferred: &mut deferred,
+                    shutdown,
+                };
+                match replace_services(&mut ctx, kids, &req).await {
+                    Ok(text) => bus.say(&req, true, true, &text).await,
+                    Err(e) => bus.say(&req, true, false, &format!("{e:#}")).await,
+                }
+                for i in 0..kids.len() {
+                    hangs.forget(i);
                 }
             }
             r = async {
@@ -899,7 +983,7 @@ async fn supervise(
             }
             _ = hang_tick.tick(), if sv.started_up() => {
                 let now = Instant::now();
-                for (i, why) in hangs.hung(now, |i| alive.contains(kids[i].spec.name.as_str())) {
+                for (i, why) in hangs.hung(now, |i| is_alive(&alive, kids[i].spec.name.as_str())) {
                     let Some(h) = &kids[i].handle else { continue };
                     tracing::warn!(service = %kids[i].spec.name, pid = h.pid, %why, "hung: killing it (restarted as after a crash)");
                     h.kill();
@@ -928,6 +1012,447 @@ async fn supervise(
             _ => None,
         },
     })
+}
+
+/// Takes in a child's exit: restarts it (after the back-off), leaves it
+/// down, or fails the start-up. An older start's exit changes nothing.
+fn on_exit(kids: &mut [Child<'_>], sv: &mut Supervisor, e: &Exited) -> Result<()> {
+    let kid = &mut kids[e.index];
+    if !kid.exited(e) {
+        return Ok(());
+    }
+    let status = e
+        .status
+        .map_or("unknown status".to_owned(), |s| s.to_string());
+    let (name, log) = (&kid.spec.name, kid.log.display());
+    match sv.exited(e.index, Instant::now()) {
+        Exit::Restart { after, attempt } => tracing::warn!(
+            service = %name, %status, restart = attempt,
+            in_s = after.as_secs_f64(), %log, "exited; restarting"
+        ),
+        Exit::StayDown => tracing::warn!(
+            service = %name, %status, %log,
+            "exited; not restarted (restart: false)"
+        ),
+        Exit::Fail => return Err(kid.startup_error(&format!("exited during start-up ({status})"))),
+        Exit::Stopping => {}
+    }
+    Ok(())
+}
+
+/// The launcher's side of `asor replace`: its reports and the hand-over.
+struct ReplaceBus {
+    reports: asor_runtime::Publisher<asor_proto::ReplaceReport>,
+    handovers: asor_runtime::Publisher<asor_proto::Handover>,
+}
+
+impl ReplaceBus {
+    /// Tells the operator (and the launcher's log).
+    async fn say(&self, req: &asor_proto::ReplaceRequest, done: bool, ok: bool, text: &str) {
+        if done && !ok {
+            tracing::warn!(request = req.request, "replace: {text}");
+        } else {
+            tracing::info!(request = req.request, "replace: {text}");
+        }
+        let m = asor_proto::ReplaceReport {
+            header: Header {
+                capture_ns: unix_ns(),
+                ..Header::new(acl::LAUNCHER)
+            },
+            request: req.request,
+            done,
+            ok,
+            text: text.to_owned(),
+        };
+        if let Err(e) = self.reports.put(&m).await {
+            tracing::warn!(error = %e, "replace report not sent");
+        }
+    }
+
+    async fn handover(
+        &self,
+        stage: asor_proto::HandoverStage,
+        from: Option<asor_proto::Origin>,
+        to: asor_proto::Origin,
+    ) -> Result<()> {
+        let m = asor_proto::Handover {
+            header: Header {
+                seq: self.handovers.next_seq(),
+                capture_ns: unix_ns(),
+                ..Header::new(acl::LAUNCHER)
+            },
+            stage,
+            from,
+            to,
+        };
+        self.handovers.put(&m).await?;
+        Ok(())
+    }
+}
+
+/// What a replacement borrows from the supervisor.
+struct ReplaceCtx<'a> {
+    common: &'a CommonFlags,
+    bus: &'a ReplaceBus,
+    health: &'a asor_runtime::Subscriber<asor_proto::Health>,
+    exits: &'a mut mpsc::UnboundedReceiver<Exited>,
+    exit_tx: &'a mpsc::UnboundedSender<Exited>,
+    /// Exits of children outside the replacement, for the supervisor.
+    deferred: &'a mut std::collections::VecDeque<Exited>,
+    shutdown: &'a mut Shutdown,
+}
+
+/// How long the new motor may take for its first command while the old
+/// one commands the arm, before the replacement is called off.
+const FIRST_COMMAND_WAIT: Duration = Duration::from_secs(20);
+
+/// A new instance of a member, until it is the service's instance.
+struct Incoming {
+    index: usize,
+    handle: ChildHandle,
+    generation: u32,
+    instance: String,
+    origin: asor_proto::Origin,
+    args: Vec<String>,
+    argv: Vec<String>,
+    ready_after: Option<Duration>,
+}
+
+/// `asor replace`: starts the new instances, waits until each reports its
+/// health (its ports are declared), hands the arm to the new motor once its
+/// first command came (if the old one is commanding), stops the old
+/// instances, and says how long it all took and what the arm bridge
+/// measured as the gap between the two motors' commands.
+async fn replace_services(
+    ctx: &mut ReplaceCtx<'_>,
+    kids: &mut [Child<'_>],
+    req: &asor_proto::ReplaceRequest,
+) -> Result<String> {
+    let t0 = Instant::now();
+    let specs: Vec<ServiceSpec> = kids.iter().map(|k| k.spec.clone()).collect();
+    let current: Vec<Vec<String>> = kids.iter().map(|k| k.args.clone()).collect();
+    let plan =
+        replace::plan(&specs, &current, &req.services, &req.set).map_err(|e| anyhow::anyhow!(e))?;
+    let all_names: Vec<String> = kids.iter().map(|k| k.spec.name.to_string()).collect();
+    let names = |ix: &[usize]| -> String {
+        ix.iter()
+            .map(|&i| all_names[i].as_str())
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    let mut line = format!("replacing {}", names(&plan.members));
+    if !plan.joined.is_empty() {
+        line += &format!(
+            " ({} run the same checkpoint and change with it)",
+            names(&plan.joined)
+        );
+    }
+    ctx.bus.say(req, false, true, &line).await;
+    let motor = plan
+        .members
+        .iter()
+        .position(|&i| kids[i].spec.name.as_str() == keys::MOTOR.name);
+    let arm = kids
+        .iter()
+        .position(|k| k.spec.name.as_str() == keys::ARM.name);
+    let handovers_before = last_extra(
+        ctx,
+        arm.map(|a| kids[a].instance.clone()),
+        bridge_handovers_key(),
+    )
+    .await;
+
+    // Stop-first members go down now; the supervisor does not see their exits.
+    for (k, &i) in plan.members.iter().enumerate() {
+        if plan.exclusive[k] {
+            stop_child(ctx, kids, i).await;
+        }
+    }
+    // Start every new instance.
+    let mut incoming: Vec<Incoming> = Vec::new();
+    let mut fail: Option<anyhow::Error> = None;
+    for (k, &i) in plan.members.iter().enumerate() {
+        let kid = &kids[i];
+        let mut spec = kid.spec.clone();
+        spec.args = plan.args[k].clone();
+        let generation = kid.generation + 1;
+        let mut argv = profile::child_args(ctx.common, &spec);
+        argv.push(format!("--rrd-suffix=-{generation}"));
+        let instance = replace::new_instance(unix_ns().into());
+        let Some(origin) = asor_proto::Origin::from_hex(&instance) else {
+            fail = Some(anyhow::anyhow!("instance id {instance} does not parse"));
+            break;
+        };
+        if Some(k) == motor && !plan.exclusive[k] {
+            ctx.bus
+                .handover(asor_proto::HandoverStage::Expect, kid.origin(), origin)
+                .await?;
+        }
+        match start_child(
+            i,
+            generation,
+            &kid.program,
+            &argv,
+            &instance,
+            &kid.log,
+            ctx.exit_tx,
+        ) {
+            Ok(handle) => {
+                tracing::info!(service = %kid.spec.name, pid = handle.pid, %instance, "replacement started");
+                incoming.push(Incoming {
+                    index: i,
+                    handle,
+                    generation,
+                    instance,
+                    origin,
+                    args: plan.args[k].clone(),
+                    argv,
+                    ready_after: None,
+                });
+            }
+            Err(e) => {
+                fail = Some(e);
+                break;
+            }
+        }
+    }
+    // Ready: a health report from each (it reports once its ports are declared).
+    if fail.is_none() {
+        let limit = plan
+            .members
+            .iter()
+            .map(|&i| kids[i].spec.ready_timeout)
+            .max()
+            .unwrap_or(Duration::from_secs(30));
+        let deadline = tokio::time::Instant::now() + limit;
+        while fail.is_none() && incoming.iter().any(|n| n.ready_after.is_none()) {
+            tokio::select! {
+                () = ctx.shutdown.wait() => fail = Some(anyhow::anyhow!("stopped while replacing")),
+                h = ctx.health.recv_from() => {
+                    let Ok((_, Some(o))) = h else { continue };
+                    if let Some(n) = incoming.iter_mut().find(|n| n.origin == o && n.ready_after.is_none()) {
+                        n.ready_after = Some(t0.elapsed());
+                    }
+                }
+                e = ctx.exits.recv() => {
+                    let Some(e) = e else { continue };
+                    if let Some(n) = incoming.iter().find(|n| n.index == e.index && n.generation == e.generation) {
+                        fail = Some(anyhow::anyhow!(
+                            "the new `{}` exited during start-up ({}); its log {} ends:\n{}",
+                            kids[n.index].spec.name,
+                            e.status.map_or("unknown status".to_owned(), |s| s.to_string()),
+                            kids[n.index].log.display(),
+                            children::log_tail(&kids[n.index].log, 15)
+                        ));
+                    } else {
+                        ctx.deferred.push_back(e);
+                    }
+                }
+                () = tokio::time::sleep_until(deadline) => {
+                    let late: Vec<usize> = incoming.iter().filter(|n| n.ready_after.is_none()).map(|n| n.index).collect();
+                    fail = Some(anyhow::anyhow!("{} did not report within {:.0} s", names(&late), limit.as_secs_f64()));
+                }
+            }
+        }
+    }
+    // The new motor's first commands (its health report counts them; no
+    // subscription to the commands, which would hold up the router it
+    // shares a session with), while the old one commands the arm.
+    let mut first_command = None;
+    if fail.is_none()
+        && let Some(k) = motor
+        && !plan.exclusive[k]
+    {
+        let new = incoming[k].origin;
+        let old = kids[plan.members[k]].origin();
+        let deadline = tokio::time::Instant::now() + FIRST_COMMAND_WAIT;
+        let mut old_active = false;
+        loop {
+            tokio::select! {
+                h = ctx.health.recv_from() => match h {
+                    Ok((h, Some(o))) if o == new && h.counters.published > 0 => {
+                        first_command = Some(t0.elapsed());
+                        break;
+                    }
+                    Ok((h, o)) => old_active |= o.is_some() && o == old && h.out_hz > 0.0,
+                    Err(_) => break,
+                },
+                () = tokio::time::sleep_until(deadline) => {
+                    if old_active {
+                        fail = Some(anyhow::anyhow!(
+                            "the new motor sent no command within {:.0} s while the old one commanded the arm (is the new checkpoint's chain complete?)",
+                            FIRST_COMMAND_WAIT.as_secs_f64()
+                        ));
+                    }
+                    break;
+                }
+            }
+        }
+    }
+    if let Some(e) = fail {
+        let new_motor = motor.and_then(|k| incoming.get(k)).map(|n| n.origin);
+        for n in incoming {
+            n.handle.kill();
+            if Some(n.origin) == new_motor {
+                let _ = ctx
+                    .bus
+                    .handover(asor_proto::HandoverStage::Cancel, None, n.origin)
+                    .await;
+            }
+            wait_exit_deferring(ctx, n.index, n.generation, Duration::from_secs(2)).await;
+        }
+        // Stop-first members were stopped: start the old ones again.
+        for (k, &i) in plan.members.iter().enumerate() {
+            if plan.exclusive[k] && kids[i].handle.is_none() {
+                kids[i].spawn(i, ctx.exit_tx)?;
+            }
+        }
+        return Err(e.context("nothing was replaced (the old instances run on)"));
+    }
+    // Switch the arm to the new motor, then retire the old instances.
+    if let Some(k) = motor {
+        ctx.bus
+            .handover(
+                asor_proto::HandoverStage::Switch,
+                kids[plan.members[k]].origin(),
+                incoming[k].origin,
+            )
+            .await?;
+    }
+    let switched = t0.elapsed();
+    for n in &incoming {
+        if !plan.exclusive[plan.members.iter().position(|&i| i == n.index).unwrap_or(0)] {
+            stop_child(ctx, kids, n.index).await;
+        }
+    }
+    let mut lines = vec![line];
+    for n in incoming {
+        let kid = &mut kids[n.index];
+        lines.push(format!(
+            "{}: pid {} instance {} ready after {} ms{}",
+            kid.spec.name,
+            n.handle.pid,
+            n.instance,
+            n.ready_after.map_or(0, |d| d.as_millis()),
+            flag_note(&n.args)
+        ));
+        kid.handle = Some(n.handle);
+        kid.generation = n.generation;
+        kid.instance = n.instance;
+        kid.args = n.args;
+        kid.argv = n.argv;
+    }
+    if let Some(t) = first_command {
+        lines.push(format!(
+            "the new motor's first commands seen (its health report) after {} ms",
+            t.as_millis()
+        ));
+    }
+    if motor.is_some() {
+        lines.push(format!(
+            "the arm was handed to the new motor after {} ms",
+            switched.as_millis()
+        ));
+        let gap = wait_gap(ctx, arm.map(|a| kids[a].instance.clone()), handovers_before).await;
+        match gap {
+            Some(ms) => lines.push(format!("swap gap at the arm: {ms} ms from the old motor's last command to the new one's first")),
+            None => lines.push("swap gap at the arm: not measured (no command reached the arm from the new motor within 10 s, or no arm bridge reports)".into()),
+        }
+    }
+    lines.push(format!("done in {} ms", t0.elapsed().as_millis()));
+    Ok(lines.join("\n"))
+}
+
+fn flag_note(args: &[String]) -> String {
+    match replace::flag_value(args, replace::CHECKPOINT_FLAG) {
+        Some(c) => format!(", checkpoint {c}"),
+        None => String::new(),
+    }
+}
+
+fn bridge_handovers_key() -> &'static str {
+    "handovers"
+}
+
+/// The value of extra `key` in the next health report of the arm bridge
+/// instance `arm` (within 3 s).
+async fn last_extra(ctx: &mut ReplaceCtx<'_>, arm: Option<String>, key: &str) -> Option<u64> {
+    let arm = arm.and_then(|a| asor_proto::Origin::from_hex(&a))?;
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(3);
+    loop {
+        let h = tokio::time::timeout_at(deadline, ctx.health.recv_from())
+            .await
+            .ok()?;
+        if let Ok((h, Some(o))) = h
+            && o == arm
+        {
+            return Some(
+                h.extra
+                    .iter()
+                    .find(|(k, _)| k == key)
+                    .map_or(0, |(_, v)| *v),
+            );
+        }
+    }
+}
+
+/// The arm bridge's gap for the hand-over after `before` hand-overs (within 10 s).
+async fn wait_gap(
+    ctx: &mut ReplaceCtx<'_>,
+    arm: Option<String>,
+    before: Option<u64>,
+) -> Option<u64> {
+    let arm = arm.and_then(|a| asor_proto::Origin::from_hex(&a))?;
+    let before = before.unwrap_or(0);
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(10);
+    loop {
+        let h = tokio::time::timeout_at(deadline, ctx.health.recv_from())
+            .await
+            .ok()?;
+        let Ok((h, Some(o))) = h else { continue };
+        if o != arm {
+            continue;
+        }
+        let get = |k: &str| h.extra.iter().find(|(n, _)| n == k).map(|(_, v)| *v);
+        if get(bridge_handovers_key()).unwrap_or(0) > before
+            && let Some(g) = get("handover_gap_ms")
+        {
+            return Some(g);
+        }
+    }
+}
+
+/// Stops child `i`'s current start (SIGTERM, SIGKILL after [`STOP_GRACE`])
+/// without the supervisor seeing the exit.
+async fn stop_child(ctx: &mut ReplaceCtx<'_>, kids: &mut [Child<'_>], i: usize) {
+    let Some(h) = kids[i].handle.take() else {
+        return;
+    };
+    h.terminate();
+    let generation = h.generation;
+    if !wait_exit_deferring(ctx, i, generation, STOP_GRACE).await {
+        tracing::warn!(service = %kids[i].spec.name, "did not stop within {} s; killing it", STOP_GRACE.as_secs());
+        h.kill();
+        wait_exit_deferring(ctx, i, generation, Duration::from_secs(2)).await;
+    }
+    tracing::info!(service = %kids[i].spec.name, pid = h.pid, "old instance stopped");
+}
+
+/// Waits for one exit; every other exit goes to the supervisor afterwards.
+async fn wait_exit_deferring(
+    ctx: &mut ReplaceCtx<'_>,
+    i: usize,
+    generation: u32,
+    t: Duration,
+) -> bool {
+    let deadline = tokio::time::Instant::now() + t;
+    loop {
+        match tokio::time::timeout_at(deadline, ctx.exits.recv()).await {
+            Ok(Some(e)) if e.index == i && e.generation == generation => return true,
+            Ok(Some(e)) => ctx.deferred.push_back(e),
+            Ok(None) | Err(_) => return false,
+        }
+    }
 }
 
 /// Waits up to `t` for the exit of start `generation` of child `i`; other
@@ -1029,7 +1554,7 @@ pub fn down_cmd(a: DownArgs) -> Result<()> {
         let wait = secs(a.wait, "--wait")?;
         let node = Node::open(&operator(&a.bus), &bus_node_name("down")).await?;
         let robot = node.robot().clone();
-        let launcher = keys::alive(&robot, &Name::new("launcher")?);
+        let launcher = keys::alive_of(&robot, &Name::new("launcher")?);
         let gone = node
             .session()
             .liveliness()
@@ -1087,9 +1612,10 @@ pub fn status_cmd(a: StatusArgs) -> Result<()> {
         let health = node.subscriber_at(keys::health_all(&robot)).await?;
         let mut reports = BTreeMap::new();
         let deadline = tokio::time::Instant::now() + listen;
-        while let Ok(h) = tokio::time::timeout_at(deadline, health.recv()).await {
-            let h = h?;
-            reports.insert(h.service.clone(), h);
+        while let Ok(h) = tokio::time::timeout_at(deadline, health.recv_from()).await {
+            let (h, origin) = h?;
+            let instance = origin.map_or_else(|| "-".to_owned(), |o| o.to_string());
+            reports.insert((h.service.clone(), instance), h);
         }
         let replies = node
             .session()
@@ -1101,18 +1627,65 @@ pub fn status_cmd(a: StatusArgs) -> Result<()> {
         let mut alive = BTreeSet::new();
         while let Ok(r) = replies.recv_async().await {
             if let Ok(s) = r.result()
-                && let Some(name) = asor_proto::keys::service_of_alive(s.key_expr().as_str())
+                && let Some((name, instance)) = asor_proto::keys::parse_alive(s.key_expr().as_str())
                 && name != me
-                && !name.starts_with("down-")
-                && !name.starts_with("status-")
+                && !["down-", "status-", "replace-"]
+                    .iter()
+                    .any(|p| name.starts_with(p))
             {
-                alive.insert(name.to_owned());
+                alive.insert((name.to_owned(), instance.to_owned()));
             }
         }
         let _ = node.close().await;
         println!("robot {robot}:");
         print!("{}", status::table(&alive, &reports));
         Ok(())
+    })
+}
+
+/// `asor replace`: asks the launcher and prints its reports until the last.
+pub fn replace_cmd(a: ReplaceArgs) -> Result<()> {
+    runtime()?.block_on(async {
+        let wait = secs(a.wait, "--wait")?;
+        let node = Node::open(&operator(&a.bus), &bus_node_name("replace")).await?;
+        let robot = node.robot().clone();
+        let reports = node.subscriber_at(keys::launcher_replace_report(&robot)).await?;
+        let p = node
+            .publisher_at(keys::launcher_replace(&robot), Delivery::Reliable)
+            .await?;
+        let deadline = tokio::time::Instant::now() + wait;
+        while !p.has_subscribers().await? {
+            if tokio::time::Instant::now() >= deadline {
+                bail!("no launcher of robot {robot} is listening (is `asor up` running, and on this bus?)");
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        let request = u64::from(std::process::id()) << 32 | (unix_ns() & 0xffff_ffff);
+        p.put(&asor_proto::ReplaceRequest {
+            header: Header {
+                capture_ns: unix_ns(),
+                ..node.header(p.next_seq())
+            },
+            request,
+            services: a.services.clone(),
+            set: a.set.clone(),
+        })
+        .await?;
+        let outcome = loop {
+            match tokio::time::timeout_at(deadline, reports.recv()).await {
+                Err(_) => break Err(anyhow::anyhow!("no answer from the launcher within {:.0} s", a.wait)),
+                Ok(Err(e)) => break Err(e.into()),
+                Ok(Ok(r)) if r.request != request => {}
+                Ok(Ok(r)) => {
+                    println!("{}", r.text);
+                    if r.done {
+                        break if r.ok { Ok(()) } else { Err(anyhow::anyhow!("the replacement failed")) };
+                    }
+                }
+            }
+        };
+        let _ = node.close().await;
+        outcome
     })
 }
 

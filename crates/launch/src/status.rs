@@ -4,27 +4,40 @@ use asor_proto::Health;
 use std::collections::{BTreeMap, BTreeSet};
 use std::fmt::Write;
 
-/// The status table: one row per service that is alive or reported health.
-pub fn table(alive: &BTreeSet<String>, health: &BTreeMap<String, Health>) -> String {
-    let names: BTreeSet<&String> = alive.iter().chain(health.keys()).collect();
+/// A service instance: its service name and its instance id (the origin
+/// its messages carry, hex).
+pub type Instance = (String, String);
+
+/// The status table: one row per service instance that is alive or
+/// reported health (two of one service while `asor replace` runs), with
+/// what it runs (its labels, e.g. `checkpoint=…`) after its extras.
+pub fn table(alive: &BTreeSet<Instance>, health: &BTreeMap<Instance, Health>) -> String {
+    let names: BTreeSet<&Instance> = alive.iter().chain(health.keys()).collect();
     let mut s = String::new();
     let _ = writeln!(
         s,
-        "{:<12} {:<5} {:>8} {:>8} {:>9} {:>7} {:>7}  extras",
-        "service", "alive", "in Hz", "out Hz", "malformed", "stale", "unsafe"
+        "{:<12} {:<8} {:<5} {:>8} {:>8} {:>9} {:>7} {:>7}  extras",
+        "service", "instance", "alive", "in Hz", "out Hz", "malformed", "stale", "unsafe"
     );
     if names.is_empty() {
         let _ = writeln!(s, "(no service is alive)");
     }
     for n in names {
         let yes = if alive.contains(n) { "yes" } else { "no" };
+        let short: String = n.1.chars().take(8).collect();
         match health.get(n) {
             Some(h) => {
-                let extras: Vec<String> = h.extra.iter().map(|(k, v)| format!("{k}={v}")).collect();
+                let extras: Vec<String> = h
+                    .extra
+                    .iter()
+                    .map(|(k, v)| format!("{k}={v}"))
+                    .chain(h.labels.iter().map(|(k, v)| format!("{k}={v}")))
+                    .collect();
                 let _ = writeln!(
                     s,
-                    "{:<12} {:<5} {:>8.1} {:>8.1} {:>9} {:>7} {:>7}  {}",
-                    n,
+                    "{:<12} {:<8} {:<5} {:>8.1} {:>8.1} {:>9} {:>7} {:>7}  {}",
+                    n.0,
+                    short,
                     yes,
                     h.in_hz,
                     h.out_hz,
@@ -37,8 +50,8 @@ pub fn table(alive: &BTreeSet<String>, health: &BTreeMap<String, Health>) -> Str
             None => {
                 let _ = writeln!(
                     s,
-                    "{:<12} {:<5} {:>8} {:>8} {:>9} {:>7} {:>7}  (no health report)",
-                    n, yes, "-", "-", "-", "-", "-"
+                    "{:<12} {:<8} {:<5} {:>8} {:>8} {:>9} {:>7} {:>7}  (no health report)",
+                    n.0, short, yes, "-", "-", "-", "-", "-"
                 );
             }
         }
@@ -53,10 +66,11 @@ mod tests {
 
     #[test]
     fn table_rows_for_alive_and_reporting_services() {
-        let alive: BTreeSet<String> = ["motor".to_owned(), "camera".to_owned()].into();
+        let i = |n: &str, id: &str| (n.to_owned(), id.to_owned());
+        let alive: BTreeSet<Instance> = [i("motor", "abcdef0123"), i("camera", "c0ffee")].into();
         let mut health = BTreeMap::new();
         health.insert(
-            "motor".to_owned(),
+            i("motor", "abcdef0123"),
             Health {
                 header: Header::new("motor"),
                 service: "motor".into(),
@@ -70,10 +84,11 @@ mod tests {
                     ..Counters::default()
                 },
                 extra: vec![("resets".into(), 1)],
+                labels: vec![("checkpoint".into(), "models/x".into())],
             },
         );
         health.insert(
-            "arm".to_owned(),
+            i("arm", "a1"),
             Health {
                 header: Header::new("arm"),
                 service: "arm".into(),
@@ -82,6 +97,7 @@ mod tests {
                 out_hz: 10.0,
                 counters: Counters::default(),
                 extra: vec![],
+                labels: vec![],
             },
         );
         let t = table(&alive, &health);
@@ -96,7 +112,10 @@ mod tests {
             "{t}"
         );
         assert!(
-            lines[3].starts_with("motor") && lines[3].contains("resets=1"),
+            lines[3].starts_with("motor")
+                && lines[3].contains("resets=1")
+                && lines[3].contains(" abcdef01 ")
+                && lines[3].ends_with("checkpoint=models/x"),
             "{t}"
         );
         assert!(

@@ -46,7 +46,7 @@ impl Mode {
 /// fields here then override what they set.
 #[derive(Debug, Clone, PartialEq, Eq, clap::Args)]
 pub struct RuntimeConfig {
-    /// Robot name: the key chunk after `asor/@v2/`.
+    /// Robot name: the key chunk after `asor/@v3/`.
     #[arg(long, default_value = "al5d")]
     pub robot: String,
     /// A Zenoh JSON5 session config, read before the flags below.
@@ -84,6 +84,28 @@ pub struct RuntimeConfig {
     /// router it hosts.
     #[arg(skip)]
     pub acl: Option<String>,
+    /// This process's id on the bus, the [`asor_proto::Origin`] its
+    /// messages carry and its liveliness token names (hex, at most 32
+    /// digits, not 0). The launcher gives every service it starts a fresh
+    /// one, so it knows which instance is which; default: random.
+    #[arg(long, value_parser = parse_instance)]
+    pub instance: Option<String>,
+}
+
+/// Checks an `--instance` id: 1 to 32 lower-case hex digits, not all zero,
+/// no leading zero (Zenoh prints ids without one).
+pub fn parse_instance(s: &str) -> Result<String, String> {
+    let ok = !s.is_empty()
+        && s.len() <= 32
+        && s.bytes().all(|b| matches!(b, b'0'..=b'9' | b'a'..=b'f'))
+        && !s.starts_with('0');
+    if ok {
+        Ok(s.to_owned())
+    } else {
+        Err(format!(
+            "{s:?} is not an instance id: 1 to 32 lower-case hex digits without a leading 0"
+        ))
+    }
 }
 
 impl RuntimeConfig {
@@ -100,6 +122,7 @@ impl RuntimeConfig {
             tls_dir: None,
             tls_identity: None,
             acl: None,
+            instance: None,
         }
     }
 
@@ -176,6 +199,18 @@ impl RuntimeConfig {
         }
         if let Some(g) = self.gossip {
             set("scouting/gossip/enabled", g.to_string())?;
+        }
+        if let Some(id) = &self.instance {
+            set(
+                "id",
+                format!(
+                    "\"{}\"",
+                    parse_instance(id).map_err(|why| RuntimeError::Config {
+                        what: "--instance".into(),
+                        why
+                    })?
+                ),
+            )?;
         }
         // Always, a file's setting too: no message above the codec's limit
         // can be decoded, so none is worth the memory.

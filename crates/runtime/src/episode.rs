@@ -11,6 +11,8 @@ use asor_proto::{Header, TaskMsg, TaskSpec};
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct TaskTracker {
     current: Option<(u64, TaskSpec)>,
+    /// The newest frame id taken in the current episode.
+    last_frame: Option<u64>,
 }
 
 /// What a task message meant to the stage.
@@ -40,6 +42,7 @@ impl TaskTracker {
             TaskChange::Same
         } else {
             self.current = Some(next);
+            self.last_frame = None;
             TaskChange::Started(next.0, next.1)
         }
     }
@@ -53,6 +56,23 @@ impl TaskTracker {
                 current,
             }),
             Some(_) => Ok(()),
+        }
+    }
+
+    /// Lets frame `frame` of the current episode through once: a frame id
+    /// not above the newest one taken is a duplicate (two upstream
+    /// instances side by side) or out of date. Frame id 0 (none) always
+    /// passes.
+    pub fn admit_frame(&mut self, frame: u64) -> Result<(), Dropped> {
+        if frame == 0 {
+            return Ok(());
+        }
+        match self.last_frame {
+            Some(last) if frame <= last => Err(Dropped::Duplicate { frame, last }),
+            _ => {
+                self.last_frame = Some(frame);
+                Ok(())
+            }
         }
     }
 

@@ -27,13 +27,16 @@ pub mod viz;
 #[cfg(test)]
 mod tests;
 
-pub use checkpoint::CheckpointArgs;
+pub use checkpoint::{CheckpointArgs, model_id_of};
 pub use clock::{Clock, Now, wall_ns};
 pub use config::{Mode, RuntimeConfig};
 pub use episode::{TaskChange, TaskTracker};
 pub use pubsub::{Delivery, Latest, Publisher, RawPublisher, RawSink, RawSubscriber, Subscriber};
 pub use shutdown::{PARENT_PIPE_ENV, Shutdown, ShutdownTrigger, shutdown, shutdown_on_signal};
-pub use stage::{Dropped, Pipe, Ports, ServeArgs, Stage, Wake, main, serve};
+pub use stage::{
+    DROPPED_DUPLICATE, DROPPED_OTHER_MODEL, Dropped, Pipe, Ports, ServeArgs, Stage, Wake, main,
+    serve, serve_labelled,
+};
 pub use viz::{Viz, VizArgs, VizTarget, WebArgs, WebViewer};
 
 use asor_proto::keys::{self, Key, Name, NameError, Topic};
@@ -89,6 +92,8 @@ pub struct Stats {
     pub clamped: AtomicU64,
     /// Service-specific counters, reported in [`Health::extra`].
     extra: std::sync::Mutex<std::collections::BTreeMap<String, u64>>,
+    /// What the instance runs, reported in [`Health::labels`].
+    labels: std::sync::Mutex<std::collections::BTreeMap<String, String>>,
     /// Since when the service has been on its current event (`None`:
     /// waiting for one); reported as `busy_ms`, so the launcher tells a
     /// hung stage from an idle one.
@@ -115,6 +120,34 @@ impl Stats {
             .lock()
             .unwrap_or_else(|p| p.into_inner())
             .insert(name.to_owned(), value);
+    }
+
+    /// Sets a label (reported in [`Health::labels`]), e.g. the checkpoint.
+    pub fn set_label(&self, name: &str, value: &str) {
+        self.labels
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .insert(name.to_owned(), value.to_owned());
+    }
+
+    /// The labels.
+    pub fn labels(&self) -> Vec<(String, String)> {
+        self.labels
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .iter()
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect()
+    }
+
+    /// Adds `n` to a service-specific counter.
+    pub fn add_extra(&self, name: &str, n: u64) {
+        *self
+            .extra
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .entry(name.to_owned())
+            .or_default() += n;
     }
 
     /// Marks the start (`true`) or the end of work on one event.
@@ -190,7 +223,7 @@ impl Node {
             .map_err(zerr)?;
         let token = session
             .liveliness()
-            .declare_token(keys::alive(&robot, &service))
+            .declare_token(keys::alive(&robot, &service, &pubsub::origin_of(&session)))
             .await
             .map_err(zerr)?;
         tracing::info!(robot = %robot, service = %service, zid = %session.zid(), "joined the bus");
@@ -329,6 +362,7 @@ impl Node {
                 e.push((BUSY_MS.to_owned(), self.stats.busy_for().as_millis() as u64));
                 e
             },
+            labels: self.stats.labels(),
         };
         *last = (c, now);
         h

@@ -53,7 +53,31 @@ pub enum Dropped {
     /// stage counts it and logs the hold once, not every input.
     #[error("held: {0}")]
     Held(String),
+    /// The input was made by another checkpoint's networks than this
+    /// stage's (two checkpoints run side by side during `asor replace`):
+    /// no frame goes through a mixed pair.
+    #[error("input of model {got:016x}, this stage runs {mine:016x}")]
+    OtherModel {
+        /// The input's model id.
+        got: u64,
+        /// The stage's.
+        mine: u64,
+    },
+    /// A frame this stage already took in this episode, or an older one (a
+    /// second upstream instance during `asor replace`).
+    #[error("frame {frame} again (the last taken is {last})")]
+    Duplicate {
+        /// The input's frame id.
+        frame: u64,
+        /// The newest frame id taken.
+        last: u64,
+    },
 }
+
+/// The health extra counting inputs of another checkpoint ([`Dropped::OtherModel`]).
+pub const DROPPED_OTHER_MODEL: &str = "dropped_other_model";
+/// The health extra counting repeated or older frames ([`Dropped::Duplicate`]).
+pub const DROPPED_DUPLICATE: &str = "dropped_duplicate_frame";
 
 impl Dropped {
     /// Counts the drop in `stats` (stale for episode mismatches, unsafe for
@@ -70,6 +94,14 @@ impl Dropped {
                 tracing::warn!(reason = %self, "input dropped");
             }
             Dropped::Held(_) => tracing::debug!(reason = %self, "input dropped"),
+            Dropped::OtherModel { .. } => {
+                stats.add_extra(DROPPED_OTHER_MODEL, 1);
+                tracing::debug!(reason = %self, "input dropped");
+            }
+            Dropped::Duplicate { .. } => {
+                stats.add_extra(DROPPED_DUPLICATE, 1);
+                tracing::debug!(reason = %self, "input dropped");
+            }
             Dropped::Mismatch(_) | Dropped::Model(_) => {
                 Stats::add(&stats.dropped_malformed, 1);
                 tracing::warn!(reason = %self, "input dropped");
@@ -102,6 +134,16 @@ pub trait Ports: Send {
     /// `None`: the input belongs to no episode.
     fn episode(input: &Self::Input) -> Option<u64>;
 
+    /// The header of a pipeline input, for the shell's two other checks:
+    /// an input made by another checkpoint than the stage's
+    /// ([`Stage::model`]) is dropped, and so is a frame (by id, within the
+    /// episode) the stage already took or one older than it. `None`: no
+    /// such checks (inputs that are no frame's, or that the stage checks
+    /// itself).
+    fn header(_input: &Self::Input) -> Option<&Header> {
+        None
+    }
+
     /// The next input. Cancel-safe: it races the task, the timer and shutdown.
     fn recv(&mut self) -> impl Future<Output = Result<Self::Input, RuntimeError>> + Send;
 
@@ -129,6 +171,13 @@ pub trait Stage: Send {
     const TASKS_FIRST: bool = true;
     /// Its subscriptions and publishers.
     type Ports: Ports;
+
+    /// The id of the checkpoint the stage runs ([`asor_proto::model_id`]),
+    /// 0 for none. The stage stamps it in its outputs' headers, and the
+    /// shell keeps inputs stamped with another one from it.
+    fn model(&self) -> u64 {
+        0
+    }
 
     /// Declares the ports on `node` (and does what must happen before the
     /// first event, such as the arm bridge's init line).
@@ -219,6 +268,10 @@ where
 
     fn episode(i: &I) -> Option<u64> {
         Some(i.header().episode_id)
+    }
+
+    fn header(i: &I) -> Option<&Header> {
+        Some(i.header())
     }
 
     async fn recv(&mut self) -> Result<I, RuntimeError> {
@@ -320,6 +373,13 @@ pub fn dispatch<S: Stage>(
             if let Some(e) = S::Ports::episode(&i) {
                 tracker.admit(e)?;
             }
+            if let Some(h) = S::Ports::header(&i) {
+                let mine = stage.model();
+                if h.model != 0 && mine != 0 && h.model != mine {
+                    return Err(Dropped::OtherModel { got: h.model, mine });
+                }
+                tracker.admit_frame(h.frame_id)?;
+            }
             stage.on_input(now, i)
         }
         Event::Wake => Ok(None),
@@ -335,9 +395,16 @@ async fn emit<S: Stage>(stage: &S, ports: &mut S::Ports, viz: &Viz, out: Option<
 }
 
 /// Runs `stage` as its service until `shutdown`.
-pub async fn serve<S: Stage>(
+pub async fn serve<S: Stage>(stage: S, args: &ServeArgs, shutdown: Shutdown) -> anyhow::Result<()> {
+    serve_labelled(stage, args, &[], shutdown).await
+}
+
+/// [`serve`], with labels (name, value) in every health report (what the
+/// instance runs, e.g. its checkpoint).
+pub async fn serve_labelled<S: Stage>(
     mut stage: S,
     args: &ServeArgs,
+    labels: &[(String, String)],
     mut shutdown: Shutdown,
 ) -> anyhow::Result<()> {
     let name = S::SERVICE.name;
@@ -347,6 +414,9 @@ pub async fn serve<S: Stage>(
             .await
             .context("joining the bus")?,
     );
+    for (k, v) in labels {
+        node.stats().set_label(k, v);
+    }
     let mut ports = stage.ports(&node).await?;
     let tasks = match S::FOLLOWS_TASKS {
         true => Some(node.subscriber(TASK_SPEC).await?),

@@ -346,11 +346,20 @@ async fn health_liveliness_and_shutdown() {
         }
     }
     alive.sort();
+    // One token per instance, named by the session's origin.
     assert_eq!(
         alive,
         vec![
-            keys::alive(&robot, &asor_proto::keys::Name::new("alpha").unwrap()),
-            keys::alive(&robot, &asor_proto::keys::Name::new("beta").unwrap()),
+            keys::alive(
+                &robot,
+                &asor_proto::keys::Name::new("alpha").unwrap(),
+                &a.origin()
+            ),
+            keys::alive(
+                &robot,
+                &asor_proto::keys::Name::new("beta").unwrap(),
+                &b.origin()
+            ),
         ]
     );
 
@@ -456,6 +465,148 @@ fn flags_parse_into_a_runtime_config() {
 /// A stage that passes frames on under a new header, and counts its tasks.
 struct Echo {
     tasks: u64,
+}
+
+/// A stage of checkpoint 7 (for the shell's model and frame checks).
+struct Model7;
+
+impl Stage for Model7 {
+    const SERVICE: keys::Service = keys::VISION;
+    type Ports = Pipe<Frame, Frame>;
+
+    async fn ports(&mut self, node: &Node) -> anyhow::Result<Self::Ports> {
+        let (input, output) = (keys::CAMERA_FRAME, keys::AUGMENTOR_FRAME);
+        Ok(Pipe::every(node, input, output, Delivery::Reliable).await?)
+    }
+
+    fn model(&self) -> u64 {
+        7
+    }
+
+    fn on_input(&mut self, _: Now, f: Frame) -> Result<Option<Frame>, Dropped> {
+        Ok(Some(f))
+    }
+}
+
+#[test]
+fn the_shell_keeps_other_models_and_repeated_frames_from_the_stage() {
+    let viz = Viz::open(
+        &VizArgs {
+            rerun: VizTarget::Off,
+            ..VizArgs::default()
+        },
+        "vision",
+    )
+    .unwrap();
+    let mut tracker = TaskTracker::new();
+    let mut st = Model7;
+    let now = Now {
+        since_start: Duration::ZERO,
+        wall_ns: 1,
+    };
+    let task = TaskMsg {
+        header: Header {
+            episode_id: 2,
+            ..Header::new("driver")
+        },
+        task: "pick up the red bowl".parse().unwrap(),
+    };
+    let mut go = |f: Frame, tracker: &mut TaskTracker| {
+        crate::stage::dispatch(&mut st, tracker, &viz, now, crate::stage::Event::Input(f))
+    };
+    crate::stage::dispatch(
+        &mut Model7,
+        &mut tracker,
+        &viz,
+        now,
+        crate::stage::Event::Task(task.clone()),
+    )
+    .unwrap();
+    let of = |frame: u64, model: u64| {
+        let mut f = frame_of(2, frame);
+        f.header.model = model;
+        f
+    };
+    // Its own checkpoint's input and one of no checkpoint pass ...
+    assert!(go(of(1, 7), &mut tracker).unwrap().is_some());
+    assert!(go(of(2, 0), &mut tracker).unwrap().is_some());
+    // ... another checkpoint's does not, nor a frame already taken or older.
+    assert!(matches!(
+        go(of(3, 8), &mut tracker),
+        Err(Dropped::OtherModel { got: 8, mine: 7 })
+    ));
+    assert!(matches!(
+        go(of(2, 7), &mut tracker),
+        Err(Dropped::Duplicate { frame: 2, last: 2 })
+    ));
+    assert!(matches!(
+        go(of(1, 7), &mut tracker),
+        Err(Dropped::Duplicate { .. })
+    ));
+    assert!(go(of(3, 7), &mut tracker).unwrap().is_some());
+    // Frame id 0 (none) always passes; a new episode starts the count again.
+    assert!(go(of(0, 7), &mut tracker).unwrap().is_some());
+    let next = TaskMsg {
+        header: Header {
+            episode_id: 3,
+            ..Header::new("driver")
+        },
+        ..task
+    };
+    crate::stage::dispatch(
+        &mut Model7,
+        &mut tracker,
+        &viz,
+        now,
+        crate::stage::Event::Task(next),
+    )
+    .unwrap();
+    let mut f = of(1, 7);
+    f.header.episode_id = 3;
+    assert!(go(f, &mut tracker).unwrap().is_some());
+    // The drops are counted where `asor status` shows them.
+    let stats = Stats::default();
+    Dropped::OtherModel { got: 8, mine: 7 }.count(&stats);
+    Dropped::Duplicate { frame: 1, last: 1 }.count(&stats);
+    Dropped::Duplicate { frame: 1, last: 1 }.count(&stats);
+    let e = stats.extra();
+    assert!(
+        e.contains(&(crate::DROPPED_OTHER_MODEL.to_owned(), 1)),
+        "{e:?}"
+    );
+    assert!(
+        e.contains(&(crate::DROPPED_DUPLICATE.to_owned(), 2)),
+        "{e:?}"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_instance_id_is_the_origin_and_names_the_token() {
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let cfg = RuntimeConfig {
+        listen: vec![ep],
+        connect: vec!["none".into()],
+        instance: Some("a1b2c3d4e5f60718293a4b5c6d7e8f90".into()),
+        ..RuntimeConfig::loopback("inst")
+    };
+    let n = within("open", Node::open(&cfg, "motor")).await.unwrap();
+    assert_eq!(n.origin().to_string(), "a1b2c3d4e5f60718293a4b5c6d7e8f90");
+    let replies = n
+        .session()
+        .liveliness()
+        .get(keys::alive_all(n.robot()))
+        .await
+        .unwrap();
+    let r = within("the token", replies.recv_async()).await.unwrap();
+    assert_eq!(
+        keys::parse_alive(r.result().unwrap().key_expr().as_str()),
+        Some(("motor", "a1b2c3d4e5f60718293a4b5c6d7e8f90"))
+    );
+    let bad = RuntimeConfig {
+        instance: Some("0abc".into()),
+        ..RuntimeConfig::loopback("inst")
+    };
+    assert!(bad.to_zenoh().is_err());
 }
 
 impl Stage for Echo {

@@ -231,6 +231,10 @@ pub struct VizArgs {
     /// long run does not exhaust the viewer's memory.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
     pub image_every: u64,
+    /// Appended to the `.rrd` file's name, so an instance started in place
+    /// of another (`asor replace`) does not overwrite its recording.
+    #[arg(long, default_value = "")]
+    pub rrd_suffix: String,
 }
 
 impl Default for VizArgs {
@@ -243,6 +247,7 @@ impl Default for VizArgs {
             run_dir: PathBuf::from("runs/latest"),
             recording_id: "asor".into(),
             image_every: 1,
+            rrd_suffix: String::new(),
         }
     }
 }
@@ -250,7 +255,8 @@ impl Default for VizArgs {
 impl VizArgs {
     /// The file `--rerun save` writes for `service`.
     pub fn rrd_path(&self, service: &str) -> PathBuf {
-        self.run_dir.join(format!("{service}.rrd"))
+        self.run_dir
+            .join(format!("{service}{}.rrd", self.rrd_suffix))
     }
 }
 

@@ -145,6 +145,9 @@ pub struct Core<S> {
     seq: u64,
     latencies: Latencies,
     last_latency: Option<u64>,
+    /// The announced new motor's newest command (refused until the
+    /// switch), with its origin.
+    standby: Option<(MotorCommand, Origin)>,
 }
 
 impl<S: ByteSink> Core<S> {
@@ -160,6 +163,7 @@ impl<S: ByteSink> Core<S> {
             seq: 0,
             latencies: Latencies::default(),
             last_latency: None,
+            standby: None,
         }
     }
 
@@ -191,6 +195,36 @@ impl<S: ByteSink> Core<S> {
     /// The hold for a second motor publisher, if one is on.
     pub fn source_hold(&self) -> Option<SourceHold> {
         self.gate.hold()
+    }
+
+    /// The launcher's hand-over from one motor instance to another
+    /// ([`Gate::handover`]). At the switch, the new motor's newest command
+    /// runs at once if it answers a frame after the last one executed (the
+    /// old motor may not answer it now): the arm does not wait a frame.
+    /// It still passes every check of the gate (fresh, this episode, in
+    /// sequence) and the confidence gate.
+    pub fn handover(
+        &mut self,
+        now: Duration,
+        wall_ns: u64,
+        h: &asor_proto::Handover,
+    ) -> Option<Result<Report, Rejected>> {
+        self.gate.handover(now, h);
+        if h.stage != asor_proto::HandoverStage::Switch {
+            if h.stage == asor_proto::HandoverStage::Cancel {
+                self.standby = None;
+            }
+            return None;
+        }
+        let (cmd, origin) = self.standby.take()?;
+        let newer = cmd.header.episode_id != self.last.episode_id
+            || cmd.header.frame_id > self.last.frame_id;
+        (origin == h.to && newer).then(|| self.command(now, wall_ns, Some(origin), &cmd))
+    }
+
+    /// The gate, for what it reports.
+    pub fn gate(&self) -> &Gate {
+        &self.gate
     }
 
     /// A new episode (or task): commands of other episodes are refused,
@@ -258,9 +292,12 @@ impl<S: ByteSink> Core<S> {
         origin: Option<Origin>,
         cmd: &MotorCommand,
     ) -> Result<Report, Rejected> {
-        self.gate
-            .admit(now, wall_ns, origin, &cmd.header)
-            .map_err(Rejected::Gate)?;
+        if let Err(e) = self.gate.admit(now, wall_ns, origin, &cmd.header) {
+            if let (Refused::Standby, Some(o)) = (e, origin) {
+                self.standby = Some((cmd.clone(), o));
+            }
+            return Err(Rejected::Gate(e));
+        }
         let was_holding = self.confidence.holding();
         if !self.confidence.admit(&cmd.confidence) {
             if !was_holding {

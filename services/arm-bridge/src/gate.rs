@@ -4,7 +4,7 @@
 //! [`Origin`] in. A refused command is counted here and never reaches the
 //! bridge, so it writes nothing and does not feed the watchdog.
 
-use asor_proto::{Header, Origin};
+use asor_proto::{Handover, HandoverStage, Header, Origin};
 use std::time::Duration;
 
 /// Most publishers whose last sequence number is remembered; past it the
@@ -46,6 +46,11 @@ pub enum Refused {
         /// Publishers seen within the timeout.
         sources: usize,
     },
+    /// From a motor the launcher announced as starting (`asor replace`):
+    /// refused until the switch, without a hold.
+    Standby,
+    /// From a motor the launcher switched away from: refused for good.
+    Retired,
 }
 
 impl std::fmt::Display for Refused {
@@ -71,6 +76,11 @@ impl std::fmt::Display for Refused {
                 f,
                 "holding: {sources} motor publishers within the watchdog time"
             ),
+            Refused::Standby => write!(
+                f,
+                "from the motor being started in place of the running one"
+            ),
+            Refused::Retired => write!(f, "from a motor that was replaced"),
         }
     }
 }
@@ -92,6 +102,12 @@ pub struct GateCounters {
     pub dropped_second_source: u64,
     /// Holds for a second publisher.
     pub source_holds: u64,
+    /// Commands of an announced new motor before the switch.
+    pub dropped_standby: u64,
+    /// Commands of a replaced motor after the switch.
+    pub dropped_retired: u64,
+    /// Switches from one motor instance to another.
+    pub handovers: u64,
 }
 
 /// A hold for a second publisher, while it lasts.
@@ -127,6 +143,18 @@ pub struct Gate {
     sources: Vec<Seen>,
     hold: Option<SourceHold>,
     counters: GateCounters,
+    /// The motor being started in place of the running one.
+    expected: Option<Origin>,
+    /// Motors switched away from (the newest [`MAX_SOURCES`]).
+    retired: Vec<Origin>,
+    /// The last switch: its new motor, and when the last command before it
+    /// passed, until the new motor's first passes.
+    switch: Option<(Origin, Option<Duration>)>,
+    /// When a command last passed.
+    last_pass: Option<Duration>,
+    /// Time from the last command before the last switch to the new
+    /// motor's first one.
+    last_gap: Option<Duration>,
 }
 
 impl Gate {
@@ -138,7 +166,65 @@ impl Gate {
             sources: Vec::new(),
             hold: None,
             counters: GateCounters::default(),
+            expected: None,
+            retired: Vec::new(),
+            switch: None,
+            last_pass: None,
+            last_gap: None,
         }
+    }
+
+    /// Takes in the launcher's hand-over message (`asor replace`): `Expect`
+    /// refuses the new motor's commands without a hold until `Switch`,
+    /// which makes it the only motor whose commands pass (every other one
+    /// seen so far is retired and refused from then on; one never seen
+    /// still makes the arm hold as a second publisher); `Cancel` forgets
+    /// a new motor that did not come up (and refuses it, should it).
+    pub fn handover(&mut self, now: Duration, h: &Handover) {
+        match h.stage {
+            HandoverStage::Expect => self.expected = Some(h.to),
+            HandoverStage::Cancel => {
+                if self.expected == Some(h.to) {
+                    self.expected = None;
+                }
+                self.retire(h.to);
+            }
+            HandoverStage::Switch => {
+                if self.expected == Some(h.to) {
+                    self.expected = None;
+                }
+                let others: Vec<Origin> = self
+                    .sources
+                    .iter()
+                    .map(|s| s.origin)
+                    .chain(h.from)
+                    .filter(|o| *o != h.to)
+                    .collect();
+                for o in others {
+                    self.retire(o);
+                }
+                self.retired.retain(|o| *o != h.to);
+                self.switch = Some((h.to, self.last_pass));
+                self.counters.handovers += 1;
+                self.tick(now);
+            }
+        }
+    }
+
+    fn retire(&mut self, o: Origin) {
+        self.sources.retain(|s| s.origin != o);
+        if !self.retired.contains(&o) {
+            if self.retired.len() >= MAX_SOURCES {
+                self.retired.remove(0);
+            }
+            self.retired.push(o);
+        }
+    }
+
+    /// The time from the last command that passed before the last switch
+    /// to the new motor's first one (once it passed).
+    pub fn last_handover_gap(&self) -> Option<Duration> {
+        self.last_gap
     }
 
     /// The current episode (from the task the shell follows).
@@ -188,6 +274,17 @@ impl Gate {
             Err(Refused::Stale { .. }) => c.dropped_stale += 1,
             Err(Refused::Replayed { .. }) => c.dropped_replayed += 1,
             Err(Refused::SecondSource { .. }) => c.dropped_second_source += 1,
+            Err(Refused::Standby) => c.dropped_standby += 1,
+            Err(Refused::Retired) => c.dropped_retired += 1,
+        }
+        if r.is_ok() {
+            if let (Some((to, before)), Some(o)) = (self.switch, origin)
+                && o == to
+            {
+                self.last_gap = before.map(|b| now.saturating_sub(b));
+                self.switch = None;
+            }
+            self.last_pass = Some(now);
         }
         r
     }
@@ -200,6 +297,12 @@ impl Gate {
         h: &Header,
     ) -> Result<(), Refused> {
         let origin = origin.ok_or(Refused::NoOrigin)?;
+        if self.retired.contains(&origin) {
+            return Err(Refused::Retired);
+        }
+        if self.expected == Some(origin) {
+            return Err(Refused::Standby);
+        }
         let current = self.episode.ok_or(Refused::NoEpisode)?;
         if h.episode_id != current {
             return Err(Refused::OtherEpisode {

@@ -20,7 +20,7 @@ pub use crate::gate::{Gate, GateCounters, Refused, SourceHold};
 
 use anyhow::Context as _;
 use asor_proto::keys::{self, Service};
-use asor_proto::{ArmState, MotorCommand, Origin};
+use asor_proto::{ArmState, Handover, MotorCommand, Origin};
 use asor_runtime::{
     Delivery, Node, Now, Ports, Publisher, RawPublisher, RuntimeError, ServeArgs, Shutdown, Stage,
     Stats, Subscriber, Viz,
@@ -181,6 +181,13 @@ impl Line {
 /// status` shows it among the bridge's extras.
 pub const SOURCE_HOLD_EXTRA: &str = "hold:second_motor_publishing";
 
+/// The extra counter of motor hand-overs (`asor replace`).
+pub const HANDOVERS_EXTRA: &str = "handovers";
+
+/// The extra that gives the last hand-over's gap: from the last command of
+/// the old motor that reached the arm to the first of the new one, in ms.
+pub const HANDOVER_GAP_EXTRA: &str = "handover_gap_ms";
+
 /// The extra counter that names a hold for low confidence while it lasts
 /// (its value: low-confidence commands in a row); `asor status` shows it.
 pub const CONFIDENCE_HOLD_EXTRA: &str = "hold:low_confidence";
@@ -224,6 +231,9 @@ fn report_counters(stats: &Stats, c: &BridgeCounters, g: &GateCounters, hold: Op
         ("dropped_replayed", g.dropped_replayed),
         ("dropped_second_motor", g.dropped_second_source),
         ("second_motor_holds", g.source_holds),
+        ("dropped_standby_motor", g.dropped_standby),
+        ("dropped_retired_motor", g.dropped_retired),
+        (HANDOVERS_EXTRA, g.handovers),
     ] {
         stats.set_extra(name, v);
     }
@@ -267,6 +277,8 @@ pub struct ArmBridge {
 pub enum Input {
     /// A motor command and its publisher's origin.
     Command(MotorCommand, Option<Origin>),
+    /// The launcher hands the arm from one motor instance to another.
+    Handover(Handover),
     /// The state report and watchdog tick.
     Tick,
 }
@@ -275,6 +287,7 @@ pub enum Input {
 /// arm state out.
 pub struct Bus {
     commands: Subscriber<MotorCommand>,
+    handovers: Subscriber<Handover>,
     tick: tokio::time::Interval,
     line: Line,
     states: Publisher<ArmState>,
@@ -293,6 +306,7 @@ impl Ports for Bus {
     async fn recv(&mut self) -> Result<Input, RuntimeError> {
         tokio::select! {
             m = self.commands.recv_from() => m.map(|(m, o)| Input::Command(m, o)),
+            h = self.handovers.recv() => h.map(Input::Handover),
             _ = self.tick.tick() => Ok(Input::Tick),
         }
     }
@@ -323,12 +337,16 @@ impl Stage for ArmBridge {
         // `a_reader_that_never_reads_blocks_reliable_puts_but_not_latest_ones`).
         let states = node.publisher(keys::ARM_STATE, Delivery::Latest).await?;
         let commands = node.subscriber(keys::MOTOR_COMMAND).await?;
+        let handovers = node
+            .subscriber_at(keys::launcher_handover(node.robot()))
+            .await?;
         self.core.init().context("sending the init line")?;
         line.flush().await;
         let mut tick = tokio::time::interval(TICK);
         tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         Ok(Bus {
             commands,
+            handovers,
             tick,
             line,
             states,
@@ -352,6 +370,25 @@ impl Stage for ArmBridge {
                 let r = self.core.command(now.since_start, now.wall_ns, origin, &m);
                 self.log_source_hold(was_held, origin);
                 r.map_err(|e| rejected(&m, origin, e))?
+            }
+            Input::Handover(h) => {
+                tracing::info!(
+                    stage = ?h.stage,
+                    from = %h.from.map_or("-".into(), |o| o.to_string()),
+                    to = %h.to,
+                    "motor hand-over"
+                );
+                let ran = self.core.handover(now.since_start, now.wall_ns, &h);
+                self.log_source_hold(was_held, None);
+                match ran {
+                    // The new motor's command that waited for the switch.
+                    Some(Ok(r)) => r,
+                    Some(Err(e)) => {
+                        tracing::info!(error = %e, "the new motor's waiting command did not run");
+                        return Ok(None);
+                    }
+                    None => return Ok(None),
+                }
             }
             Input::Tick => {
                 let r = self.core.tick(now.since_start);
@@ -382,6 +419,9 @@ impl Stage for ArmBridge {
             &self.core.gate_counters(),
             self.core.source_hold(),
         );
+        if let Some(gap) = self.core.gate().last_handover_gap() {
+            stats.set_extra(HANDOVER_GAP_EXTRA, gap.as_millis() as u64);
+        }
         report_confidence(
             stats,
             self.core.confidence_gate(),
@@ -431,9 +471,8 @@ fn rejected(m: &MotorCommand, origin: Option<Origin>, e: Rejected) -> asor_runti
     match e {
         Rejected::Gate(Refused::NoEpisode) => D::NoTask,
         Rejected::Gate(Refused::OtherEpisode { got, current }) => D::OtherEpisode { got, current },
-        Rejected::Gate(Refused::SecondSource { .. }) | Rejected::LowConfidence { .. } => {
-            D::Held(what())
-        }
+        Rejected::Gate(Refused::SecondSource { .. } | Refused::Standby | Refused::Retired)
+        | Rejected::LowConfidence { .. } => D::Held(what()),
         Rejected::Gate(_) | Rejected::Row(_) => D::Unsafe(what()),
     }
 }

@@ -489,3 +489,113 @@ fn the_confidence_gate_is_off_by_default_in_the_core_and_uncalibrated_commands_p
     }
     assert_eq!(core.confidence_gate().uncalibrated, 5);
 }
+
+fn handover(
+    stage: asor_proto::HandoverStage,
+    from: Option<Origin>,
+    to: Option<Origin>,
+) -> asor_proto::Handover {
+    asor_proto::Handover {
+        header: Header::new("launcher"),
+        stage,
+        from,
+        to: to.unwrap(),
+    }
+}
+
+#[test]
+fn a_handover_switches_motors_without_a_hold_and_never_runs_the_old_one_after_it() {
+    use asor_proto::HandoverStage::{Cancel, Expect, Switch};
+    let mut core = core();
+    // Command `seq` of origin `o` answers frame `frame` at `t` ms.
+    let send = |core: &mut Core<Vec<u8>>, t: u64, o, seq, frame| {
+        let wall = t * MS_NS;
+        let mut c = cmd(seq, wall, row(0.76));
+        c.header.frame_id = frame;
+        core.command(ms(t), wall, o, &c)
+    };
+    assert!(send(&mut core, 0, A, 1, 1).is_ok());
+    // B is announced: its commands are refused, and the arm does not hold.
+    assert!(
+        core.handover(ms(10), 10 * MS_NS, &handover(Expect, A, B))
+            .is_none()
+    );
+    assert_eq!(
+        send(&mut core, 20, B, 1, 2).unwrap_err(),
+        Rejected::Gate(Refused::Standby)
+    );
+    assert!(send(&mut core, 30, A, 2, 2).is_ok());
+    assert!(core.source_hold().is_none());
+    // B answers frame 3 first; A has not yet.
+    assert!(send(&mut core, 35, B, 2, 3).is_err());
+    // The switch runs B's waiting answer to frame 3 at once: no frame lost.
+    let ran = core.handover(ms(40), 40 * MS_NS, &handover(Switch, A, B));
+    let r = ran
+        .expect("B's waiting command")
+        .expect("it passes the gate");
+    assert_eq!(r.state.header.frame_id, 3);
+    // The gap: from A's last command that ran (30 ms) to B's first (40 ms).
+    assert_eq!(core.gate().last_handover_gap(), Some(ms(10)));
+    // A is retired for good; B runs on.
+    assert_eq!(
+        send(&mut core, 50, A, 3, 3).unwrap_err(),
+        Rejected::Gate(Refused::Retired)
+    );
+    assert!(send(&mut core, 130, B, 3, 4).is_ok());
+    assert_eq!(
+        send(&mut core, 240, A, 4, 5).unwrap_err(),
+        Rejected::Gate(Refused::Retired)
+    );
+    assert!(core.source_hold().is_none());
+    let g = core.gate_counters();
+    assert_eq!(
+        (g.dropped_standby, g.dropped_retired, g.handovers),
+        (2, 2, 1)
+    );
+    assert_eq!((g.dropped_second_source, g.source_holds), (0, 0));
+    // A third motor nobody announced still holds the arm.
+    let c = Some(Origin([3; 16]));
+    assert_eq!(
+        send(&mut core, 300, c, 1, 6).unwrap_err(),
+        Rejected::Gate(Refused::SecondSource { sources: 2 })
+    );
+
+    // A waiting answer to a frame the old motor already answered does not run.
+    let mut core = self::core();
+    assert!(send(&mut core, 0, A, 1, 1).is_ok());
+    core.handover(ms(5), 5 * MS_NS, &handover(Expect, A, B));
+    assert!(send(&mut core, 6, B, 1, 1).is_err());
+    assert!(
+        core.handover(ms(7), 7 * MS_NS, &handover(Switch, A, B))
+            .is_none()
+    );
+    assert!(send(&mut core, 20, B, 2, 2).is_ok());
+
+    // A cancelled newcomer is refused, should it publish after all.
+    let mut core = self::core();
+    assert!(send(&mut core, 0, A, 1, 1).is_ok());
+    core.handover(ms(5), 5 * MS_NS, &handover(Expect, A, B));
+    core.handover(ms(6), 6 * MS_NS, &handover(Cancel, None, B));
+    assert_eq!(
+        send(&mut core, 10, B, 1, 2).unwrap_err(),
+        Rejected::Gate(Refused::Retired)
+    );
+    assert!(send(&mut core, 20, A, 2, 2).is_ok());
+}
+
+#[test]
+fn a_switch_ends_a_hold_for_the_motor_it_switches_to() {
+    use asor_proto::HandoverStage::Switch;
+    let mut core = core();
+    let send = |core: &mut Core<Vec<u8>>, t: u64, o, seq| {
+        let wall = t * MS_NS;
+        core.command(ms(t), wall, o, &cmd(seq, wall, row(0.76)))
+    };
+    assert!(send(&mut core, 0, A, 1).is_ok());
+    // B starts unannounced (a launcher that sent no Expect): the arm holds.
+    assert!(send(&mut core, 10, B, 1).is_err());
+    assert!(core.source_hold().is_some());
+    core.handover(ms(20), 20 * MS_NS, &handover(Switch, A, B));
+    assert!(core.source_hold().is_none());
+    assert!(send(&mut core, 30, B, 2).is_ok());
+}

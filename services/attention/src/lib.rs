@@ -26,6 +26,9 @@ pub struct Core {
     seq: u64,
     /// The frame of the last attention message.
     shown: Option<Frame>,
+    /// The checkpoint's id, stamped in every output header (0: none, the
+    /// input's is kept).
+    model_id: u64,
 }
 
 impl Core {
@@ -38,7 +41,15 @@ impl Core {
             code: None,
             seq: 0,
             shown: None,
+            model_id: 0,
         }
+    }
+
+    /// The stage of checkpoint `id` ([`asor_runtime::model_id_of`]): its
+    /// outputs carry the id, and inputs of another checkpoint are dropped.
+    pub fn with_model(mut self, id: u64) -> Core {
+        self.model_id = id;
+        self
     }
 
     /// The model's input side.
@@ -70,7 +81,10 @@ impl Core {
             Some(a) => (a.map, a.side as u32, a.masked),
             None => (vec![1.0], 1, chw),
         };
-        let header = Header::derived(&f.header, SERVICE.name, self.seq);
+        let mut header = Header::derived(&f.header, SERVICE.name, self.seq);
+        if self.model_id != 0 {
+            header.model = self.model_id;
+        }
         self.seq += 1;
         Ok(Attention {
             header,
@@ -88,6 +102,10 @@ pub const ABOUT: &str = "Task-conditioned attention over the camera stream";
 impl Stage for Core {
     const SERVICE: Service = SERVICE;
     type Ports = Pipe<Frame, Attention>;
+
+    fn model(&self) -> u64 {
+        self.model_id
+    }
 
     async fn ports(&mut self, node: &Node) -> anyhow::Result<Self::Ports> {
         Ok(Pipe::latest(node, AUGMENTOR_FRAME, ATTENTION_MAP, Delivery::Reliable).await?)
@@ -166,6 +184,10 @@ fn log(viz: &Viz, f: &Frame, a: &Attention, s: u32) {
 
 /// Runs the service until `shutdown`.
 pub async fn run(args: CheckpointArgs, shutdown: Shutdown) -> anyhow::Result<()> {
-    args.serve(|d| checkpoint::load(d, &Device::Cpu), Core::new, shutdown)
-        .await
+    args.serve(
+        |d| checkpoint::load(d, &Device::Cpu),
+        |m, id| Core::new(m).with_model(id),
+        shutdown,
+    )
+    .await
 }

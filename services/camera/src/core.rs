@@ -68,17 +68,21 @@ impl Core {
     }
 
     /// A frame of a real or replayed camera captured at `capture_ns`: a new
-    /// frame id, the latest task's episode id.
+    /// frame id, the latest task's episode id. The ids follow the capture
+    /// time in ms where it is ahead of the count, so a camera started in
+    /// place of another (`asor replace`) goes on above the old one's ids
+    /// and the stages do not take its frames for repeats.
     pub fn from_capture(&mut self, img: &RgbImage, capture_ns: u64) -> Frame {
         let out = self.preprocess(img);
+        let frame_id = self.next_frame_id.max(capture_ns / 1_000_000);
         let header = Header {
             seq: self.seq,
             capture_ns,
-            frame_id: self.next_frame_id,
+            frame_id,
             episode_id: self.episode_id(),
             ..Header::new(SERVICE.name)
         };
-        self.next_frame_id += 1;
+        self.next_frame_id = frame_id + 1;
         self.frame(header, out)
     }
 }

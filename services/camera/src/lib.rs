@@ -139,6 +139,13 @@ impl Ports for Bus {
         }
     }
 
+    fn header(i: &Input) -> Option<&asor_proto::Header> {
+        match i {
+            Input::Raw(f) => Some(&f.header),
+            Input::Captured(..) => None,
+        }
+    }
+
     async fn recv(&mut self) -> Result<Input, RuntimeError> {
         match &mut self.source {
             Frames::Sim(raw) => Ok(Input::Raw(raw.recv().await)),

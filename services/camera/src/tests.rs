@@ -53,6 +53,14 @@ fn captured_frames_get_new_ids_and_the_current_episode() {
     );
     assert_eq!((b.width, b.height), (16, 16));
     assert!(b.header.seq > a.header.seq);
+    // A camera started in place of this one, a second later, goes on above
+    // its ids (its frames are no repeats to the stages); the old one's ids
+    // stay increasing as well.
+    let t = 1_700_000_000_000_000_000u64;
+    let old = core.from_capture(&img, t);
+    let new = Core::new(16).from_capture(&img, t + 1_000_000_000);
+    assert!(new.header.frame_id > old.header.frame_id);
+    assert!(core.from_capture(&img, t).header.frame_id > old.header.frame_id);
 }
 
 #[test]

@@ -35,6 +35,9 @@ pub struct Core {
     steps: u64,
     resets: u64,
     seq: u64,
+    /// The checkpoint's id, stamped in every command (0: none, the latent's
+    /// is kept).
+    model_id: u64,
 }
 
 impl Core {
@@ -48,7 +51,15 @@ impl Core {
             steps: 0,
             resets: 0,
             seq: 0,
+            model_id: 0,
         }
+    }
+
+    /// The stage of checkpoint `id` ([`asor_runtime::model_id_of`]): its
+    /// commands carry the id, and latents of another checkpoint are dropped.
+    pub fn with_model(mut self, id: u64) -> Core {
+        self.model_id = id;
+        self
     }
 
     /// Steps taken in the current episode.
@@ -88,7 +99,10 @@ impl Core {
             .motor_row_spread(&l.z, code, state)
             .map_err(|e| Dropped::Model(e.to_string()))?;
         self.steps += 1;
-        let header = Header::derived(&l.header, SERVICE.name, self.seq);
+        let mut header = Header::derived(&l.header, SERVICE.name, self.seq);
+        if self.model_id != 0 {
+            header.model = self.model_id;
+        }
         self.seq += 1;
         let confidence = match &self.calibration {
             Some(c) => c.confidence(spread, l.input_error),
@@ -109,6 +123,10 @@ impl Core {
 impl Stage for Core {
     const SERVICE: Service = SERVICE;
     type Ports = Pipe<Latent, MotorCommand>;
+
+    fn model(&self) -> u64 {
+        self.model_id
+    }
 
     async fn ports(&mut self, node: &Node) -> anyhow::Result<Self::Ports> {
         Ok(Pipe::every(node, VISION_LATENT, MOTOR_COMMAND, Delivery::Reliable).await?)
@@ -160,7 +178,7 @@ pub async fn run(args: CheckpointArgs, shutdown: Shutdown) -> anyhow::Result<()>
             }
             Ok::<_, asor_model::ModelError>((model, calibration))
         },
-        |(model, calibration)| Core::new(model, calibration),
+        |(model, calibration), id| Core::new(model, calibration).with_model(id),
         shutdown,
     )
     .await

@@ -38,6 +38,9 @@ pub struct Core {
     model: AsorModel,
     code: Option<TaskCode>,
     seq: u64,
+    /// The checkpoint's id, stamped in every output header (0: none, the
+    /// input's is kept).
+    model_id: u64,
 }
 
 impl Core {
@@ -47,7 +50,15 @@ impl Core {
             model,
             code: None,
             seq: 0,
+            model_id: 0,
         }
+    }
+
+    /// The stage of checkpoint `id` ([`asor_runtime::model_id_of`]): its
+    /// outputs carry the id, and inputs of another checkpoint are dropped.
+    pub fn with_model(mut self, id: u64) -> Core {
+        self.model_id = id;
+        self
     }
 
     /// The model's input side.
@@ -80,7 +91,10 @@ impl Core {
             .model
             .vision_step(&input, code)
             .map_err(|e| Dropped::Model(e.to_string()))?;
-        let header = Header::derived(&a.header, SERVICE.name, self.seq);
+        let mut header = Header::derived(&a.header, SERVICE.name, self.seq);
+        if self.model_id != 0 {
+            header.model = self.model_id;
+        }
         self.seq += 1;
         Ok(Output {
             latent: Latent {
@@ -113,6 +127,10 @@ impl Ports for Bus {
         Some(a.header.episode_id)
     }
 
+    fn header(a: &Attention) -> Option<&asor_proto::Header> {
+        Some(&a.header)
+    }
+
     async fn recv(&mut self) -> Result<Attention, RuntimeError> {
         self.inputs.recv().await
     }
@@ -126,6 +144,10 @@ impl Ports for Bus {
 impl Stage for Core {
     const SERVICE: Service = SERVICE;
     type Ports = Bus;
+
+    fn model(&self) -> u64 {
+        self.model_id
+    }
 
     async fn ports(&mut self, node: &Node) -> anyhow::Result<Bus> {
         Ok(Bus {
@@ -177,6 +199,10 @@ fn log(viz: &Viz, o: &Output, s: u32) {
 
 /// Runs the service until `shutdown`.
 pub async fn run(args: CheckpointArgs, shutdown: Shutdown) -> anyhow::Result<()> {
-    args.serve(|d| checkpoint::load(d, &Device::Cpu), Core::new, shutdown)
-        .await
+    args.serve(
+        |d| checkpoint::load(d, &Device::Cpu),
+        |m, id| Core::new(m).with_model(id),
+        shutdown,
+    )
+    .await
 }

@@ -1,8 +1,16 @@
 #!/usr/bin/env python3
-"""PyTorch twin of asor-kernels-bench's networks (src/bin/asor-kernels-bench/nets.rs).
+"""PyTorch twins of the steps asor-kernels-bench times (crates/bench/src):
+`--net vae` the kernels' VAE fixture (fixtures.rs), `--net ea` and
+`--net na` the real joint training steps of `asor train --method asor-ea`
+and `--method no-attention` (real.rs: asor-model's networks, nets.rs, and
+losses, model.rs `AsorModel::losses`), at width 32, d_z 64, 64x64 frames.
 
-Prints '# ...' info lines and 'MEDIAN_S <seconds>'; prints TORCH_MISSING and
-exits 3 when torch cannot be imported. Keep shapes and losses in sync with nets.rs.
+Prints '# ...' info lines, 'PARAMS <n>' (the benchmark leaves the PyTorch
+column out when n differs from the trainable variables of the network it
+times), then 'MEDIAN_S <seconds>', or with --serve 'READY' and one
+'T <wall> <cpu>' line per 'step' line on stdin; prints TORCH_MISSING and
+exits 3 when torch cannot be imported. Keep layers, shapes and losses in
+sync with crates/model.
 """
 import argparse
 import math
@@ -80,37 +88,50 @@ class Trunk(nn.Module):
         return self.dc3_(h3) + self.dc3p(h3)
 
 
-def bn_nogamma(c, d2=True):
-    return (nn.BatchNorm2d if d2 else nn.BatchNorm1d)(c, eps=EPS, affine=True)
+class BnBeta(nn.Module):
+    """Batch norm with a learned beta and no gamma (Chainer `use_gamma=False`,
+    asor-model's `Bn::new(.., false)`): gamma is 1 and no parameter, so the
+    layer trains `c` numbers, as the Rust one (a frozen `weight` would still
+    be counted among the parameters)."""
+
+    def __init__(self, c):
+        super().__init__()
+        self.beta = nn.Parameter(torch.zeros(c))
+        self.register_buffer("running_mean", torch.zeros(c))
+        self.register_buffer("running_var", torch.ones(c))
+
+    def forward(self, x):
+        return F.batch_norm(x, self.running_mean, self.running_var, None, self.beta, self.training, 0.1, EPS)
 
 
 def normalize(x):
-    return x / (x.norm(dim=1, keepdim=True) + 1e-5)
+    # layers.rs `normalize`: each row over (sqrt(sum x^2 + 1e-12) + 1e-5).
+    return x / (((x * x).sum(dim=1, keepdim=True) + 1e-12).sqrt() + 1e-5)
 
 
 class Attention(nn.Module):
-    def __init__(self, w, dz):
+    """nets.rs `Attention` (`att.`; no local classifier, as the `cpu` preset)."""
+
+    def __init__(self, w, dz, threshold=0.5):
         super().__init__()
         c4 = 8 * w
         self.trunk = Trunk(w)
         self.dc4 = Cbl(4 * w, c4, 3, 1, 1)
-        self.v0 = nn.Conv2d(c4, c4, 1, bias=False)
-        self.v0_bn = bn_nogamma(c4)
-        self.v1 = nn.Conv2d(c4, dz, 1, bias=False)
-        self.v1_bn = bn_nogamma(dz)
-        self.v2 = nn.Conv2d(dz, dz, 1)
-        self.t0 = nn.Linear(13, dz, bias=False)
+        self.v0 = nn.Conv2d(c4, c4, 1, bias=False)  # fc_video0
+        self.v0_bn = BnBeta(c4)
+        self.v1 = nn.Conv2d(c4, dz, 1, bias=False)  # fc_video1
+        self.v1_bn = BnBeta(dz)
+        self.v2 = nn.Conv2d(dz, dz, 1)  # fc_video2
+        self.t0 = nn.Linear(13, dz, bias=False)  # fc_text0
         self.t0_bn = nn.BatchNorm1d(dz, eps=EPS)
-        self.t1 = nn.Linear(dz, dz)
-        self.mix_bn = bn_nogamma(dz)
-        self.mix = nn.Conv2d(dz, 1, 1)
-        self.cls0 = nn.Linear(c4, 4 * w, bias=False)
+        self.t1 = nn.Linear(dz, dz)  # fc_text1
+        self.mix_bn = BnBeta(dz)
+        self.mix = nn.Conv2d(dz, 1, 1)  # fc_mix0
+        self.cls0 = nn.Linear(c4, 4 * w, bias=False)  # fc_cls0
         self.cls_bn = nn.BatchNorm1d(4 * w, eps=EPS)
         self.fc5 = nn.Linear(4 * w, 9)
         self.fc6 = nn.Linear(4 * w, 6)
-        # gamma fixed at 1 (Chainer use_gamma=False), as in nets.rs
-        for bn in (self.v0_bn, self.v1_bn, self.mix_bn):
-            bn.weight.requires_grad_(False)
+        self.threshold = threshold
 
     def forward(self, x, task):
         h4 = self.dc4(self.trunk(x))
@@ -122,14 +143,19 @@ class Attention(nn.Module):
         s2 = self.t1(s)[:, :, None, None]
         m3 = torch.tanh(self.mix_bn(f3 + s2))
         logit = self.mix(m3).reshape(n, a * a)
-        m4 = torch.sigmoid(logit)
-        m4 = torch.clamp(100 * normalize(F.relu(m4 - 0.5)), 0.0, 1.0)
-        feat = torch.bmm(h4.reshape(n, c4, a * a), m4[:, :, None])[:, :, 0]
+        p = torch.sigmoid(logit)
+        hard = torch.clamp(100 * normalize(F.relu(p - self.threshold)), 0.0, 1.0)
+        # MaskGrad::StraightThrough (the benchmark's recipe): the hard mask
+        # forward, sigmoid's gradient backward.
+        mask = hard.detach() + (p - p.detach())
+        feat = torch.bmm(h4.reshape(n, c4, a * a), mask[:, :, None])[:, :, 0]
         c = self.cls_bn(lrelu(self.cls0(feat)))
-        return m4, self.fc5(c), self.fc6(c)
+        return mask, self.fc5(c), self.fc6(c)
 
 
 class Encoder(nn.Module):
+    """nets.rs `Encoder` (`enc.`; no task map: that is ASOR-IA's)."""
+
     def __init__(self, w, dz, size):
         super().__init__()
         flat = 8 * w * (size // 16) ** 2
@@ -141,8 +167,8 @@ class Encoder(nn.Module):
     def forward(self, x, noise):
         h = self.dc4(self.trunk(x)).flatten(1)
         mean = self.mean(h)
-        var = torch.tanh(self.var(h))
-        return mean + torch.exp(var) * noise, mean, var
+        log_std = torch.tanh(self.var(h))
+        return mean + torch.exp(log_std) * noise, mean, log_std
 
 
 class Dbr(nn.Module):
@@ -156,7 +182,10 @@ class Dbr(nn.Module):
 
 
 class Generator(nn.Module):
-    def __init__(self, w, dz, size):
+    """nets.rs `Generator` (`gen.`): `channels` 6 (frame + masked frame)
+    with explicit attention, 3 without."""
+
+    def __init__(self, w, dz, size, channels):
         super().__init__()
         a = size // 16
         ch = [8 * w, 4 * w, 2 * w, w]
@@ -165,7 +194,7 @@ class Generator(nn.Module):
         self.ups = nn.ModuleList([Dbr(ch[i], ch[i + 1], 2, 2, 0) for i in range(3)])
         self.res = nn.ModuleList([Dbr(ch[i + 1], ch[i + 1], 3, 1, 1) for i in range(2) for _ in range(2)])
         self.g4_ = Dbr(w, w, 3, 1, 1)
-        self.g5 = nn.ConvTranspose2d(w, 6, 2, 2, 0)
+        self.g5 = nn.ConvTranspose2d(w, channels, 2, 2, 0)
         self.w, self.a = w, a
 
     def forward(self, z):
@@ -181,6 +210,8 @@ class Generator(nn.Module):
 
 
 class Discriminator(nn.Module):
+    """nets.rs `Discriminator` (`dis.`): 3-channel frames."""
+
     def __init__(self, w, size):
         super().__init__()
         flat = 8 * w * (size // 16) ** 2
@@ -223,6 +254,8 @@ class Lstm(nn.Module):
 
 
 class Mdn(nn.Module):
+    """nets.rs `Motor` (`mdn.`) and `Mixture::nll`."""
+
     def __init__(self, inp, hd, k):
         super().__init__()
         self.ln = nn.ModuleList([nn.LayerNorm(inp, eps=1e-6), nn.LayerNorm(inp + hd, eps=1e-6), nn.LayerNorm(inp + hd, eps=1e-6)])
@@ -239,10 +272,11 @@ class Mdn(nn.Module):
         state[2] = self.l[2].step(self.ln[2](torch.cat([x, state[1][0]], 1)), state[2])
         fh = torch.cat([state[0][0], state[1][0], state[2][0]], 1)
         mu = self.mu(fh).reshape(b, 7, self.k)
-        sigma = F.softplus(self.sigma(fh))
+        sigma = F.softplus(self.sigma(fh)) + 1e-4
         log_pi = F.log_softmax(self.mixing(fh), dim=-1)
         d2 = ((mu - y[:, :, None]) ** 2).sum(1)
-        ll = -0.5 * d2 / sigma**2 + log_pi - 3.5 * torch.log(2 * math.pi * sigma)
+        var = sigma**2
+        ll = -0.5 * d2 / var + log_pi - 3.5 * torch.log(2 * math.pi * var)
         return -torch.logsumexp(ll, dim=-1).mean()
 
 
@@ -251,15 +285,28 @@ def interp(x, size):
 
 
 class Asor:
-    def __init__(self, w, dz, size, per, seq):
-        self.att = Attention(w, dz)
+    """The networks and one joint training step of `asor train --method
+    asor-ea` (`ea`: attention, 6-channel generator, the five ASOR streams
+    O_D, O_DA, O_EA, O_EAC, O_RC) or `--method no-attention` (`na`: no
+    attention, 3-channel generator, O_D only), as model.rs `AsorModel::losses`
+    computes it with the benchmark's options (straight-through mask, the
+    masked-frame term cut from the attention; every term at full weight).
+    `per` images a stream: `per // seq` sequences of `seq` frames."""
+
+    def __init__(self, method, w, dz, size, per, seq, hidden=100, mixtures=10):
+        if method not in ("ea", "na"):
+            raise ValueError(f"unknown method {method!r} (ea, na)")
+        ea = method == "ea"
+        self.ea = ea
+        self.ns = 5 if ea else 1
+        self.att = Attention(w, dz) if ea else None
         self.enc = Encoder(w, dz, size)
-        self.gen = Generator(w, dz, size)
+        self.gen = Generator(w, dz, size, 6 if ea else 3)
         self.dis = Discriminator(w, size)
-        self.mdn = Mdn(17 + dz, 100, 10)
+        self.mdn = Mdn(17 + dz, hidden, mixtures)
         self.n, self.seq, self.dz, self.size = per, seq, dz, size
-        n = per
-        self.x = torch.rand(5 * n, 3, size, size) * 2 - 1
+        n, ns = per, self.ns
+        self.x = torch.rand(ns * n, 3, size, size) * 2 - 1
         t13 = torch.zeros(n, 13)
         t17 = torch.zeros(n, 17)
         obj = torch.zeros(n, dtype=torch.long)
@@ -274,25 +321,41 @@ class Asor:
             t17[i, 12 + c] = 1
             obj[i] = o + 1
             col[i] = c + 1
-        self.task13 = t13.repeat(5, 1)
+        self.task13 = t13.repeat(ns, 1)
         self.task17 = t17
-        self.obj = obj.repeat(5)
-        self.col = col.repeat(5)
-        self.zeros = torch.zeros(5 * n, dtype=torch.long)
+        self.obj = obj.repeat(ns)
+        self.col = col.repeat(ns)
+        self.zeros = torch.zeros(ns * n, dtype=torch.long)
         self.joints = torch.rand(n // seq, seq, 7)
-        self.noise = torch.randn(5 * n, dz)
+        self.noise = torch.randn(ns * n, dz)
+        self.prior_z = torch.rand(n, dz) * 2 - 1
+
+    def modules(self):
+        """(name, network) as asor-model prefixes their variables."""
+        out = [("att", self.att)] if self.att is not None else []
+        return out + [("enc", self.enc), ("gen", self.gen), ("dis", self.dis), ("mdn", self.mdn)]
 
     def parameters(self):
         # Every network's, the discriminator's included (the count the
-        # benchmark checks against asor-model's).
-        for m in (self.att, self.enc, self.gen, self.dis, self.mdn):
+        # benchmark checks against asor-model's trainable variables).
+        for _, m in self.modules():
             yield from m.parameters()
 
     def net_params(self):
-        return [p for m in (self.att, self.enc, self.gen, self.mdn) for p in m.parameters() if p.requires_grad]
+        """Everything but D: the trainer's `opt_net`."""
+        return [p for k, m in self.modules() if k != "dis" for p in m.parameters()]
 
-    def mdn_loss(self, z, state):
+    def cut_params(self):
+        """The variables the cut masked-frame term trains (`Losses::net_grads`:
+        all but `att.`; of those only the encoder's and the generator's are
+        on its path)."""
+        return [p for m in (self.enc, self.gen) for p in m.parameters()]
+
+    def mdn_loss(self, z):
+        # model.rs `motor_loss`: a zero state for every call.
         s, t = self.n // self.seq, self.seq
+        hd = self.mdn.hd
+        state = [(torch.zeros(s, hd), torch.zeros(s, hd)) for _ in range(3)]
         z = z.reshape(s, t, self.dz)
         task = self.task17.reshape(s, t, 17)
         total = 0
@@ -301,48 +364,63 @@ class Asor:
             total = total + self.mdn.step_loss(x, self.joints[:, step + 1], state)
         return total / (t - 1)
 
-    def dis_loss(self, d_obj, d_col):
-        n = self.n
-        fake = (F.cross_entropy(d_obj[: 5 * n], self.zeros) + F.cross_entropy(d_col[: 5 * n], self.zeros)) / 2
-        real = (F.cross_entropy(d_obj[5 * n :], self.obj[: 2 * n]) + F.cross_entropy(d_col[5 * n :], self.col[: 2 * n])) / 2
-        return (fake + 10 * real) / n
-
     def losses(self):
-        n, s = self.n, self.size
-        a = s // 8
+        """(net, rec_att_cut or None, dis): model.rs `Losses`."""
+        n, s, ns = self.n, self.size, self.ns
         x = self.x
-        part = lambda t, i: t[i * n : (i + 1) * n]
-        mask, a_obj, a_col = self.att(x, self.task13)
-        up = interp(mask.reshape(5 * n, 1, a, a), s)
-        g = x * up
-        z, mean, var = self.enc(g, self.noise)
+        part = lambda t, i: t[i * n : (i + 1) * n]  # noqa: E731
+        # Streams: ea D=0, DA=1, EA=2, EAC=3, RC=4; na D=0.
+        pairs = [(0, 0), (1, 0), (2, 2), (3, 2)] if self.ea else [(0, 0)]
+        real_idx = [0, 2] if self.ea else [0]
+        motor_streams = [0, 1] if self.ea else [0]
+        if self.ea:
+            a = s // 8
+            mask, a_obj, a_col = self.att(x, self.task13)
+            up = interp(mask.reshape(ns * n, 1, a, a), s)
+            masked = x * up
+        else:
+            masked = x
+        z, mean, log_std = self.enc(masked, self.noise)
         out = self.gen(z)
-        rec, rec_att = out[:, :3], out[:, 3:]
-        x_demo, x_empty = part(x, 0), part(x, 2)
-        l1 = mask.sum() / (5 * n * a * a)
-        att_cls = (F.cross_entropy(a_obj, self.obj) + F.cross_entropy(a_col, self.col)) / 2
-        att_sim = F.mse_loss(part(g, 0), part(g, 1)) + F.mse_loss(part(g, 2), part(g, 3))
+        rec = out[:, :3]
         normer = s * s * 3 * 60
-        kl = 0.5 * (mean**2 + torch.exp(2 * var) - 2 * var - 1).sum()
-        l_prior = kl / (25 * normer)
-        clean = torch.cat([x_demo, x_demo, x_empty, x_empty])
-        rec_loss = F.mse_loss(rec[: 4 * n], clean)
-        rec_att_loss = 100 * F.mse_loss(rec_att[: 4 * n], g[: 4 * n].detach())
-        d_obj, d_col, h3 = self.dis(torch.cat([rec, x_demo, x_empty]))
-        h3_real = torch.cat([part(h3, 5), part(h3, 5), part(h3, 6), part(h3, 6)])
-        feat = 0.5 * F.mse_loss(h3[: 4 * n], h3_real)
-        dis_loss = self.dis_loss(d_obj, d_col)
-        hd = self.mdn.hd
-        st = [(torch.zeros(n // self.seq, hd), torch.zeros(n // self.seq, hd)) for _ in range(3)]
-        robot = (self.mdn_loss(part(z, 0), st) + self.mdn_loss(part(z, 1), st)) / 2
-        loss_enc = 10 * l_prior + 10 * feat + 10 * att_sim + 2 * l1
-        loss_gen = 2 * feat + 200 * rec_loss - dis_loss
-        loss_net = loss_enc + loss_gen + att_cls + robot / 5 + rec_att_loss
-        return loss_net, rec
+        kl = 0.5 * (mean**2 + torch.exp(2 * log_std) - 2 * log_std - 1).sum()
+        prior = kl / (ns * 5 * normer)
+        rec_loss = sum(F.mse_loss(part(rec, i), part(x, j)) for i, j in pairs) / len(pairs)
+        reals = [part(x, i) for i in real_idx]
+        d_obj, d_col, h3 = self.dis(torch.cat([rec] + reals))
+        real_feat = lambda j: part(h3, ns + real_idx.index(j))  # noqa: E731
+        feature = sum(F.mse_loss(part(h3, i), real_feat(j)) for i, j in pairs) / len(pairs)
+        gd = (F.cross_entropy(d_obj[: ns * n], self.obj) + F.cross_entropy(d_col[: ns * n], self.col)) / 2
+        motor = sum(self.mdn_loss(part(z, i)) for i in motor_streams) / len(motor_streams)
+        net = 10 * prior + 6 * feature + 200 * rec_loss + gd / n + 0.2 * motor
+        cut = None
+        if self.ea:
+            l1 = mask.sum() / (ns * n * a * a)
+            cls = (F.cross_entropy(a_obj, self.obj) + F.cross_entropy(a_col, self.col)) / 2
+            sim = F.mse_loss(part(masked, 0), part(masked, 1)) + F.mse_loss(part(masked, 2), part(masked, 3))
+            net = net + 2 * l1 + cls + 10 * sim
+            rec_att = out[:, 3:]
+            cut = 100 * sum(F.mse_loss(part(rec_att, i), part(masked, i).detach()) for i, _ in pairs) / len(pairs)
+        # L_D on detached fakes, the prior's samples among them (a second
+        # generator pass and a second discriminator pass).
+        noise_img = self.gen(self.prior_z)[:, :3].detach()
+        nr = len(reals)
+        j_obj, j_col, _ = self.dis(torch.cat([rec.detach()] + reals + [noise_img]))
+        zeros = self.zeros
+        fake = (F.cross_entropy(j_obj[: ns * n], zeros) + F.cross_entropy(j_col[: ns * n], zeros)) / 2
+        off = (ns + nr) * n
+        noise_l = (F.cross_entropy(j_obj[off : off + n], zeros[:n]) + F.cross_entropy(j_col[off : off + n], zeros[:n])) / 2
+        real = (
+            F.cross_entropy(j_obj[ns * n : off], self.obj[: nr * n]) + F.cross_entropy(j_col[ns * n : off], self.col[: nr * n])
+        ) / 2
+        dis = (fake + noise_l + 10 * real) / n
+        return net, cut, dis
 
 
 def layer_list(net):
-    """The convolutions of `net` ('vae', 'vae64', 'ea'), as asor-kernels-bench --layers
+    """The convolutions of `net` ('vae', 'vae64'; 'ea' and 'na' both give the
+    ASOR-EA table, as layers.rs `run(0)` does), as asor-kernels-bench --layers
     lists them: (runs per step, kind, n, c_in, c_out, k, s, p, input size, input needs grad)."""
     out = []
 
@@ -421,10 +499,11 @@ def layers(net, runs):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--net", default="vae")
+    ap.add_argument("--net", default="vae", help="vae (the VAE fixture), ea (the ASOR-EA step), na (the no-attention step)")
     ap.add_argument("--width", type=int, default=32)
+    ap.add_argument("--dz", type=int, default=64, help="latent size of the ea / na steps")
     ap.add_argument("--batch", type=int, default=32)
-    ap.add_argument("--per-stream", type=int, default=8)
+    ap.add_argument("--per-stream", type=int, default=8, help="images a stream of the ea / na steps (a multiple of 4)")
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--layers", action="store_true", help="time each convolution of --net on its own")
@@ -445,22 +524,38 @@ def main():
             opt.zero_grad(set_to_none=True)
             net.loss(x).backward()
             opt.step()
-    else:
-        m = Asor(32, 64, 64, a.per_stream, 4)
+    elif a.net in ("ea", "na"):
+        m = Asor(a.net, a.width, a.dz, 64, a.per_stream, 4)
         opt_net = torch.optim.AdamW(m.net_params(), lr=1e-5, weight_decay=1e-5)
         opt_dis = torch.optim.AdamW(m.dis.parameters(), lr=1e-5, weight_decay=1e-5)
+        cut_params = m.cut_params()
 
         def step():
             opt_net.zero_grad(set_to_none=True)
             opt_dis.zero_grad(set_to_none=True)
-            loss_net, rec = m.losses()
-            loss_net.backward()
+            net, cut, dis = m.losses()
+            if cut is None:
+                net.backward()
+            else:
+                # Losses::net_grads: the masked-frame term trains every
+                # network but the attention (a second backward pass).
+                net.backward(retain_graph=True)
+                for p, g in zip(cut_params, torch.autograd.grad(cut, cut_params)):
+                    if p.grad is None:
+                        p.grad = g
+                    else:
+                        p.grad.add_(g)
             opt_net.step()
-            # D's own loss on detached fakes; D grads from loss_net are dropped.
+            # D's own loss on detached fakes; D grads from the net loss are dropped.
             opt_dis.zero_grad(set_to_none=True)
-            d_obj, d_col, _ = m.dis(torch.cat([rec.detach(), m.x[: m.n], m.x[2 * m.n : 3 * m.n]]))
-            m.dis_loss(d_obj, d_col).backward()
+            dis.backward()
             opt_dis.step()
+
+        parts = ", ".join(f"{k} {sum(p.numel() for p in mod.parameters())}" for k, mod in m.modules())
+        print(f"# twin parameters by network: {parts}")
+    else:
+        print(f"unknown --net {a.net} (vae, ea, na)", file=sys.stderr)
+        sys.exit(2)
 
     model = net if a.net == "vae" else m
     # The Rust side checks this against the network it times: a twin that

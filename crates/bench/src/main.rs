@@ -387,7 +387,8 @@ fn bench_vae(width: usize, a: &Args) -> Result<Row> {
 }
 
 /// A real training step of `asor train` (ASOR-EA or no-attention) at width
-/// 32, d_z 64, 64² frames: the shapes `bench/torch_step.py --net ea` builds.
+/// 32, d_z 64, 64² frames: the shapes `bench/torch_step.py --net ea` (or
+/// `--net na`) builds.
 fn bench_real(name: &str, a: &Args) -> Result<Row> {
     let method = real::method(name).expect("a real step's name");
     let (w, dz, seq) = (32, 64, 4);
@@ -411,7 +412,7 @@ fn bench_real(name: &str, a: &Args) -> Result<Row> {
         }))
     };
     let per = (seqs * seq).to_string();
-    let torch_args = ["--net", "ea", "--per-stream", per.as_str()];
+    let torch_args = ["--net", name, "--per-stream", per.as_str()];
     compare(
         a,
         format!(
@@ -422,7 +423,7 @@ fn bench_real(name: &str, a: &Args) -> Result<Row> {
         ),
         make(true)?,
         make(false)?,
-        (name == "ea").then_some((&torch_args[..], p_net + p_dis)),
+        Some((&torch_args[..], p_net + p_dis)),
     )
 }
 

@@ -70,6 +70,32 @@ fn train(
     run(asor(&args), T)
 }
 
+/// Sampling batch k + 1 beside step k (the default) trains the same
+/// network, byte for byte, as sampling it after; both runs write their
+/// time split.
+#[test]
+fn prefetching_the_next_batch_changes_nothing_but_the_time() {
+    let root = scratch("learn-prefetch");
+    let (a, b) = (root.join("on"), root.join("off"));
+    ok(&train("asor-ea", &a, "4", "0", &[]), "prefetch");
+    ok(
+        &train("asor-ea", &b, "4", "0", &["--no-prefetch"]),
+        "no prefetch",
+    );
+    let w = |d: &Path| std::fs::read(d.join("checkpoint/model.safetensors")).unwrap();
+    assert!(
+        w(&a) == w(&b),
+        "the weights differ with and without prefetch"
+    );
+    for (d, on) in [(&a, true), (&b, false)] {
+        let t: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(d.join("timing.json")).unwrap()).unwrap();
+        assert_eq!(t["prefetch"], on);
+        assert_eq!(t["steps"], 4);
+        assert!(t["images_per_s"].as_f64().unwrap() > 0.0, "{t}");
+    }
+}
+
 #[test]
 fn every_method_trains_then_evaluates_end_to_end() {
     let root = scratch("learn-e2e");

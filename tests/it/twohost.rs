@@ -243,7 +243,8 @@ fn alive_on(ns: &str) -> (Vec<String>, String) {
         .lines()
         .filter_map(|l| {
             let mut w = l.split_whitespace();
-            let (name, yes) = (w.next()?, w.next()?);
+            // service, instance, alive, ...
+            let (name, _instance, yes) = (w.next()?, w.next()?, w.next()?);
             (yes == "yes").then(|| name.to_owned())
         })
         .collect();

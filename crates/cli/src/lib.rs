@@ -254,6 +254,10 @@ struct TrainArgs {
     /// Run directory (checkpoint/, train.rrd, metrics.csv).
     #[arg(long)]
     out: PathBuf,
+    /// Sample each joint step's batch on the step's own thread, after the
+    /// step before it, instead of beside it (the batches are the same).
+    #[arg(long)]
+    no_prefetch: bool,
     /// Joint training steps.
     #[arg(long)]
     steps: Option<u64>,
@@ -911,11 +915,18 @@ fn train_cmd(a: TrainArgs) -> Result<()> {
     };
     let pb = bar("train");
     let t = Instant::now();
-    let ck = train::train(&a.out, plan, a.resume, &cl, &mut |done, total, msg| {
-        pb.set_length(total);
-        pb.set_position(done);
-        pb.set_message(msg.to_owned());
-    })?;
+    let ck = train::train(
+        &a.out,
+        plan,
+        a.resume,
+        !a.no_prefetch,
+        &cl,
+        &mut |done, total, msg| {
+            pb.set_length(total);
+            pb.set_position(done);
+            pb.set_message(msg.to_owned());
+        },
+    )?;
     pb.finish_and_clear();
     println!(
         "checkpoint: {} ({:.0} s)",

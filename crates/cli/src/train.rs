@@ -477,6 +477,7 @@ pub fn train(
     out: &Path,
     plan: Option<TrainPlan>,
     resume: bool,
+    prefetch: bool,
     command_line: &str,
     progress: Progress,
 ) -> Result<PathBuf> {
@@ -801,12 +802,14 @@ pub fn train(
         }
         progress(state.att_step, total, &format!("attention loss {net:.3}"));
     }
-    while state.step < plan.steps {
-        let k = state.step;
+    // Batch k + 1 is sampled (and made tensors) on another thread while
+    // step k runs; it is the same batch either way (a pure function of the
+    // data, the plan and k).
+    let joint_batch = |k: u64| -> Result<TrainBatch> {
         let batch = sampler
             .batch(k)
             .with_context(|| format!("building batch {k}"))?;
-        let tb = to_tensors(
+        to_tensors(
             &batch,
             sampler.sources(),
             &cfg,
@@ -814,59 +817,106 @@ pub fn train(
             plan.seed,
             k,
             &dev,
-        )?;
-        let frozen = plan.att_frozen_at(k);
-        let mut opts = plan.loss_options(pretrain + k);
-        opts.att_frozen = frozen;
-        let losses = model.losses(&tb, &opts)?;
-        let scalars = losses.scalars()?;
-        if let Some((name, v)) = scalars.iter().find(|(_, v)| !v.is_finite()) {
-            bail!("step {k}: loss {name} is {v}; stopping (the last checkpoint is intact)");
-        }
-        opt_net.step(&losses.net_grads(&net_vars)?)?;
-        opt_dis.step(&losses.dis.backward()?)?;
-        // The attention steps that follow joint step k; a checkpoint is
-        // only written after them, so a resume never starts inside them.
-        let due = if (k + 1).is_multiple_of(every) && !frozen {
-            interleave
-        } else {
-            0
-        };
-        for _ in 0..due {
-            let opt = opt_att
-                .as_mut()
-                .expect("an attention optimiser when interleaving");
-            attention_step(&mut state, opt, false)?;
-        }
-        state.step += 1;
-        if k % plan.log_every == 0 || state.step == plan.steps {
-            rec.set_time_sequence("step", k as i64);
-            for (name, v) in &scalars {
-                rec.log(
-                    format!("loss/{name}"),
-                    &rerun::Scalars::single(f64::from(*v)),
-                )?;
+        )
+    };
+    let mut split = StepSplit::default();
+    let first_step = state.step;
+    let joint_t0 = Instant::now();
+    std::thread::scope(|scope| -> Result<()> {
+        let mut pending: Option<std::thread::ScopedJoinHandle<'_, Result<TrainBatch>>> = None;
+        while state.step < plan.steps {
+            let k = state.step;
+            let t = Instant::now();
+            let tb = match pending.take() {
+                Some(h) => h
+                    .join()
+                    .map_err(|_| anyhow::anyhow!("the batch sampling thread panicked"))??,
+                None => joint_batch(k)?,
+            };
+            split.sampling += t.elapsed().as_secs_f64();
+            if prefetch && k + 1 < plan.steps {
+                let joint_batch = &joint_batch;
+                pending = Some(scope.spawn(move || joint_batch(k + 1)));
             }
-            let line: Vec<String> = scalars.iter().map(|(_, v)| format!("{v:.6}")).collect();
-            if k == 0 {
-                let head: Vec<&str> = scalars.iter().map(|(n, _)| *n).collect();
-                writeln!(metrics, "step,{}", head.join(","))?;
+            let frozen = plan.att_frozen_at(k);
+            let mut opts = plan.loss_options(pretrain + k);
+            opts.att_frozen = frozen;
+            let t = Instant::now();
+            let losses = model.losses(&tb, &opts)?;
+            let scalars = losses.scalars()?;
+            split.forward += t.elapsed().as_secs_f64();
+            if let Some((name, v)) = scalars.iter().find(|(_, v)| !v.is_finite()) {
+                bail!("step {k}: loss {name} is {v}; stopping (the last checkpoint is intact)");
             }
-            writeln!(metrics, "{k},{}", line.join(","))?;
+            let t = Instant::now();
+            let g_net = losses.net_grads(&net_vars)?;
+            let g_dis = losses.dis.backward()?;
+            split.backward += t.elapsed().as_secs_f64();
+            let t = Instant::now();
+            opt_net.step(&g_net)?;
+            opt_dis.step(&g_dis)?;
+            split.optimiser += t.elapsed().as_secs_f64();
+            split.steps += 1;
+            split.images += tb
+                .images
+                .iter()
+                .map(|(_, t)| t.dims()[0] as u64)
+                .sum::<u64>();
+            // The attention steps that follow joint step k; a checkpoint is
+            // only written after them, so a resume never starts inside them.
+            let due = if (k + 1).is_multiple_of(every) && !frozen {
+                interleave
+            } else {
+                0
+            };
+            for _ in 0..due {
+                let opt = opt_att
+                    .as_mut()
+                    .expect("an attention optimiser when interleaving");
+                attention_step(&mut state, opt, false)?;
+            }
+            state.step += 1;
+            if k % plan.log_every == 0 || state.step == plan.steps {
+                rec.set_time_sequence("step", k as i64);
+                for (name, v) in &scalars {
+                    rec.log(
+                        format!("loss/{name}"),
+                        &rerun::Scalars::single(f64::from(*v)),
+                    )?;
+                }
+                let line: Vec<String> = scalars.iter().map(|(_, v)| format!("{v:.6}")).collect();
+                if k == 0 {
+                    let head: Vec<&str> = scalars.iter().map(|(n, _)| *n).collect();
+                    writeln!(metrics, "step,{}", head.join(","))?;
+                }
+                writeln!(metrics, "{k},{}", line.join(","))?;
+            }
+            if k % plan.image_every == 0 {
+                log_pictures(&rec, &model, &tb, "step", k)?;
+            }
+            state.wall_seconds = wall_before + t0.elapsed().as_secs_f64();
+            if state.step % plan.checkpoint_every == 0 || state.step == plan.steps {
+                save(&state, &opt_net, &opt_dis, opt_att.as_ref(), None)?;
+            }
+            let net = scalars[0].1;
+            progress(
+                pretrain + state.step + interleaved(state.step),
+                total,
+                &format!("loss {net:.3}"),
+            );
         }
-        if k % plan.image_every == 0 {
-            log_pictures(&rec, &model, &tb, "step", k)?;
-        }
-        state.wall_seconds = wall_before + t0.elapsed().as_secs_f64();
-        if state.step % plan.checkpoint_every == 0 || state.step == plan.steps {
-            save(&state, &opt_net, &opt_dis, opt_att.as_ref(), None)?;
-        }
-        let net = scalars[0].1;
-        progress(
-            pretrain + state.step + interleaved(state.step),
-            total,
-            &format!("loss {net:.3}"),
-        );
+        Ok(())
+    })?;
+    if split.steps > 0 {
+        let line = split.line(joint_t0.elapsed().as_secs_f64(), prefetch);
+        tracing::info!("joint steps {first_step}..{}: {line}", state.step);
+        let path = out.join("timing.json");
+        fs::write(
+            &path,
+            serde_json::to_string_pretty(&split.json(joint_t0.elapsed().as_secs_f64(), prefetch))?
+                + "\n",
+        )
+        .with_context(|| format!("writing {}", path.display()))?;
     }
     if !state.motor_done && plan.motor_steps > 0 {
         // Fine-tune from the motor network the joint steps left: the stored
@@ -960,6 +1010,55 @@ struct MotorSeq {
     task: asor_proto::TaskSpec,
     z: Vec<Vec<f32>>,
     joints: Vec<[f32; 7]>,
+}
+
+/// Where the joint steps' time goes (wall seconds, summed over the steps):
+/// waiting for the batch (all of its sampling without prefetch; only what
+/// the step before did not hide with it), the losses, the backward passes,
+/// the optimisers' updates.
+#[derive(Debug, Default)]
+struct StepSplit {
+    steps: u64,
+    images: u64,
+    sampling: f64,
+    forward: f64,
+    backward: f64,
+    optimiser: f64,
+}
+
+impl StepSplit {
+    fn line(&self, wall: f64, prefetch: bool) -> String {
+        let n = self.steps.max(1) as f64;
+        format!(
+            "{:.1} images/s ({} steps, {:.3} s a step; per step: sampling{} {:.3} s, forward {:.3} s, backward {:.3} s, optimiser {:.3} s)",
+            self.images as f64 / wall.max(1e-9),
+            self.steps,
+            wall / n,
+            if prefetch { " wait" } else { "" },
+            self.sampling / n,
+            self.forward / n,
+            self.backward / n,
+            self.optimiser / n
+        )
+    }
+
+    fn json(&self, wall: f64, prefetch: bool) -> serde_json::Value {
+        let n = self.steps.max(1) as f64;
+        serde_json::json!({
+            "prefetch": prefetch,
+            "steps": self.steps,
+            "images": self.images,
+            "wall_s": wall,
+            "images_per_s": self.images as f64 / wall.max(1e-9),
+            "per_step_s": {
+                "total": wall / n,
+                "sampling_wait": self.sampling / n,
+                "forward": self.forward / n,
+                "backward": self.backward / n,
+                "optimiser": self.optimiser / n,
+            },
+        })
+    }
 }
 
 /// The authors' offline motor training (`train_lstm_reduction.py`): the

@@ -205,16 +205,15 @@ pub fn plan(
 }
 
 /// A fresh instance id for a child (`--instance`): 32 hex digits, the first
-/// not 0, from the standard library's per-process random hasher keys.
+/// not 0, drawn from `salt` (the launcher passes the time in ns), the
+/// process id and a per-process count, so no two starts share one.
 pub fn new_instance(salt: u128) -> String {
-    use std::hash::{BuildHasher, Hasher};
-    let mut out = String::with_capacity(32);
-    for k in 0..2u8 {
-        let mut h = std::collections::hash_map::RandomState::new().build_hasher();
-        h.write_u128(salt);
-        h.write_u8(k);
-        out.push_str(&format!("{:016x}", h.finish()));
-    }
+    use std::sync::atomic::{AtomicU64, Ordering};
+    static STARTS: AtomicU64 = AtomicU64::new(0);
+    let n = STARTS.fetch_add(1, Ordering::Relaxed);
+    let seed = (salt as u64) ^ ((salt >> 64) as u64) ^ (u64::from(std::process::id()) << 40);
+    let mut r = asor_world::Rng::derive(seed, n);
+    let mut out = format!("{:016x}{:016x}", r.next_u64(), r.next_u64());
     if out.starts_with('0') {
         out.replace_range(0..1, "1");
     }

@@ -110,6 +110,10 @@ fn replace_swaps_the_checkpoint_while_episodes_run() {
             assert!(tokio::time::Instant::now() < t, "the arm never moved");
             collect(&subs, &mut seen, tokio::time::Instant::now() + Duration::from_millis(200)).await;
         }
+        let before = {
+            let (router, certs_s) = (up.router.clone(), certs.to_str().unwrap().to_owned());
+            tokio::task::spawn_blocking(move || status(&router, &certs_s)).await.unwrap()
+        };
         let router = up.router.clone();
         let certs_s = certs.to_str().unwrap().to_owned();
         let replace = tokio::task::spawn_blocking(move || {
@@ -137,17 +141,13 @@ fn replace_swaps_the_checkpoint_while_episodes_run() {
         collect(&subs, &mut seen, tokio::time::Instant::now() + Duration::from_secs(8)).await;
         let router = up.router.clone();
         let certs_s = certs.to_str().unwrap().to_owned();
-        let status = tokio::task::spawn_blocking(move || {
-            run(
-                asor(&["status", "--connect", &router, "--tls-dir", &certs_s, "--seconds", "2"]),
-                Duration::from_secs(60),
-            )
-        })
-        .await
-        .unwrap();
+        let status = tokio::task::spawn_blocking(move || status(&router, &certs_s))
+            .await
+            .unwrap();
         let _ = node.close().await;
-        (seen, out, status)
+        (seen, out, (before, status))
     });
+    let (before, status_out) = status_out;
     let stdout = String::from_utf8_lossy(&replace_out.stdout).into_owned();
     assert!(
         replace_out.status.success(),
@@ -232,12 +232,47 @@ fn replace_swaps_the_checkpoint_while_episodes_run() {
         let rows = status.lines().filter(|l| l.starts_with(s)).count();
         assert_eq!(rows, 1, "the old {s} is still listed:\n{status}");
     }
+    // No other process restarted: the same pids before and after.
+    let before = String::from_utf8_lossy(&before.stdout).into_owned();
+    for s in ["sim", "camera", "augmentor", "arm"] {
+        assert_eq!(
+            pid_of(&before, s),
+            pid_of(&status, s),
+            "{s} restarted:\n{before}\n{status}"
+        );
+        assert!(pid_of(&status, s).is_some(), "{s} has no pid in:\n{status}");
+    }
     let arm = status.lines().find(|l| l.starts_with("arm")).unwrap();
     assert!(
         arm.contains("handovers=1") && arm.contains("dropped_second_motor=0"),
         "{arm}"
     );
     drop(up);
+}
+
+/// `asor status` of the test's pipeline.
+fn status(router: &str, certs: &str) -> std::process::Output {
+    run(
+        asor(&[
+            "status",
+            "--connect",
+            router,
+            "--tls-dir",
+            certs,
+            "--seconds",
+            "2",
+        ]),
+        Duration::from_secs(60),
+    )
+}
+
+/// The pid a status table gives service `s` (its one live row).
+fn pid_of(table: &str, s: &str) -> Option<String> {
+    table
+        .lines()
+        .find(|l| l.split_whitespace().next() == Some(s))?
+        .split_whitespace()
+        .find_map(|w| w.strip_prefix("pid=").map(str::to_owned))
 }
 
 /// A request that cannot be done is refused with the reason, and the

@@ -1152,15 +1152,10 @@ async fn replace_services(
         .members
         .iter()
         .position(|&i| kids[i].spec.name.as_str() == keys::MOTOR.name);
-    let arm = kids
-        .iter()
-        .position(|k| k.spec.name.as_str() == keys::ARM.name);
-    let handovers_before = last_extra(
-        ctx,
-        arm.map(|a| kids[a].instance.clone()),
-        bridge_handovers_key(),
-    )
-    .await;
+    let handovers_before = match motor {
+        Some(_) => last_extra(ctx, bridge_handovers_key()).await,
+        None => None,
+    };
 
     // Stop-first members go down now; the supervisor does not see their exits.
     for (k, &i) in plan.members.iter().enumerate() {
@@ -1353,7 +1348,7 @@ async fn replace_services(
             "the arm was handed to the new motor after {} ms",
             switched.as_millis()
         ));
-        let gap = wait_gap(ctx, arm.map(|a| kids[a].instance.clone()), handovers_before).await;
+        let gap = wait_gap(ctx, handovers_before).await;
         match gap {
             Some(ms) => lines.push(format!("swap gap at the arm: {ms} ms from the old motor's last command to the new one's first")),
             None => lines.push("swap gap at the arm: not measured (no command reached the arm from the new motor within 10 s, or no arm bridge reports)".into()),
@@ -1375,16 +1370,16 @@ fn bridge_handovers_key() -> &'static str {
 }
 
 /// The value of extra `key` in the next health report of the arm bridge
-/// instance `arm` (within 3 s).
-async fn last_extra(ctx: &mut ReplaceCtx<'_>, arm: Option<String>, key: &str) -> Option<u64> {
-    let arm = arm.and_then(|a| asor_proto::Origin::from_hex(&a))?;
+/// (within 3 s): this launcher's, or another host's (`asor replace` on the
+/// compute host of a two-host deployment).
+async fn last_extra(ctx: &mut ReplaceCtx<'_>, key: &str) -> Option<u64> {
     let deadline = tokio::time::Instant::now() + Duration::from_secs(3);
     loop {
-        let h = tokio::time::timeout_at(deadline, ctx.health.recv_from())
+        let h = tokio::time::timeout_at(deadline, ctx.health.recv())
             .await
             .ok()?;
-        if let Ok((h, Some(o))) = h
-            && o == arm
+        if let Ok(h) = h
+            && h.service == keys::ARM.name
         {
             return Some(
                 h.extra
@@ -1397,20 +1392,15 @@ async fn last_extra(ctx: &mut ReplaceCtx<'_>, arm: Option<String>, key: &str) ->
 }
 
 /// The arm bridge's gap for the hand-over after `before` hand-overs (within 10 s).
-async fn wait_gap(
-    ctx: &mut ReplaceCtx<'_>,
-    arm: Option<String>,
-    before: Option<u64>,
-) -> Option<u64> {
-    let arm = arm.and_then(|a| asor_proto::Origin::from_hex(&a))?;
+async fn wait_gap(ctx: &mut ReplaceCtx<'_>, before: Option<u64>) -> Option<u64> {
     let before = before.unwrap_or(0);
     let deadline = tokio::time::Instant::now() + Duration::from_secs(10);
     loop {
-        let h = tokio::time::timeout_at(deadline, ctx.health.recv_from())
+        let h = tokio::time::timeout_at(deadline, ctx.health.recv())
             .await
             .ok()?;
-        let Ok((h, Some(o))) = h else { continue };
-        if o != arm {
+        let Ok(h) = h else { continue };
+        if h.service != keys::ARM.name {
             continue;
         }
         let get = |k: &str| h.extra.iter().find(|(n, _)| n == k).map(|(_, v)| *v);

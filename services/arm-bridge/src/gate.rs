@@ -205,6 +205,8 @@ impl Gate {
                 }
                 self.retired.retain(|o| *o != h.to);
                 self.switch = Some((h.to, self.last_pass));
+                // Until the new motor's first command passes, no gap is known.
+                self.last_gap = None;
                 self.counters.handovers += 1;
                 self.tick(now);
             }

@@ -419,8 +419,9 @@ impl Stage for ArmBridge {
             &self.core.gate_counters(),
             self.core.source_hold(),
         );
-        if let Some(gap) = self.core.gate().last_handover_gap() {
-            stats.set_extra(HANDOVER_GAP_EXTRA, gap.as_millis() as u64);
+        match self.core.gate().last_handover_gap() {
+            Some(gap) => stats.set_extra(HANDOVER_GAP_EXTRA, gap.as_millis() as u64),
+            None => stats.remove_extra(HANDOVER_GAP_EXTRA),
         }
         report_confidence(
             stats,

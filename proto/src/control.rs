@@ -165,6 +165,11 @@ pub struct ReplaceReport {
     pub done: bool,
     /// Whether the request succeeded (meaningful with `done`).
     pub ok: bool,
+    /// Whether this launcher runs any of the named services. On several
+    /// hosts every launcher hears a request; one that runs none of its
+    /// services says so (`done`, not `ok`, not `here`) and another's answer
+    /// counts.
+    pub here: bool,
     /// What happened, for a person.
     pub text: String,
 }
@@ -180,6 +185,7 @@ impl Message for ReplaceReport {
         w.u64(self.request);
         w.bool(self.done);
         w.bool(self.ok);
+        w.bool(self.here);
         w.text(&self.text);
     }
 
@@ -189,6 +195,7 @@ impl Message for ReplaceReport {
             request: r.u64()?,
             done: r.bool("report done")?,
             ok: r.bool("report ok")?,
+            here: r.bool("report here")?,
             text: r.text()?.to_owned(),
         })
     }

@@ -44,6 +44,7 @@ fn replace_report() -> ReplaceReport {
         request: 99,
         done: true,
         ok: true,
+        here: true,
         text: "replaced vision, motor: gap 12 ms\n".repeat(20),
     }
 }

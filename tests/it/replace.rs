@@ -290,10 +290,16 @@ fn replace_refuses_a_bad_request_and_changes_nothing() {
         cmd.current_dir(repo());
         run(cmd, Duration::from_secs(150))
     };
-    // Wait for the pipeline (the launcher answers only once it runs).
+    // A service no launcher runs: the launcher says it runs none of it.
+    let o = ask(&["planner"]);
+    let text = String::from_utf8_lossy(&o.stdout).into_owned();
+    assert!(!o.status.success());
+    assert!(text.contains("runs none of planner"), "{text}");
+    // Wait for the pipeline (the launcher plans only once it runs); one
+    // of its services with one it does not run is refused with the reason.
     let t = std::time::Instant::now();
     let o = loop {
-        let o = ask(&["planner"]);
+        let o = ask(&["motor", "planner"]);
         let text = String::from_utf8_lossy(&o.stdout).into_owned();
         if !text.contains("still starting") || t.elapsed() > Duration::from_secs(120) {
             break o;

@@ -938,6 +938,17 @@ async fn supervise(
             }
             r = requests.recv() => {
                 let Ok(req) = r else { break Err(anyhow::anyhow!("replace-request subscriber closed")) };
+                let mine: Vec<&str> = kids.iter().map(|k| k.spec.name.as_str()).collect();
+                if !req.services.iter().any(|n| mine.contains(&n.as_str())) {
+                    let text = format!(
+                        "the launcher of profile {} runs none of {} (it runs {})",
+                        profile.name,
+                        req.services.join(", "),
+                        mine.join(", ")
+                    );
+                    bus.not_here(&req, &text).await;
+                    continue;
+                }
                 if !sv.started_up() {
                     bus.say(&req, true, false, "the pipeline is still starting; ask again once it runs").await;
                     continue;
@@ -1062,8 +1073,31 @@ impl ReplaceBus {
             request: req.request,
             done,
             ok,
+            here: true,
             text: text.to_owned(),
         };
+        self.send(m).await;
+    }
+
+    /// Tells the operator this launcher runs none of the named services
+    /// (another host's launcher may).
+    async fn not_here(&self, req: &asor_proto::ReplaceRequest, text: &str) {
+        tracing::info!(request = req.request, "replace: {text}");
+        let m = asor_proto::ReplaceReport {
+            header: Header {
+                capture_ns: unix_ns(),
+                ..Header::new(acl::LAUNCHER)
+            },
+            request: req.request,
+            done: true,
+            ok: false,
+            here: false,
+            text: text.to_owned(),
+        };
+        self.send(m).await;
+    }
+
+    async fn send(&self, m: asor_proto::ReplaceReport) {
         if let Err(e) = self.reports.put(&m).await {
             tracing::warn!(error = %e, "replace report not sent");
         }
@@ -1633,6 +1667,10 @@ pub fn status_cmd(a: StatusArgs) -> Result<()> {
     })
 }
 
+/// How long `asor replace` waits for another launcher's answer after one
+/// said it runs none of the services.
+const NOT_HERE_GRACE: Duration = Duration::from_secs(3);
+
 /// `asor replace`: asks the launcher and prints its reports until the last.
 pub fn replace_cmd(a: ReplaceArgs) -> Result<()> {
     runtime()?.block_on(async {
@@ -1661,11 +1699,26 @@ pub fn replace_cmd(a: ReplaceArgs) -> Result<()> {
             set: a.set.clone(),
         })
         .await?;
+        // Every launcher of the robot hears the request (one per host); the
+        // one that runs the services answers, the others say they do not.
+        let mut elsewhere: Vec<String> = Vec::new();
         let outcome = loop {
-            match tokio::time::timeout_at(deadline, reports.recv()).await {
+            let until = if elsewhere.is_empty() {
+                deadline
+            } else {
+                deadline.min(tokio::time::Instant::now() + NOT_HERE_GRACE)
+            };
+            match tokio::time::timeout_at(until, reports.recv()).await {
+                Err(_) if !elsewhere.is_empty() => {
+                    for t in &elsewhere {
+                        println!("{t}");
+                    }
+                    break Err(anyhow::anyhow!("no launcher of robot {robot} runs {}", a.services.join(", ")));
+                }
                 Err(_) => break Err(anyhow::anyhow!("no answer from the launcher within {:.0} s", a.wait)),
                 Ok(Err(e)) => break Err(e.into()),
                 Ok(Ok(r)) if r.request != request => {}
+                Ok(Ok(r)) if !r.here => elsewhere.push(r.text),
                 Ok(Ok(r)) => {
                     println!("{}", r.text);
                     if r.done {

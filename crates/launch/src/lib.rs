@@ -1065,6 +1065,24 @@ impl ReplaceBus {
         } else {
             tracing::info!(request = req.request, "replace: {text}");
         }
+        self.send(req, done, ok, true, text).await;
+    }
+
+    /// Tells the operator this launcher runs none of the named services
+    /// (another host's launcher may).
+    async fn not_here(&self, req: &asor_proto::ReplaceRequest, text: &str) {
+        tracing::info!(request = req.request, "replace: {text}");
+        self.send(req, true, false, false, text).await;
+    }
+
+    async fn send(
+        &self,
+        req: &asor_proto::ReplaceRequest,
+        done: bool,
+        ok: bool,
+        here: bool,
+        text: &str,
+    ) {
         let m = asor_proto::ReplaceReport {
             header: Header {
                 capture_ns: unix_ns(),
@@ -1073,31 +1091,9 @@ impl ReplaceBus {
             request: req.request,
             done,
             ok,
-            here: true,
+            here,
             text: text.to_owned(),
         };
-        self.send(m).await;
-    }
-
-    /// Tells the operator this launcher runs none of the named services
-    /// (another host's launcher may).
-    async fn not_here(&self, req: &asor_proto::ReplaceRequest, text: &str) {
-        tracing::info!(request = req.request, "replace: {text}");
-        let m = asor_proto::ReplaceReport {
-            header: Header {
-                capture_ns: unix_ns(),
-                ..Header::new(acl::LAUNCHER)
-            },
-            request: req.request,
-            done: true,
-            ok: false,
-            here: false,
-            text: text.to_owned(),
-        };
-        self.send(m).await;
-    }
-
-    async fn send(&self, m: asor_proto::ReplaceReport) {
         if let Err(e) = self.reports.put(&m).await {
             tracing::warn!(error = %e, "replace report not sent");
         }

@@ -32,11 +32,10 @@ impl Message for Attention {
     }
 
     fn decode_body(r: &mut Reader<'_>, header: Header) -> Result<Self, DecodeError> {
-        let map = r.tensor_view()?;
+        let map = r.tensor()?;
         if map.dtype != DType::F32 || map.shape.len() != 2 || map.shape[0] != map.shape[1] {
             return Err(DecodeError::BadShape("attention map must be F32 [a, a]"));
         }
-        let map = map.to_owned();
         let masked = read_image_tensor(r)?;
         Ok(Attention {
             header,

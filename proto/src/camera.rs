@@ -54,7 +54,7 @@ impl Message for Frame {
                 "RGB length is not width x height x 3",
             ));
         }
-        let rgb = r.take(len)?.to_vec();
+        let rgb = r.take_vec(len)?;
         Ok(Frame {
             header,
             width,

@@ -187,14 +187,48 @@ pub fn encode<M: Message>(m: &M) -> Vec<u8> {
 
 /// Decodes a message of type `M`, strictly (see the module docs).
 pub fn decode<M: Message>(bytes: &[u8]) -> Result<M, DecodeError> {
-    let (kind, header, mut r) = open(bytes)?;
+    decode_from(&mut Reader::new(bytes))
+}
+
+/// Decodes a message of type `M` that arrived in several pieces (a
+/// transport's reassembled fragments), in order, without first joining them
+/// into one buffer: large fields ([`Frame`](crate::Frame) pixels, owned
+/// tensors) are copied once, straight from the pieces into the message.
+/// The result is the one [`decode`] gives for the joined bytes, errors
+/// included: a field that can only be borrowed ([`Reader::take`],
+/// [`Reader::tensor_view`]) and spans two pieces makes it join them and
+/// decode again.
+pub fn decode_segments<M: Message>(segments: &[&[u8]]) -> Result<M, DecodeError> {
+    decode_segments_joined(segments).0
+}
+
+/// [`decode_segments`], and whether it had to join the pieces.
+pub(crate) fn decode_segments_joined<M: Message>(
+    segments: &[&[u8]],
+) -> (Result<M, DecodeError>, bool) {
+    match segments {
+        [] => (decode(&[]), false),
+        [one] => (decode(one), false),
+        _ => {
+            let mut r = Reader::segmented(segments);
+            let m = decode_from(&mut r);
+            if r.straddled {
+                return (decode(&segments.concat()), true);
+            }
+            (m, false)
+        }
+    }
+}
+
+fn decode_from<M: Message>(r: &mut Reader<'_>) -> Result<M, DecodeError> {
+    let (kind, header) = open(r)?;
     if kind != M::KIND {
         return Err(DecodeError::WrongKind {
             got: kind,
             want: M::KIND,
         });
     }
-    let m = M::decode_body(&mut r, header)?;
+    let m = M::decode_body(r, header)?;
     r.finish()?;
     Ok(m)
 }
@@ -202,25 +236,25 @@ pub fn decode<M: Message>(bytes: &[u8]) -> Result<M, DecodeError> {
 /// Reads only the envelope and header: enough to route, order or drop a
 /// message without decoding its body.
 pub fn peek(bytes: &[u8]) -> Result<(Kind, Header), DecodeError> {
-    let (kind, header, _) = open(bytes)?;
-    Ok((kind, header))
+    open(&mut Reader::new(bytes))
 }
 
-fn open(bytes: &[u8]) -> Result<(Kind, Header, Reader<'_>), DecodeError> {
-    if bytes.len() > MAX_MESSAGE {
+fn open(r: &mut Reader<'_>) -> Result<(Kind, Header), DecodeError> {
+    if r.remaining() > MAX_MESSAGE {
         return Err(DecodeError::TooLarge {
             what: "message",
-            got: bytes.len() as u64,
+            got: r.remaining() as u64,
             max: MAX_MESSAGE as u64,
         });
     }
-    let mut r = Reader::new(bytes);
     // A prefix of the magic is still "not ours": check what is there first.
-    let n = bytes.len().min(4);
-    if bytes[..n] != MAGIC[..n] {
+    let n = r.remaining().min(4);
+    let mut magic = [0; 4];
+    r.clone().copy_to(&mut magic[..n]);
+    if magic[..n] != MAGIC[..n] {
         return Err(DecodeError::BadMagic);
     }
-    r.take(4)?;
+    r.array::<4>()?;
     let version = r.u16()?;
     if version != PROTOCOL_VERSION {
         return Err(DecodeError::WrongVersion {
@@ -230,8 +264,8 @@ fn open(bytes: &[u8]) -> Result<(Kind, Header, Reader<'_>), DecodeError> {
     }
     let tag = r.u8()?;
     let kind = Kind::from_tag(tag).ok_or(DecodeError::UnknownKind(tag))?;
-    let header = Header::decode(&mut r, version)?;
-    Ok((kind, header, r))
+    let header = Header::decode(r, version)?;
+    Ok((kind, header))
 }
 
 /// Appends little-endian fields to a buffer.
@@ -330,22 +364,52 @@ impl Writer {
     }
 }
 
-/// Reads little-endian fields from a byte slice, checking every length.
+/// Reads little-endian fields from a byte slice, or from a message's pieces
+/// in order ([`decode_segments`]), checking every length.
 #[derive(Debug, Clone)]
 pub struct Reader<'a> {
-    buf: &'a [u8],
+    /// The unread part of the current piece.
+    cur: &'a [u8],
+    /// The pieces after it.
+    rest: &'a [&'a [u8]],
+    /// Bytes read so far.
     pos: usize,
+    /// Bytes not read yet, in every piece.
+    left: usize,
+    /// A borrowed field spanned two pieces: the caller joins them and
+    /// decodes again, so the error that ended this decode never escapes.
+    straddled: bool,
 }
 
 impl<'a> Reader<'a> {
     /// A reader at the start of `buf`.
     pub fn new(buf: &'a [u8]) -> Reader<'a> {
-        Reader { buf, pos: 0 }
+        Reader {
+            cur: buf,
+            rest: &[],
+            pos: 0,
+            left: buf.len(),
+            straddled: false,
+        }
+    }
+
+    fn segmented(segments: &'a [&'a [u8]]) -> Reader<'a> {
+        let (cur, rest): (&[u8], &[&[u8]]) = match segments.split_first() {
+            Some((c, r)) => (c, r),
+            None => (&[], &[]),
+        };
+        Reader {
+            cur,
+            rest,
+            pos: 0,
+            left: segments.iter().map(|s| s.len()).sum(),
+            straddled: false,
+        }
     }
 
     /// Bytes not read yet.
     pub fn remaining(&self) -> usize {
-        self.buf.len() - self.pos
+        self.left
     }
 
     /// Errors with [`DecodeError::Trailing`] unless every byte was read.
@@ -356,22 +420,89 @@ impl<'a> Reader<'a> {
         }
     }
 
-    /// The next `n` bytes, borrowed.
-    pub fn take(&mut self, n: usize) -> Result<&'a [u8], DecodeError> {
-        if n > self.remaining() {
+    fn check(&self, n: usize) -> Result<(), DecodeError> {
+        if n > self.left {
             return Err(DecodeError::Truncated {
                 at: self.pos,
-                need: n - self.remaining(),
+                need: n - self.left,
             });
         }
-        let s = &self.buf[self.pos..self.pos + n];
-        self.pos += n;
+        Ok(())
+    }
+
+    /// Moves past empty pieces, so `cur` is empty only at the end.
+    fn settle(&mut self) {
+        while self.cur.is_empty() {
+            match self.rest.split_first() {
+                Some((c, r)) => (self.cur, self.rest) = (c, r),
+                None => break,
+            }
+        }
+    }
+
+    fn advance(&mut self, k: usize) {
+        self.cur = &self.cur[k..];
+        self.pos += k;
+        self.left -= k;
+    }
+
+    /// Fills `out` from the next bytes, across pieces; `out` must not be
+    /// longer than what is left.
+    fn copy_to(&mut self, out: &mut [u8]) {
+        let mut done = 0;
+        while done < out.len() {
+            self.settle();
+            let k = (out.len() - done).min(self.cur.len());
+            out[done..done + k].copy_from_slice(&self.cur[..k]);
+            self.advance(k);
+            done += k;
+        }
+    }
+
+    /// The next `n` bytes, borrowed.
+    pub fn take(&mut self, n: usize) -> Result<&'a [u8], DecodeError> {
+        self.check(n)?;
+        self.settle();
+        if n > self.cur.len() {
+            // Only with pieces: `decode_segments` joins them and retries.
+            self.straddled = true;
+            return Err(DecodeError::Truncated {
+                at: self.pos,
+                need: 0,
+            });
+        }
+        let s = &self.cur[..n];
+        self.advance(n);
         Ok(s)
     }
 
+    /// The next `n` bytes, copied once into a new vector (across pieces).
+    pub fn take_vec(&mut self, n: usize) -> Result<Vec<u8>, DecodeError> {
+        self.check(n)?;
+        let mut v = Vec::with_capacity(n);
+        while v.len() < n {
+            self.settle();
+            let k = (n - v.len()).min(self.cur.len());
+            v.extend_from_slice(&self.cur[..k]);
+            self.advance(k);
+        }
+        Ok(v)
+    }
+
+    /// The next `n` bytes: borrowed when they lie in one piece, else copied.
+    fn take_cow(&mut self, n: usize) -> Result<std::borrow::Cow<'a, [u8]>, DecodeError> {
+        self.check(n)?;
+        self.settle();
+        if n <= self.cur.len() {
+            return self.take(n).map(std::borrow::Cow::Borrowed);
+        }
+        self.take_vec(n).map(std::borrow::Cow::Owned)
+    }
+
     fn array<const N: usize>(&mut self) -> Result<[u8; N], DecodeError> {
+        self.check(N)?;
         let mut a = [0; N];
-        a.copy_from_slice(self.take(N)?);
+        self.copy_to(&mut a);
         Ok(a)
     }
 
@@ -453,7 +584,7 @@ impl<'a> Reader<'a> {
                 max: MAX_VECTOR as u64,
             });
         }
-        let raw = self.take(n * 4)?;
+        let raw = self.take_cow(n * 4)?;
         let v: Vec<f32> = raw
             .chunks_exact(4)
             .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
@@ -465,8 +596,8 @@ impl<'a> Reader<'a> {
         }
     }
 
-    /// A tensor whose data borrows from the input: no copy.
-    pub fn tensor_view(&mut self) -> Result<TensorView<'a>, DecodeError> {
+    /// A tensor's dtype, shape and byte length, checked against the limits.
+    fn tensor_head(&mut self) -> Result<(DType, Vec<u32>, usize), DecodeError> {
         let tag = self.u8()?;
         let dtype = DType::from_tag(tag).ok_or(DecodeError::BadValue {
             what: "dtype",
@@ -505,14 +636,33 @@ impl<'a> Reader<'a> {
                 "tensor byte length does not match its shape",
             ));
         }
-        let data = self.take(len as usize)?;
-        if dtype == DType::F32
-            && !data
-                .chunks_exact(4)
-                .all(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]).is_finite())
-        {
-            return Err(DecodeError::NonFinite("tensor"));
-        }
+        Ok((dtype, shape, len as usize))
+    }
+
+    /// A tensor whose data borrows from the input: no copy.
+    pub fn tensor_view(&mut self) -> Result<TensorView<'a>, DecodeError> {
+        let (dtype, shape, len) = self.tensor_head()?;
+        let data = self.take(len)?;
+        check_finite(dtype, data)?;
         Ok(TensorView { dtype, shape, data })
     }
+
+    /// An owned tensor, its data copied once from the input (across pieces).
+    pub fn tensor(&mut self) -> Result<Tensor, DecodeError> {
+        let (dtype, shape, len) = self.tensor_head()?;
+        let data = self.take_vec(len)?;
+        check_finite(dtype, &data)?;
+        Ok(Tensor { dtype, shape, data })
+    }
+}
+
+fn check_finite(dtype: DType, data: &[u8]) -> Result<(), DecodeError> {
+    if dtype == DType::F32
+        && !data
+            .chunks_exact(4)
+            .all(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]).is_finite())
+    {
+        return Err(DecodeError::NonFinite("tensor"));
+    }
+    Ok(())
 }

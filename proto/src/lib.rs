@@ -38,7 +38,7 @@ mod tests;
 pub use arm::{ArmState, WatchdogState};
 pub use attention::Attention;
 pub use camera::Frame;
-pub use codec::{DecodeError, Kind, Message, decode, encode, peek};
+pub use codec::{DecodeError, Kind, Message, decode, decode_segments, encode, peek};
 pub use control::{Handover, HandoverStage, ReplaceReport, ReplaceRequest};
 pub use episode::{Episode, Outcome};
 pub use header::{Header, Origin, model_id};

@@ -859,3 +859,81 @@ fn a_command_carries_its_confidence_and_bad_confidence_is_refused() {
         Err(DecodeError::NonFinite(_))
     ));
 }
+
+/// Cuts `b` into pieces at random points, empty pieces included.
+fn pieces<'a>(rng: &mut Rng, b: &'a [u8]) -> Vec<&'a [u8]> {
+    let mut cuts: Vec<usize> = (0..rng.below(6)).map(|_| rng.below(b.len() + 1)).collect();
+    cuts.push(0);
+    cuts.push(b.len());
+    cuts.sort_unstable();
+    cuts.windows(2).map(|w| &b[w[0]..w[1]]).collect()
+}
+
+/// Decodes `b` as every kind of message, whole and in `parts`, and checks
+/// both give the same message or the same error.
+fn same_whole_and_in_pieces(b: &[u8], parts: &[&[u8]]) {
+    fn one<M: Message + std::fmt::Debug>(b: &[u8], parts: &[&[u8]]) {
+        let whole = format!("{:?}", decode::<M>(b));
+        let split = format!("{:?}", crate::decode_segments::<M>(parts));
+        assert_eq!(whole, split, "{:?} in {} pieces", M::KIND, parts.len());
+    }
+    one::<Frame>(b, parts);
+    one::<TaskMsg>(b, parts);
+    one::<Attention>(b, parts);
+    one::<Latent>(b, parts);
+    one::<Reconstruction>(b, parts);
+    one::<MotorCommand>(b, parts);
+    one::<ArmState>(b, parts);
+    one::<Health>(b, parts);
+    one::<Episode>(b, parts);
+    one::<crate::Handover>(b, parts);
+    one::<crate::ReplaceRequest>(b, parts);
+    one::<crate::ReplaceReport>(b, parts);
+}
+
+#[test]
+fn a_message_in_pieces_decodes_as_it_does_whole_errors_included() {
+    let mut rng = Rng(0x0913_5CE5);
+    let seeds: Vec<Vec<u8>> = samples().into_iter().map(|(_, b, _)| b).collect();
+    for i in 0..3_000 {
+        let mut b = seeds[i % seeds.len()].clone();
+        // Every third one damaged: a flipped byte, a cut or an extra byte.
+        if i % 3 == 0 {
+            let at = rng.below(b.len());
+            b[at] = rng.next() as u8;
+            match rng.below(3) {
+                0 => b.truncate(rng.below(b.len() + 1)),
+                1 => b.push(rng.next() as u8),
+                _ => {}
+            }
+        }
+        let parts = pieces(&mut rng, &b);
+        same_whole_and_in_pieces(&b, &parts);
+    }
+    // Every single cut point of one small message, one byte at a time.
+    let b = encode(&motor());
+    for at in 0..=b.len() {
+        same_whole_and_in_pieces(&b, &[&b[..at], &b[at..]]);
+    }
+    let bytes: Vec<&[u8]> = b.chunks(1).collect();
+    same_whole_and_in_pieces(&b, &bytes);
+}
+
+#[test]
+fn a_camera_frame_in_transport_fragments_is_copied_once_not_joined() {
+    let f = Frame {
+        header: header("camera", 7),
+        width: 640,
+        height: 480,
+        rgb: (0..640 * 480 * 3).map(|i| (i % 251) as u8).collect(),
+    };
+    let b = encode(&f);
+    // Zenoh's TCP batches are at most 64 KiB: a frame comes in ~15 pieces,
+    // and the cuts fall inside the pixels, at odd offsets too.
+    for size in [65_000, 65_535, 4_093] {
+        let parts: Vec<&[u8]> = b.chunks(size).collect();
+        let (back, joined) = crate::codec::decode_segments_joined::<Frame>(&parts);
+        assert_eq!(back.as_ref(), Ok(&f));
+        assert!(!joined, "pieces of {size} bytes were joined");
+    }
+}

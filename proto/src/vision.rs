@@ -91,7 +91,7 @@ impl Message for Reconstruction {
 
 /// Reads a rank-3 tensor with every side at most [`MAX_IMAGE_SIDE`].
 pub(crate) fn read_image_tensor(r: &mut Reader<'_>) -> Result<Tensor, DecodeError> {
-    let t = r.tensor_view()?;
+    let t = r.tensor()?;
     if t.shape.len() != 3 {
         return Err(DecodeError::BadShape("an image tensor has rank 3"));
     }
@@ -102,5 +102,5 @@ pub(crate) fn read_image_tensor(r: &mut Reader<'_>) -> Result<Tensor, DecodeErro
             max: MAX_IMAGE_SIDE.into(),
         });
     }
-    Ok(t.to_owned())
+    Ok(t)
 }

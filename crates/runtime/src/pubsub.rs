@@ -2,12 +2,13 @@
 
 use crate::{RuntimeError, Stats, zerr};
 use asor_proto::keys::Key;
-use asor_proto::{Message, Origin, decode, encode};
+use asor_proto::{Message, Origin, decode_segments, encode};
 use std::collections::VecDeque;
 use std::marker::PhantomData;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use tokio::sync::Notify;
+use zenoh::bytes::ZBytes;
 use zenoh::qos::{CongestionControl, Priority};
 
 /// How a publisher hands messages to the network.
@@ -113,15 +114,19 @@ impl<M: Message> Publisher<M> {
     }
 }
 
-fn decode_counted<M: Message>(stats: &Stats, key: &str, bytes: &[u8]) -> Option<M> {
-    match decode::<M>(bytes) {
+/// Decodes a payload straight from the pieces Zenoh reassembled it in (a
+/// large frame arrives as one piece per transport batch), so its pixels are
+/// copied once, into the message, and never first joined into one buffer.
+fn decode_counted<M: Message>(stats: &Stats, key: &str, payload: &ZBytes) -> Option<M> {
+    let pieces: Vec<&[u8]> = payload.slices().collect();
+    match decode_segments::<M>(&pieces) {
         Ok(m) => {
             Stats::add(&stats.received, 1);
             Some(m)
         }
         Err(e) => {
             Stats::add(&stats.dropped_malformed, 1);
-            tracing::warn!(key, error = %e, len = bytes.len(), "dropped a malformed message");
+            tracing::warn!(key, error = %e, len = payload.len(), "dropped a malformed message");
             None
         }
     }
@@ -176,8 +181,7 @@ impl<M: Message> Subscriber<M> {
                 .recv_async()
                 .await
                 .map_err(|_| RuntimeError::Closed)?;
-            let bytes = s.payload().to_bytes();
-            if let Some(m) = decode_counted(&self.stats, s.key_expr().as_str(), &bytes) {
+            if let Some(m) = decode_counted(&self.stats, s.key_expr().as_str(), s.payload()) {
                 let origin = s
                     .attachment()
                     .and_then(|a| Origin::from_bytes(&a.to_bytes()).ok());
@@ -190,7 +194,7 @@ impl<M: Message> Subscriber<M> {
 #[derive(Debug)]
 struct Slot {
     /// Unread payloads with their keys, oldest first, at most `capacity`.
-    unread: Mutex<VecDeque<(String, Vec<u8>)>>,
+    unread: Mutex<VecDeque<(String, ZBytes)>>,
     capacity: usize,
     notify: Notify,
 }
@@ -231,12 +235,13 @@ impl<M: Message> Latest<M> {
             notify: Notify::new(),
         });
         let (s, st) = (slot.clone(), stats.clone());
-        // The callback runs on Zenoh's thread: it only moves bytes into the
-        // slot and wakes the reader, never blocks and never calls Zenoh.
+        // The callback runs on Zenoh's thread: it only keeps the payload (a
+        // reference to Zenoh's buffers, not a copy) in the slot and wakes the
+        // reader, never blocks and never calls Zenoh.
         let inner = session
             .declare_subscriber(key.as_str().to_owned())
             .callback(move |sample| {
-                let bytes = sample.payload().to_bytes().into_owned();
+                let bytes = sample.payload().clone();
                 let key = sample.key_expr().as_str().to_owned();
                 let mut unread = s.unread.lock().unwrap_or_else(|p| p.into_inner());
                 if unread.len() >= s.capacity {

@@ -14,17 +14,29 @@ use std::str::FromStr;
 
 use asor_proto::{
     ArmState, Attention, Episode, Frame, Handover, Health, Latent, Message, MotorCommand, Origin,
-    Reconstruction, ReplaceReport, ReplaceRequest, TaskMsg, TaskSpec, TensorView, decode, encode,
-    peek,
+    Reconstruction, ReplaceReport, ReplaceRequest, TaskMsg, TaskSpec, TensorView, decode,
+    decode_segments, encode, peek,
 };
 
 /// A wire message as each of the twelve kinds, the envelope alone, a bare
-/// tensor and an origin: whatever decodes must encode to the same bytes.
+/// tensor and an origin: whatever decodes must encode to the same bytes, and
+/// the same bytes in pieces (as a transport reassembles them) must decode to
+/// the same message or error as whole.
 pub fn proto(data: &[u8]) {
     fn exact<M: Message + std::fmt::Debug>(data: &[u8]) {
-        if let Ok(m) = decode::<M>(data) {
-            assert_eq!(encode(&m), data, "{m:?} re-encodes to other bytes");
+        let whole = decode::<M>(data);
+        if let Ok(m) = &whole {
+            assert_eq!(encode(m), data, "{m:?} re-encodes to other bytes");
         }
+        // Pieces whose sizes the input itself picks (1..=16 bytes, cycling).
+        let step = 1 + usize::from(data.first().copied().unwrap_or(0) % 16);
+        let pieces: Vec<&[u8]> = data.chunks(step).collect();
+        assert_eq!(
+            format!("{:?}", decode_segments::<M>(&pieces)),
+            format!("{whole:?}"),
+            "{:?} decodes otherwise in pieces of {step} bytes",
+            M::KIND
+        );
     }
     let _ = peek(data);
     exact::<Frame>(data);

@@ -41,6 +41,7 @@ pub enum DataError {
         error: image::ImageError,
     },
     /// A Parquet file could not be written (or an Arrow array for it built).
+    #[cfg(feature = "lerobot")]
     #[error("cannot write Parquet {}: {error}", path.display())]
     Parquet {
         /// The Parquet file.

@@ -8,7 +8,7 @@
 //! * [`cutouts`]: the RGBA cut-out library; [`mod@paste`]: the authors' paste
 //!   augmentation.
 //! * [`import`]: importer for the authors' public layout.
-//! * [`lerobot`]: export of an episodic dataset in the LeRobot format.
+//! * `lerobot` (feature `lerobot`): export of an episodic dataset in the LeRobot format.
 //!
 //! Layout of an episodic dataset (kinds `demos`, `imported`):
 //!
@@ -28,6 +28,7 @@ pub mod error;
 mod fsio;
 pub mod import;
 pub mod layout;
+#[cfg(feature = "lerobot")]
 pub mod lerobot;
 pub mod manifest;
 pub mod paste;
@@ -43,6 +44,7 @@ pub use cutouts::{Cutout, CutoutLibrary, CutoutWriter};
 pub use episode::{EpisodeMeta, SceneObject};
 pub use error::{DataError, Result};
 pub use import::{ImportOptions, ImportReport, import_authors};
+#[cfg(feature = "lerobot")]
 pub use lerobot::{LeRobotOptions, LeRobotReport, export_lerobot};
 pub use manifest::{DatasetKind, Manifest, ManifestHeader};
 pub use paste::{PasteJitter, grid_cell_origin, paste, paste_in_cell};

@@ -118,8 +118,18 @@ impl<M: Message> Publisher<M> {
 /// large frame arrives as one piece per transport batch), so its pixels are
 /// copied once, into the message, and never first joined into one buffer.
 fn decode_counted<M: Message>(stats: &Stats, key: &str, payload: &ZBytes) -> Option<M> {
-    let pieces: Vec<&[u8]> = payload.slices().collect();
-    match decode_segments::<M>(&pieces) {
+    // A message under Zenoh's batch size arrives as one slice: decode it
+    // without collecting the pieces into a `Vec`.
+    let mut slices = payload.slices();
+    let first = slices.next().unwrap_or(&[]);
+    let decoded = match slices.next() {
+        None => decode_segments::<M>(&[first]),
+        Some(second) => {
+            let pieces: Vec<&[u8]> = [first, second].into_iter().chain(slices).collect();
+            decode_segments::<M>(&pieces)
+        }
+    };
+    match decoded {
         Ok(m) => {
             Stats::add(&stats.received, 1);
             Some(m)
@@ -402,5 +412,62 @@ impl RawSubscriber {
             .map_err(|_| RuntimeError::Closed)?;
         Stats::add(&self.stats.received, 1);
         Ok(s.payload().to_bytes().into_owned())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use asor_proto::{Frame, Header};
+    use std::sync::atomic::Ordering;
+
+    fn frame() -> Frame {
+        Frame {
+            header: Header::new("camera"),
+            width: 640,
+            height: 480,
+            rgb: (0..640 * 480 * 3).map(|i| (i % 251) as u8).collect(),
+        }
+    }
+
+    /// The bytes in pieces of `n` bytes, appended without copying, as Zenoh
+    /// hands over a message that spanned several batches.
+    fn in_pieces(bytes: &[u8], n: usize) -> ZBytes {
+        let mut w = ZBytes::writer();
+        for piece in bytes.chunks(n) {
+            w.append(ZBytes::from(piece.to_vec()));
+        }
+        w.finish()
+    }
+
+    #[test]
+    fn one_slice_and_many_pieces_decode_alike_and_count() {
+        let stats = Stats::default();
+        let f = frame();
+        let bytes = asor_proto::encode(&f);
+        let whole = ZBytes::from(bytes.clone());
+        assert_eq!(whole.slices().count(), 1);
+        let pieces = in_pieces(&bytes, 65_000);
+        assert!(pieces.slices().count() > 1);
+        assert_eq!(
+            decode_counted::<Frame>(&stats, "k", &whole),
+            Some(f.clone())
+        );
+        assert_eq!(decode_counted::<Frame>(&stats, "k", &pieces), Some(f));
+        assert_eq!(stats.received.load(Ordering::Relaxed), 2);
+
+        // Damaged, whole or in pieces: dropped and counted, never decoded.
+        let cut = &bytes[..bytes.len() - 7];
+        assert_eq!(
+            decode_counted::<Frame>(&stats, "k", &ZBytes::from(cut.to_vec())),
+            None
+        );
+        assert_eq!(
+            decode_counted::<Frame>(&stats, "k", &in_pieces(cut, 4_093)),
+            None
+        );
+        assert_eq!(decode_counted::<Frame>(&stats, "k", &ZBytes::new()), None);
+        assert_eq!(stats.dropped_malformed.load(Ordering::Relaxed), 3);
+        assert_eq!(stats.received.load(Ordering::Relaxed), 2);
     }
 }

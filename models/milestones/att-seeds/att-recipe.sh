@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # A variant of P7's attention pretraining (1 500 attention-only steps), as
 # `att-seed.sh` but on data directory DATA and with EXTRA train flags:
-# `att-recipe.sh NAME SEED DATA [EXTRA...]` trains /work/runs/NAME-s<SEED>, then
+# `att-recipe.sh NAME SEED DATA [EXTRA...]` trains /work/runs/NAME-s<SEED> (or
+# /work/runs/$RUN when RUN is set), then
 # runs `asor diagnose` on it (held-out seed 9001). docs/experiments.md,
 # "Eleventh session". Resumable: rerun it.
 set -euo pipefail
@@ -11,8 +12,9 @@ NAME=${1:?usage: att-recipe.sh NAME SEED DATA [EXTRA...]}
 SEED=${2:?usage: att-recipe.sh NAME SEED DATA [EXTRA...]}
 DATA=${3:?usage: att-recipe.sh NAME SEED DATA [EXTRA...]}
 shift 3
-R=/work/runs/$NAME-s$SEED
-log() { echo "$(date -u +%FT%TZ) $*" >> /work/runs/$NAME-s$SEED.log; }
+RUN=${RUN:-$NAME-s$SEED}
+R=/work/runs/$RUN
+log() { echo "$(date -u +%FT%TZ) $*" >> /work/runs/$RUN.log; }
 att() { python3 -c "import json;print(json.load(open('$R/checkpoint/trainer.json'))['att_step'])"; }
 if [ ! -f $R/checkpoint/trainer.json ]; then
   log "attention pretraining (1 500 steps), seed $SEED, data $DATA, extra: $*"
@@ -23,6 +25,6 @@ if [ ! -f $R/checkpoint/trainer.json ]; then
 fi
 if [ "$(att)" -lt 1500 ]; then log "resume"; $B train --resume --out $R; fi
 log "diagnose"
-$B diagnose --checkpoint $R --data /work/data/d1 --out /work/runs/diag-$NAME-s$SEED
-$B diagnose --checkpoint $R --data /work/data/d1 --out /work/runs/diag-$NAME-s$SEED-bs --batch-stats
+$B diagnose --checkpoint $R --data /work/data/d1 --out /work/runs/diag-$RUN
+$B diagnose --checkpoint $R --data /work/data/d1 --out /work/runs/diag-$RUN-bs --batch-stats
 log done

@@ -367,6 +367,11 @@ struct TrainArgs {
     /// changed at a --resume.
     #[arg(long)]
     att_freeze_at: Option<u64>,
+    /// A floor under each frame's open share of the attention mask, in
+    /// [0, 1) (0: none): a frame's shortfall below it costs 10× the L1's
+    /// slope, so the mask cannot shut.
+    #[arg(long, default_value_t = 0.0)]
+    att_area_floor: f64,
 }
 
 /// `asor eval`.
@@ -867,6 +872,10 @@ fn train_cmd(a: TrainArgs) -> Result<()> {
             p.att_rc_pairs = a.att_rc_pairs;
             p.att_rc_scale = a.att_rc_weight.unwrap_or(1.0);
             p.att_freeze_at = a.att_freeze_at;
+            if !(0.0..1.0).contains(&a.att_area_floor) {
+                bail!("--att-area-floor must lie in [0, 1)");
+            }
+            p.att_area_floor = a.att_area_floor;
             Some(p)
         }
         // A resume without --data keeps the run's settings; only the step

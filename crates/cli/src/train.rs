@@ -127,6 +127,10 @@ pub struct TrainPlan {
     /// it); may change at a resume.
     #[serde(default)]
     pub att_freeze_at: Option<u64>,
+    /// The floor under each frame's open share of the mask
+    /// ([`LossOptions::att_area_floor`]; 0: none).
+    #[serde(default)]
+    pub att_area_floor: f64,
 }
 
 fn one_u64() -> u64 {
@@ -162,6 +166,7 @@ impl TrainPlan {
             att_rc_pairs: self.att_rc_pairs,
             att_rc_scale: self.att_rc_scale,
             att_frozen: false,
+            att_area_floor: self.att_area_floor,
         }
     }
 
@@ -1282,5 +1287,6 @@ pub fn default_plan(method: Method, preset: &str, data: &Path) -> Result<TrainPl
         att_rc_pairs: false,
         att_rc_scale: 1.0,
         att_freeze_at: None,
+        att_area_floor: 0.0,
     })
 }

@@ -194,6 +194,10 @@ pub mod weights {
     pub const ATT_SIMILARITY: f64 = 10.0;
     /// L1 norm of the attention maps, ×2.
     pub const ATT_L1: f64 = 2.0;
+    /// The open-area floor ([`super::LossOptions::att_area_floor`]): each
+    /// frame's shortfall below the floor, ×20 (ten times the L1's slope, so
+    /// a frame below the floor is pushed open, one above it shut).
+    pub const ATT_FLOOR: f64 = 20.0;
     /// Attention shape/colour classification, ×1.
     pub const ATT_CLASS: f64 = 1.0;
     /// `L_rec`, ×200.
@@ -253,6 +257,12 @@ pub struct LossOptions {
     /// out; the encoder, generator and motor network train on its masks.
     #[serde(default)]
     pub att_frozen: bool,
+    /// A floor under each frame's open share of the mask (0: none): the
+    /// shortfall `max(0, floor − mean(mask))` of every frame costs
+    /// [`weights::ATT_FLOOR`] on top of the L1, so the mask cannot shut on
+    /// a frame (the L1 and similarity terms are both least at a shut mask).
+    #[serde(default)]
+    pub att_area_floor: f64,
 }
 
 impl Default for LossOptions {
@@ -270,6 +280,7 @@ impl Default for LossOptions {
             att_rc_pairs: false,
             att_rc_scale: 1.0,
             att_frozen: false,
+            att_area_floor: 0.0,
         }
     }
 }
@@ -568,7 +579,15 @@ impl AsorModel {
             terms.push(("rec_att", rec_att));
         } else if let (Some(att), Some(masked)) = (&v.attention, &v.masked) {
             let att = &self.classified(att, &x_all, masked, opts, Mode::Train)?;
-            let mut at = attention_terms(cfg, att, masked, &kinds, n, &shape_all, &colour_all)?;
+            let mut at = attention_terms(
+                cfg,
+                att,
+                masked,
+                &kinds,
+                n,
+                (&shape_all, &colour_all),
+                opts.att_area_floor,
+            )?;
             if opts.att_negatives || opts.att_clutter_negatives {
                 at.add_negatives(self.negatives(b, &x_all, &kinds, n, opts)?)?;
             }
@@ -653,8 +672,8 @@ impl AsorModel {
             &masked,
             &kinds,
             n,
-            &rep(&b.shape)?,
-            &rep(&b.colour)?,
+            (&rep(&b.shape)?, &rep(&b.colour)?),
+            opts.att_area_floor,
         )?;
         let mut at = at;
         if opts.att_negatives || opts.att_clutter_negatives {
@@ -837,6 +856,9 @@ impl AsorModel {
 /// The attention network's terms of one batch (unweighted).
 struct AttentionTerms {
     l1: Tensor,
+    /// The mean shortfall of the frames' open share below the area floor,
+    /// when there is one.
+    floor: Option<Tensor>,
     cls: Tensor,
     /// Frames `cls` averages.
     frames: usize,
@@ -859,10 +881,13 @@ impl AttentionTerms {
         Ok(())
     }
 
-    /// `cls + mask_terms · (2 · l1_scale · l1 + 10 · (sim + rc_scale · rc_pairs))`.
+    /// `cls + mask_terms · (2 · l1_scale · l1 + 20 · floor + 10 · (sim + rc_scale · rc_pairs))`.
     fn weighted(&self, opts: &LossOptions) -> Result<Tensor> {
         let mut t = ((&self.l1 * (weights::ATT_L1 * opts.att_l1_scale * opts.mask_terms))?
             + (&self.cls * weights::ATT_CLASS)?)?;
+        if let Some(floor) = &self.floor {
+            t = (t + (floor * (weights::ATT_FLOOR * opts.mask_terms))?)?;
+        }
         if let Some(sim) = &self.sim {
             t = (t + (sim * (weights::ATT_SIMILARITY * opts.mask_terms))?)?;
         }
@@ -880,6 +905,9 @@ impl AttentionTerms {
             terms.push(("att_rc_pairs", rc.clone()));
         }
         terms.push(("att_l1", self.l1.clone()));
+        if let Some(floor) = &self.floor {
+            terms.push(("att_floor", floor.clone()));
+        }
         terms.push(("att_class", self.cls.clone()));
         if let Some(neg) = &self.neg {
             terms.push(("att_negatives", neg.clone()));
@@ -887,21 +915,28 @@ impl AttentionTerms {
     }
 }
 
-/// L1 of the masks, shape + colour classification, and the similarity of
-/// the masked clean and cluttered frames (O_D / O_DA, O_EA / O_EAC), over
-/// `kinds.len()` streams of `n` images each.
+/// L1 of the masks, the shortfall below the area floor (`floor` > 0),
+/// shape + colour classification against `(shape, colour)` labels, and
+/// the similarity of the masked clean and cluttered frames (O_D / O_DA,
+/// O_EA / O_EAC), over `kinds.len()` streams of `n` images each.
 fn attention_terms(
     cfg: &ModelConfig,
     att: &AttentionOut,
     masked: &Tensor,
     kinds: &[Stream],
     n: usize,
-    shape_all: &Tensor,
-    colour_all: &Tensor,
+    (shape_all, colour_all): (&Tensor, &Tensor),
+    floor: f64,
 ) -> Result<AttentionTerms> {
     let ns = kinds.len();
     let a2 = cfg.att_side() * cfg.att_side();
     let l1 = (att.mask.sum_all()? / (ns * n * a2) as f64)?;
+    let floor = if floor > 0.0 {
+        // floor − open share, clipped at 0, per frame; then the mean.
+        Some(att.mask.mean(1)?.affine(-1.0, floor)?.relu()?.mean_all()?)
+    } else {
+        None
+    };
     let cls = ((cross_entropy(&att.shape_logits, shape_all)?
         + cross_entropy(&att.colour_logits, colour_all)?)?
         / 2.0)?;
@@ -920,6 +955,7 @@ fn attention_terms(
     };
     Ok(AttentionTerms {
         l1,
+        floor,
         cls,
         frames: ns * n,
         neg: None,

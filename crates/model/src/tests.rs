@@ -589,6 +589,7 @@ fn the_attention_losses_are_the_joint_losses_attention_terms_and_train_only_it()
         att_rc_pairs: false,
         att_rc_scale: 1.0,
         att_frozen: false,
+        att_area_floor: 0.0,
     };
     let joint = model.losses(&b, &o).unwrap().scalars().unwrap();
     let alone = model.attention_losses(&b, &o).unwrap().unwrap();
@@ -632,6 +633,76 @@ fn the_attention_losses_are_the_joint_losses_attention_terms_and_train_only_it()
             .attention_losses(&batch(&cfg, 2, 12), &o)
             .unwrap()
             .is_none()
+    );
+}
+
+#[test]
+fn the_area_floor_costs_each_frames_shortfall_and_pushes_a_shut_mask_open() {
+    let dev = Device::Cpu;
+    let cfg = ModelConfig::tiny(Method::AsorEa);
+    let (vm, model) = checkpoint::trainable(&cfg, None, &dev).unwrap();
+    seed_weights(&vm, 13);
+    let b = batch(&cfg, 2, 14);
+    let with = |floor: f64, mask_terms: f64| LossOptions {
+        mask_terms,
+        mask_grad: MaskGrad::StraightThrough,
+        att_area_floor: floor,
+        ..LossOptions::default()
+    };
+    let get = |s: &[(&str, f32)], k: &str| s.iter().find(|(n, _)| *n == k).map(|x| x.1 as f64);
+    let none = model
+        .attention_losses(&b, &with(0.0, 1.0))
+        .unwrap()
+        .unwrap();
+    let none_s = none.scalars().unwrap();
+    assert_eq!(get(&none_s, "att_floor"), None, "no floor, no term");
+    // A floor above every frame's open share: the shortfall is the floor
+    // less the mean open share (the L1), for every frame alike.
+    let l1 = get(&none_s, "att_l1").unwrap();
+    assert!(l1 < 0.9, "the tiny mask is open on {l1}");
+    for mask_terms in [1.0, 0.25] {
+        let high = model
+            .attention_losses(&b, &with(0.999, mask_terms))
+            .unwrap()
+            .unwrap();
+        let s = high.scalars().unwrap();
+        let floor = get(&s, "att_floor").unwrap();
+        // Jensen: the mean shortfall is at least the shortfall of the mean.
+        assert!(floor >= 0.999 - l1 - 1e-5, "{floor} vs {}", 0.999 - l1);
+        let off = model
+            .attention_losses(&b, &with(0.0, mask_terms))
+            .unwrap()
+            .unwrap()
+            .scalars()
+            .unwrap();
+        let got = get(&s, "total/net").unwrap() - get(&off, "total/net").unwrap();
+        let want = mask_terms * weights::ATT_FLOOR * floor;
+        assert!((got - want).abs() <= 1e-4 * want, "{got} vs {want}");
+    }
+    // A floor of zero-ish costs nothing and changes nothing.
+    let tiny = model
+        .attention_losses(&b, &with(1e-9, 1.0))
+        .unwrap()
+        .unwrap();
+    let t = tiny.scalars().unwrap();
+    assert!(get(&t, "att_floor").unwrap() <= 1e-9);
+    // The floor's own gradient opens the mask: it lowers the loss by
+    // raising every cell's logit, so its gradient on the logits' bias is
+    // negative (the other terms' gradients are the same with and without).
+    let bias = trainable_vars(&vm, false)
+        .into_iter()
+        .find(|(n, _)| n.starts_with(ATT_PREFIX) && n.ends_with("fc_mix0.bias"))
+        .expect("the mask logits' bias")
+        .1;
+    let g = |o: &LossOptions| {
+        let l = model.attention_losses(&b, o).unwrap().unwrap();
+        grad_of(&l.net.backward().unwrap(), &bias).unwrap()[0]
+    };
+    let (g_floor, g_none) = (g(&with(0.999, 1.0)), g(&with(0.0, 1.0)));
+    assert!(
+        g_floor - g_none < 0.0,
+        "the floor's gradient on the bias: {}",
+        g_floor - g_none
     );
 }
 

@@ -186,6 +186,40 @@ fn a_resumed_run_equals_an_uninterrupted_one() {
     assert!(a == b, "optimizer state differs after resume");
 }
 
+/// A run started without the cut's split backward, as every run before
+/// 2026-12-22 was (their `trainer.json` has no `cut_split`), keeps that
+/// backward at a resume, even from a command line without
+/// `--no-cut-split`: resumed, it equals the same run uninterrupted.
+#[test]
+fn a_run_from_before_the_split_backward_resumes_with_its_own() {
+    let root = scratch("learn-unsplit");
+    let mut unsplit = SCHEDULE.to_vec();
+    unsplit.push("--no-cut-split");
+    let straight = root.join("straight");
+    ok(&train("asor-ea", &straight, "4", "0", &unsplit), "straight");
+    let parted = root.join("parted");
+    ok(&train("asor-ea", &parted, "2", "0", &unsplit), "first half");
+    // Make its plan an old one: no `cut_split` at all.
+    let tj = parted.join("checkpoint/trainer.json");
+    let mut t: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&tj).unwrap()).unwrap();
+    let plan = t["plan"].as_object_mut().unwrap();
+    assert_eq!(
+        plan.remove("cut_split"),
+        Some(serde_json::Value::Bool(false))
+    );
+    std::fs::write(&tj, serde_json::to_string(&t).unwrap()).unwrap();
+    let mut resume = SCHEDULE.to_vec();
+    resume.push("--resume");
+    ok(&train("asor-ea", &parted, "4", "0", &resume), "resume");
+    let a = std::fs::read(straight.join("checkpoint/model.safetensors")).unwrap();
+    let b = std::fs::read(parted.join("checkpoint/model.safetensors")).unwrap();
+    assert!(a == b, "weights differ after resuming an unsplit run");
+    let t: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&tj).unwrap()).unwrap();
+    assert_eq!(t["plan"]["cut_split"], serde_json::Value::Bool(false));
+}
+
 #[test]
 fn attention_steps_train_only_the_attention_and_resume_exactly() {
     let root = scratch("learn-att-pretrain");

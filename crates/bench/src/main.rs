@@ -12,7 +12,7 @@
 //! so on a shared machine all three see the same background load.
 //!
 //! Usage: `asor-kernels-bench [--runs N] [--stock-runs N] [--threads N]
-//! [--nets vae,vae64,ea,na] [--ea-per-stream N] [--no-torch]`
+//! [--nets vae,vae64,ea,ea-unsplit,na] [--ea-per-stream N] [--no-torch]`
 
 mod fixtures;
 mod layers;
@@ -391,6 +391,9 @@ fn bench_vae(width: usize, a: &Args) -> Result<Row> {
 /// `--net na`) builds.
 fn bench_real(name: &str, a: &Args) -> Result<Row> {
     let method = real::method(name).expect("a real step's name");
+    let split = name != "ea-unsplit";
+    // The PyTorch twin's cut stops at the encoder either way.
+    let twin = if split { name } else { "ea" };
     let (w, dz, seq) = (32, 64, 4);
     let seqs = (a.ea_per_stream / seq).max(1);
     let step = real::RealStep::new(method, w, dz, seqs)?;
@@ -406,18 +409,19 @@ fn bench_real(name: &str, a: &Args) -> Result<Row> {
         let mut opt_dis = Opt::new(dis_vars.clone(), 1e-5, ours)?;
         let (step, net_vars) = (&step, &net_vars);
         Ok(Box::new(move || {
-            let l = step.losses()?;
+            let l = step.losses(split)?;
             opt_net.step(&l.net_grads(net_vars)?)?;
             opt_dis.step(&l.dis.backward()?)
         }))
     };
     let per = (seqs * seq).to_string();
-    let torch_args = ["--net", name, "--per-stream", per.as_str()];
+    let torch_args = ["--net", twin, "--per-stream", per.as_str()];
     compare(
         a,
         format!(
-            "{} {}x{}",
+            "{}{} {}x{}",
             step.cfg.method,
+            if split { "" } else { " (unsplit cut)" },
             seqs * seq,
             asor_model::streams_for(&step.cfg).len()
         ),
@@ -520,7 +524,7 @@ fn main() -> std::process::ExitCode {
             let width = match n.as_str() {
                 "vae" => 32,
                 "vae64" => 64,
-                "ea" | "na" => 0,
+                "ea" | "ea-unsplit" | "na" => 0,
                 _ => continue,
             };
             if let Err(e) = layers::run(width, a.runs) {
@@ -556,9 +560,9 @@ fn main() -> std::process::ExitCode {
         let r = match n.as_str() {
             "vae" => bench_vae(32, &a),
             "vae64" => bench_vae(64, &a),
-            "ea" | "na" => bench_real(n, &a),
+            "ea" | "ea-unsplit" | "na" => bench_real(n, &a),
             other => {
-                eprintln!("unknown net {other} (vae, vae64, ea, na)");
+                eprintln!("unknown net {other} (vae, vae64, ea, ea-unsplit, na)");
                 return std::process::ExitCode::from(2);
             }
         };

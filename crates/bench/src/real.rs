@@ -65,11 +65,14 @@ impl RealStep {
 
     /// The losses of one step: the shipped ASOR-EA recipe's gradient
     /// (straight-through mask, masked-frame term cut from the attention),
-    /// every term at full weight.
-    pub fn losses(&self) -> Result<asor_model::Losses> {
+    /// every term at full weight; `split`: the cut's split backward
+    /// ([`LossOptions::cut_split`], as `asor train` runs it since
+    /// 2026-12-22), else the cut term through every network.
+    pub fn losses(&self, split: bool) -> Result<asor_model::Losses> {
         let opts = LossOptions {
             mask_grad: MaskGrad::StraightThrough,
             cut_rec_att: true,
+            cut_split: split,
             ..LossOptions::default()
         };
         self.model.losses(&self.batch, &opts)
@@ -131,10 +134,11 @@ fn batch(cfg: &ModelConfig, seqs: usize, dev: &Device) -> Result<TrainBatch> {
     })
 }
 
-/// `Method::AsorEa` or `Method::NoAttention` by the benchmark's row name.
+/// `Method::AsorEa` or `Method::NoAttention` by the benchmark's row name
+/// (`ea-unsplit`: ASOR-EA without the cut's split backward).
 pub fn method(name: &str) -> Option<Method> {
     match name {
-        "ea" => Some(Method::AsorEa),
+        "ea" | "ea-unsplit" => Some(Method::AsorEa),
         "na" => Some(Method::NoAttention),
         _ => None,
     }
@@ -151,7 +155,7 @@ mod tests {
     fn the_real_step_trains_the_models_own_networks() {
         for name in ["ea", "na"] {
             let step = RealStep::new(method(name).unwrap(), 4, 8, 1).unwrap();
-            let l = step.losses().unwrap();
+            let l = step.losses(true).unwrap();
             let v: f32 = l.net.to_scalar().unwrap();
             assert!(v.is_finite(), "{name}: loss {v}");
             let (net, dis) = step.vars();

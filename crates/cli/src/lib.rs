@@ -300,6 +300,12 @@ struct TrainArgs {
     /// gradient (the authors' unchain_backward).
     #[arg(long)]
     cut_rec_att: bool,
+    /// With --cut-rec-att: backpropagate the cut term through every network
+    /// and drop its attention share, as runs started before 2026-12-22 did
+    /// (the same gradients up to rounding, one attention backward more a
+    /// step), so that such a run's recipe reproduces bit for bit.
+    #[arg(long)]
+    no_cut_split: bool,
     /// Sequences per motor fine-tuning batch.
     #[arg(long, default_value_t = 16)]
     motor_batch: usize,
@@ -853,6 +859,7 @@ fn train_cmd(a: TrainArgs) -> Result<()> {
                 other => bail!("--mask-grad {other:?}: expected exact or straight-through"),
             };
             p.cut_rec_att = a.cut_rec_att;
+            p.cut_split = !a.no_cut_split;
             p.motor_batch = a.motor_batch.max(1);
             p.motor_copies = a.motor_copies.unwrap_or(2);
             p.motor_target_noise = a.motor_target_noise;

@@ -131,6 +131,10 @@ pub struct TrainPlan {
     /// ([`LossOptions::att_area_floor`]; 0: none).
     #[serde(default)]
     pub att_area_floor: f64,
+    /// The cut's split backward ([`LossOptions::cut_split`]); runs started
+    /// before it have none (and keep none at a resume).
+    #[serde(default)]
+    pub cut_split: bool,
 }
 
 fn one_u64() -> u64 {
@@ -160,6 +164,7 @@ impl TrainPlan {
             att_l1_scale: self.att_l1_scale,
             mask_grad: self.mask_grad,
             cut_rec_att: self.cut_rec_att,
+            cut_split: self.cut_split,
             att_negatives: self.att_negatives,
             att_clutter_negatives: self.att_clutter_negatives,
             att_classify_masked: self.att_classify_masked,
@@ -517,6 +522,9 @@ pub fn train(
             same.att_rc_pairs = st.plan.att_rc_pairs;
             same.att_rc_scale = st.plan.att_rc_scale;
             same.att_freeze_at = st.plan.att_freeze_at;
+            // A run keeps the backward it started with (runs from before
+            // the split have none), whatever this command line says.
+            same.cut_split = st.plan.cut_split;
             // The attention-only steps may grow while no joint step has run.
             if st.step == 0 && p.att_pretrain >= st.att_step {
                 same.att_pretrain = st.plan.att_pretrain;
@@ -1288,5 +1296,6 @@ pub fn default_plan(method: Method, preset: &str, data: &Path) -> Result<TrainPl
         att_rc_scale: 1.0,
         att_freeze_at: None,
         att_area_floor: 0.0,
+        cut_split: true,
     })
 }

@@ -129,21 +129,60 @@ pub struct Losses {
     /// generator but not the attention network (the authors'
     /// `unchain_backward`); [`Losses::net_grads`] backpropagates it apart.
     pub rec_att_cut: Option<Tensor>,
+    /// How [`Losses::net_grads`] splits the backward pass when the cut
+    /// holds: `net`'s value is the same, but its graph reaches the
+    /// attention network only through the split's own terms.
+    split: Option<CutSplit>,
     /// The discriminator's loss `L_D`.
     pub dis: Tensor,
     /// Named terms (unweighted), for logging.
     pub terms: Vec<(&'static str, Tensor)>,
 }
 
+/// The cut's backward in three passes, so that no pass walks the attention
+/// network for a gradient it then drops: the encoder reads `leaf`, a copy
+/// of the masked frames with no graph behind it.
+struct CutSplit {
+    /// Every term of `net` the encoder's input reaches (all but the
+    /// attention's own): its backward stops at `leaf`.
+    through: Tensor,
+    /// The attention's own terms (classification, L1, floor, similarity).
+    att_own: Tensor,
+    /// The encoder's input.
+    leaf: Var,
+    /// The masked frames, with the attention's graph behind them.
+    masked: Tensor,
+}
+
 impl Losses {
     /// The gradients of everything the networks but D minimise, for
     /// `vars` (name, variable): `net`, plus `rec_att_cut` for every variable
     /// outside the attention network (names under `att.`).
+    ///
+    /// With the split (the cut in [`AsorModel::losses`]) that is three
+    /// passes: the terms behind the encoder, down to its input; the cut
+    /// term, down to the same input (the generator and the encoder only);
+    /// and the attention network once, from its own terms and the first
+    /// pass's gradient at the encoder's input. The gradients are those of
+    /// one pass over `net` and one over the cut term without the attention.
     pub fn net_grads(&self, vars: &[(String, Var)]) -> Result<GradStore> {
-        let mut grads = self.net.backward()?;
+        let first = self.split.as_ref().map_or(&self.net, |s| &s.through);
+        let mut grads = first.backward()?;
         let Some(cut) = &self.rec_att_cut else {
             return Ok(grads);
         };
+        if let Some(split) = &self.split {
+            let att_loss = match grads.remove(split.leaf.as_tensor()) {
+                Some(g) => (&split.att_own + (&split.masked * g.detach())?.sum_all()?)?,
+                None => split.att_own.clone(),
+            };
+            let att = att_loss.backward()?;
+            for (name, var) in vars {
+                if let (true, Some(g)) = (name.starts_with(ATT_PREFIX), att.get(var.as_tensor())) {
+                    grads.insert(var.as_tensor(), g.clone());
+                }
+            }
+        }
         let extra = cut.backward()?;
         for (name, var) in vars {
             if name.starts_with(ATT_PREFIX) {
@@ -226,6 +265,14 @@ pub struct LossOptions {
     /// Keep the masked-frame reconstruction term out of the attention
     /// network's gradient, as the authors' `unchain_backward` does.
     pub cut_rec_att: bool,
+    /// With the cut: split the backward so that no pass walks the
+    /// attention network for the cut term's gradient only to drop it
+    /// ([`Losses::net_grads`]; the same gradients up to rounding). Off, the
+    /// cut term is backpropagated through every network and its attention
+    /// share dropped, as before 2026-12-22: a run keeps the backward it
+    /// started with, so that it resumes bit for bit.
+    #[serde(default)]
+    pub cut_split: bool,
     /// Also classify the clean frames (O_D, O_EA) under a task that names an
     /// absent object, as class 0 ("not here"): without it, a fixed
     /// background lets the attention network open a cell chosen by the task
@@ -274,6 +321,7 @@ impl Default for LossOptions {
             att_l1_scale: 1.0,
             mask_grad: MaskGrad::Exact,
             cut_rec_att: false,
+            cut_split: true,
             att_negatives: false,
             att_clutter_negatives: false,
             att_classify_masked: false,
@@ -424,21 +472,51 @@ impl AsorModel {
         grad: MaskGrad,
         frozen: bool,
     ) -> Result<Vision> {
+        Ok(self
+            .vision_parts(x, task13, noise, mode, grad, frozen, false)?
+            .0)
+    }
+
+    /// [`AsorModel::vision_with`]; with `leaf` (and explicit attention, not
+    /// frozen) the encoder reads a copy of the masked frames with no graph
+    /// behind it, returned beside the vision ([`CutSplit::leaf`]).
+    #[allow(clippy::too_many_arguments)]
+    fn vision_parts(
+        &self,
+        x: &Tensor,
+        task13: &Tensor,
+        noise: &Tensor,
+        mode: Mode,
+        grad: MaskGrad,
+        frozen: bool,
+        leaf: bool,
+    ) -> Result<(Vision, Option<Var>)> {
         let att_mode = if frozen { Mode::Eval } else { mode };
         let (attention, masked) = match self.attend_with(x, task13, att_mode, grad)? {
             Some((a, m)) if frozen => (Some(a), Some(m.detach())),
             Some((a, m)) => (Some(a), Some(m)),
             None => (None, None),
         };
-        let input = masked.as_ref().unwrap_or(x);
+        let leaf = match &masked {
+            Some(m) if leaf && !frozen => Some(Var::from_tensor(&m.detach())?),
+            _ => None,
+        };
+        let input = leaf
+            .as_ref()
+            .map(Var::as_tensor)
+            .or(masked.as_ref())
+            .unwrap_or(x);
         let encoded = self.encode(input, task13, noise, mode)?;
         let generated = self.generator.fwd(&encoded.z, mode)?;
-        Ok(Vision {
-            attention,
-            masked,
-            encoded,
-            generated,
-        })
+        Ok((
+            Vision {
+                attention,
+                masked,
+                encoded,
+                generated,
+            },
+            leaf,
+        ))
     }
 
     /// The motor loss over sequences: `z` `[seqs · T, dz]` (element order as
@@ -479,13 +557,14 @@ impl AsorModel {
         let x_all = Tensor::cat(&b.images.iter().map(|(_, t)| t).collect::<Vec<_>>(), 0)?;
         let rep = |t: &Tensor| Tensor::cat(&vec![t; ns], 0);
         let task13 = rep(&b.task13)?;
-        let v = self.vision_with(
+        let (v, leaf) = self.vision_parts(
             &x_all,
             &task13,
             &b.noise,
             Mode::Train,
             opts.mask_grad,
             opts.att_frozen,
+            opts.cut_rec_att && opts.cut_split,
         )?;
         let part = |t: &Tensor, i: usize| t.narrow(0, i * n, n);
         let rec = v.generated.narrow(1, 0, 3)?;
@@ -566,6 +645,7 @@ impl AsorModel {
         terms.push(("motor", motor));
 
         let mut rec_att_cut = None;
+        let mut split = None;
         if let (true, Some(masked)) = (opts.att_frozen, &v.masked) {
             // Frozen attention: only the masked-frame reconstruction, which
             // trains the encoder and the generator.
@@ -599,9 +679,17 @@ impl AsorModel {
             }
             let rec_att = mean_of(&ra)?;
             let weighted = (&rec_att * weights::REC_ATT)?;
-            net = (net + at.weighted(opts)?)?;
+            let att_own = at.weighted(opts)?;
+            let through = net;
+            net = (&through + &att_own)?;
             if opts.cut_rec_att {
                 rec_att_cut = Some(weighted);
+                split = leaf.map(|leaf| CutSplit {
+                    through,
+                    att_own,
+                    leaf,
+                    masked: masked.clone(),
+                });
             } else {
                 net = (net + weighted)?;
             }
@@ -642,6 +730,7 @@ impl AsorModel {
         Ok(Losses {
             net,
             rec_att_cut,
+            split,
             dis: dis_loss,
             terms,
         })
@@ -686,6 +775,7 @@ impl AsorModel {
         Ok(Some(Losses {
             net,
             rec_att_cut: None,
+            split: None,
             dis: Tensor::zeros((), DType::F32, &self.device)?,
             terms,
         }))

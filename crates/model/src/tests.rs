@@ -335,10 +335,30 @@ fn cutting_the_masked_frame_term_keeps_it_out_of_the_attention_gradient_only() {
     let vars = trainable_vars(&vm, false);
     let whole = model.losses(&b, &st).unwrap();
     let g_whole = whole.net.backward().unwrap();
+    // The same losses without the masked-frame term: its weighted value
+    // taken off again, so its gradient is exactly zero everywhere.
+    let rec_att = &whole.terms.iter().find(|(k, _)| *k == "rec_att").unwrap().1;
+    let g_without = (&whole.net - (rec_att * weights::REC_ATT).unwrap())
+        .unwrap()
+        .backward()
+        .unwrap();
     let parted = model.losses(&b, &cut).unwrap();
     assert!(parted.rec_att_cut.is_some());
     let g_cut = parted.net_grads(&vars).unwrap();
-    let g_without = parted.net.backward().unwrap();
+    let (v_whole, v_cut) = (
+        whole.net.to_scalar::<f32>().unwrap(),
+        parted.net.to_scalar::<f32>().unwrap()
+            + parted
+                .rec_att_cut
+                .as_ref()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap(),
+    );
+    assert!(
+        (v_whole - v_cut).abs() <= 1e-5 * v_whole.abs(),
+        "{v_whole} vs {v_cut}"
+    );
     let mut att_differs = false;
     // One tolerance for the whole network: a bias in front of a batch norm
     // has a true gradient of zero and a computed one of rounding noise.
@@ -358,10 +378,12 @@ fn cutting_the_masked_frame_term_keeps_it_out_of_the_attention_gradient_only() {
                 "{name}: not the cut gradient"
             );
             att_differs |= !same(&w.unwrap(), &wo);
-        } else if name.starts_with("enc.") || name.starts_with("gen.") {
+        } else {
             // Everything else gets the whole sum.
-            let (c, w) = (c.unwrap(), w.unwrap());
-            assert!(same(&c, &w), "{name}: gradient changed");
+            assert_eq!(c.is_some(), w.is_some(), "{name}");
+            if let (Some(c), Some(w)) = (c, w) {
+                assert!(same(&c, &w), "{name}: gradient changed");
+            }
         }
     }
     assert!(
@@ -583,6 +605,7 @@ fn the_attention_losses_are_the_joint_losses_attention_terms_and_train_only_it()
         att_l1_scale: 1.0,
         mask_grad: MaskGrad::StraightThrough,
         cut_rec_att: true,
+        cut_split: true,
         att_negatives: false,
         att_clutter_negatives: false,
         att_classify_masked: false,

@@ -19,7 +19,7 @@ att() { python3 -c "import json;print(json.load(open('$R/checkpoint/trainer.json
 if [ ! -f $R/checkpoint/trainer.json ]; then
   log "attention pretraining (1 500 steps), seed $SEED, data $DATA, extra: $*"
   $B train --method asor-ea --data "$DATA" --steps 0 --motor-steps 0 --seqs 2 --seed $SEED \
-    --checkpoint-every 100 --att-warmup 200 --att-ramp 300 --mask-grad straight-through --cut-rec-att \
+    --checkpoint-every 100 --att-warmup 200 --att-ramp 300 --mask-grad straight-through --cut-rec-att --no-cut-split \
     --motor-batch 100 --motor-copies 8 --motor-target-noise 0.05 --att-pretrain 1500 --att-seqs 4 \
     --att-negatives --att-clutter-negatives --att-classify-local --out $R --att-local-sum "$@"
 fi

@@ -378,6 +378,11 @@ struct TrainArgs {
     /// slope, so the mask cannot shut.
     #[arg(long, default_value_t = 0.0)]
     att_area_floor: f64,
+    /// A ceiling over each frame's open share of the attention mask, in
+    /// (0, 1] and above --att-area-floor: a frame's excess above it costs
+    /// 10× the L1's slope, so the mask cannot open on most of a frame.
+    #[arg(long)]
+    att_area_ceiling: Option<f64>,
 }
 
 /// `asor eval`.
@@ -883,6 +888,12 @@ fn train_cmd(a: TrainArgs) -> Result<()> {
                 bail!("--att-area-floor must lie in [0, 1)");
             }
             p.att_area_floor = a.att_area_floor;
+            if let Some(c) = a.att_area_ceiling
+                && !(c > a.att_area_floor && c <= 1.0)
+            {
+                bail!("--att-area-ceiling must lie in (--att-area-floor, 1]");
+            }
+            p.att_area_ceiling = a.att_area_ceiling;
             Some(p)
         }
         // A resume without --data keeps the run's settings; only the step

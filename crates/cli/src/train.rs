@@ -131,6 +131,10 @@ pub struct TrainPlan {
     /// ([`LossOptions::att_area_floor`]; 0: none).
     #[serde(default)]
     pub att_area_floor: f64,
+    /// The ceiling over each frame's open share of the mask
+    /// ([`LossOptions::att_area_ceiling`]; `None`: none).
+    #[serde(default)]
+    pub att_area_ceiling: Option<f64>,
     /// The cut's split backward ([`LossOptions::cut_split`]); runs started
     /// before it have none (and keep none at a resume).
     #[serde(default)]
@@ -172,6 +176,7 @@ impl TrainPlan {
             att_rc_scale: self.att_rc_scale,
             att_frozen: false,
             att_area_floor: self.att_area_floor,
+            att_area_ceiling: self.att_area_ceiling,
         }
     }
 
@@ -1296,6 +1301,7 @@ pub fn default_plan(method: Method, preset: &str, data: &Path) -> Result<TrainPl
         att_rc_scale: 1.0,
         att_freeze_at: None,
         att_area_floor: 0.0,
+        att_area_ceiling: None,
         cut_split: true,
     })
 }

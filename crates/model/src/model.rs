@@ -235,7 +235,9 @@ pub mod weights {
     pub const ATT_L1: f64 = 2.0;
     /// The open-area floor ([`super::LossOptions::att_area_floor`]): each
     /// frame's shortfall below the floor, ×20 (ten times the L1's slope, so
-    /// a frame below the floor is pushed open, one above it shut).
+    /// a frame below the floor is pushed open, one above it shut). The
+    /// ceiling ([`super::LossOptions::att_area_ceiling`]) costs each
+    /// frame's excess above it the same.
     pub const ATT_FLOOR: f64 = 20.0;
     /// Attention shape/colour classification, ×1.
     pub const ATT_CLASS: f64 = 1.0;
@@ -310,6 +312,13 @@ pub struct LossOptions {
     /// a frame (the L1 and similarity terms are both least at a shut mask).
     #[serde(default)]
     pub att_area_floor: f64,
+    /// A ceiling over each frame's open share of the mask (`None`: none):
+    /// the excess `max(0, mean(mask) − ceiling)` of every frame costs
+    /// [`weights::ATT_FLOOR`] on top of the L1, so the mask cannot open on
+    /// most of a frame (the classification term alone would open it as
+    /// wide as helps it).
+    #[serde(default)]
+    pub att_area_ceiling: Option<f64>,
 }
 
 impl Default for LossOptions {
@@ -329,6 +338,7 @@ impl Default for LossOptions {
             att_rc_scale: 1.0,
             att_frozen: false,
             att_area_floor: 0.0,
+            att_area_ceiling: None,
         }
     }
 }
@@ -666,7 +676,7 @@ impl AsorModel {
                 &kinds,
                 n,
                 (&shape_all, &colour_all),
-                opts.att_area_floor,
+                (opts.att_area_floor, opts.att_area_ceiling),
             )?;
             if opts.att_negatives || opts.att_clutter_negatives {
                 at.add_negatives(self.negatives(b, &x_all, &kinds, n, opts)?)?;
@@ -762,7 +772,7 @@ impl AsorModel {
             &kinds,
             n,
             (&rep(&b.shape)?, &rep(&b.colour)?),
-            opts.att_area_floor,
+            (opts.att_area_floor, opts.att_area_ceiling),
         )?;
         let mut at = at;
         if opts.att_negatives || opts.att_clutter_negatives {
@@ -949,6 +959,9 @@ struct AttentionTerms {
     /// The mean shortfall of the frames' open share below the area floor,
     /// when there is one.
     floor: Option<Tensor>,
+    /// The mean excess of the frames' open share above the area ceiling,
+    /// when there is one.
+    ceiling: Option<Tensor>,
     cls: Tensor,
     /// Frames `cls` averages.
     frames: usize,
@@ -971,12 +984,12 @@ impl AttentionTerms {
         Ok(())
     }
 
-    /// `cls + mask_terms · (2 · l1_scale · l1 + 20 · floor + 10 · (sim + rc_scale · rc_pairs))`.
+    /// `cls + mask_terms · (2 · l1_scale · l1 + 20 · (floor + ceiling) + 10 · (sim + rc_scale · rc_pairs))`.
     fn weighted(&self, opts: &LossOptions) -> Result<Tensor> {
         let mut t = ((&self.l1 * (weights::ATT_L1 * opts.att_l1_scale * opts.mask_terms))?
             + (&self.cls * weights::ATT_CLASS)?)?;
-        if let Some(floor) = &self.floor {
-            t = (t + (floor * (weights::ATT_FLOOR * opts.mask_terms))?)?;
+        for band in [&self.floor, &self.ceiling].into_iter().flatten() {
+            t = (t + (band * (weights::ATT_FLOOR * opts.mask_terms))?)?;
         }
         if let Some(sim) = &self.sim {
             t = (t + (sim * (weights::ATT_SIMILARITY * opts.mask_terms))?)?;
@@ -998,6 +1011,9 @@ impl AttentionTerms {
         if let Some(floor) = &self.floor {
             terms.push(("att_floor", floor.clone()));
         }
+        if let Some(ceiling) = &self.ceiling {
+            terms.push(("att_ceiling", ceiling.clone()));
+        }
         terms.push(("att_class", self.cls.clone()));
         if let Some(neg) = &self.neg {
             terms.push(("att_negatives", neg.clone()));
@@ -1005,8 +1021,9 @@ impl AttentionTerms {
     }
 }
 
-/// L1 of the masks, the shortfall below the area floor (`floor` > 0),
-/// shape + colour classification against `(shape, colour)` labels, and
+/// L1 of the masks, the shortfall below the area floor (`floor` > 0) and
+/// the excess above the ceiling (when there is one), shape + colour
+/// classification against `(shape, colour)` labels, and
 /// the similarity of the masked clean and cluttered frames (O_D / O_DA,
 /// O_EA / O_EAC), over `kinds.len()` streams of `n` images each.
 fn attention_terms(
@@ -1016,16 +1033,22 @@ fn attention_terms(
     kinds: &[Stream],
     n: usize,
     (shape_all, colour_all): (&Tensor, &Tensor),
-    floor: f64,
+    (floor, ceiling): (f64, Option<f64>),
 ) -> Result<AttentionTerms> {
     let ns = kinds.len();
     let a2 = cfg.att_side() * cfg.att_side();
     let l1 = (att.mask.sum_all()? / (ns * n * a2) as f64)?;
+    let share = att.mask.mean(1)?;
     let floor = if floor > 0.0 {
         // floor − open share, clipped at 0, per frame; then the mean.
-        Some(att.mask.mean(1)?.affine(-1.0, floor)?.relu()?.mean_all()?)
+        Some(share.affine(-1.0, floor)?.relu()?.mean_all()?)
     } else {
         None
+    };
+    // open share − ceiling, clipped at 0, per frame; then the mean.
+    let ceiling = match ceiling {
+        Some(c) => Some(share.affine(1.0, -c)?.relu()?.mean_all()?),
+        None => None,
     };
     let cls = ((cross_entropy(&att.shape_logits, shape_all)?
         + cross_entropy(&att.colour_logits, colour_all)?)?
@@ -1046,6 +1069,7 @@ fn attention_terms(
     Ok(AttentionTerms {
         l1,
         floor,
+        ceiling,
         cls,
         frames: ns * n,
         neg: None,

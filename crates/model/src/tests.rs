@@ -613,6 +613,7 @@ fn the_attention_losses_are_the_joint_losses_attention_terms_and_train_only_it()
         att_rc_scale: 1.0,
         att_frozen: false,
         att_area_floor: 0.0,
+        att_area_ceiling: None,
     };
     let joint = model.losses(&b, &o).unwrap().scalars().unwrap();
     let alone = model.attention_losses(&b, &o).unwrap().unwrap();
@@ -726,6 +727,78 @@ fn the_area_floor_costs_each_frames_shortfall_and_pushes_a_shut_mask_open() {
         g_floor - g_none < 0.0,
         "the floor's gradient on the bias: {}",
         g_floor - g_none
+    );
+}
+
+#[test]
+fn the_area_ceiling_costs_each_frames_excess_and_pushes_a_wide_mask_shut() {
+    let dev = Device::Cpu;
+    let cfg = ModelConfig::tiny(Method::AsorEa);
+    let (vm, model) = checkpoint::trainable(&cfg, None, &dev).unwrap();
+    seed_weights(&vm, 13);
+    let b = batch(&cfg, 2, 14);
+    let with = |ceiling: Option<f64>, mask_terms: f64| LossOptions {
+        mask_terms,
+        mask_grad: MaskGrad::StraightThrough,
+        att_area_ceiling: ceiling,
+        ..LossOptions::default()
+    };
+    let get = |s: &[(&str, f32)], k: &str| s.iter().find(|(n, _)| *n == k).map(|x| x.1 as f64);
+    let none = model
+        .attention_losses(&b, &with(None, 1.0))
+        .unwrap()
+        .unwrap();
+    let none_s = none.scalars().unwrap();
+    assert_eq!(get(&none_s, "att_ceiling"), None, "no ceiling, no term");
+    let l1 = get(&none_s, "att_l1").unwrap();
+    assert!(l1 > 0.01, "the tiny mask is open on only {l1}");
+    // A ceiling below every frame's open share: the excess is the mean
+    // open share (the L1) less the ceiling.
+    let low = 1e-4;
+    for mask_terms in [1.0, 0.25] {
+        let s = model
+            .attention_losses(&b, &with(Some(low), mask_terms))
+            .unwrap()
+            .unwrap()
+            .scalars()
+            .unwrap();
+        let excess = get(&s, "att_ceiling").unwrap();
+        // Jensen: the mean excess is at least the excess of the mean.
+        assert!(excess >= l1 - low - 1e-5, "{excess} vs {}", l1 - low);
+        assert!(excess <= l1, "{excess} vs {l1}");
+        let off = model
+            .attention_losses(&b, &with(None, mask_terms))
+            .unwrap()
+            .unwrap()
+            .scalars()
+            .unwrap();
+        let got = get(&s, "total/net").unwrap() - get(&off, "total/net").unwrap();
+        let want = mask_terms * weights::ATT_FLOOR * excess;
+        assert!((got - want).abs() <= 1e-4 * want, "{got} vs {want}");
+    }
+    // A ceiling of the whole frame costs nothing.
+    let all = model
+        .attention_losses(&b, &with(Some(1.0), 1.0))
+        .unwrap()
+        .unwrap();
+    assert_eq!(get(&all.scalars().unwrap(), "att_ceiling"), Some(0.0));
+    // The ceiling's own gradient shuts the mask: it lowers the loss by
+    // lowering every cell's logit, so its gradient on the logits' bias is
+    // positive (the other terms' gradients are the same with and without).
+    let bias = trainable_vars(&vm, false)
+        .into_iter()
+        .find(|(n, _)| n.starts_with(ATT_PREFIX) && n.ends_with("fc_mix0.bias"))
+        .expect("the mask logits' bias")
+        .1;
+    let g = |o: &LossOptions| {
+        let l = model.attention_losses(&b, o).unwrap().unwrap();
+        grad_of(&l.net.backward().unwrap(), &bias).unwrap()[0]
+    };
+    let (g_ceiling, g_none) = (g(&with(Some(low), 1.0)), g(&with(None, 1.0)));
+    assert!(
+        g_ceiling - g_none > 0.0,
+        "the ceiling's gradient on the bias: {}",
+        g_ceiling - g_none
     );
 }
 

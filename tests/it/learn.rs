@@ -220,6 +220,60 @@ fn a_run_from_before_the_split_backward_resumes_with_its_own() {
     assert_eq!(t["plan"]["cut_split"], serde_json::Value::Bool(false));
 }
 
+/// An area ceiling may be set when a finished attention pretraining is
+/// resumed for more attention steps (`att-more.sh`): the plan keeps it,
+/// a plain resume after that keeps it too, the metrics rows after it
+/// follow a header of their own, and a ceiling at or below the run's
+/// floor is refused.
+#[test]
+fn an_area_ceiling_set_at_a_resume_is_kept_and_heads_its_rows() {
+    let root = scratch("learn-ceiling");
+    let mut sched = SCHEDULE.to_vec();
+    sched.extend_from_slice(&["--att-seqs", "2", "--att-area-floor", "0.03"]);
+    sched.extend_from_slice(&["--att-pretrain", "2"]);
+    let out = root.join("run");
+    ok(&train("asor-ea", &out, "0", "0", &sched), "pretraining");
+    let out_s = out.to_str().unwrap();
+    let resume = |extra: &[&str]| {
+        let mut args = vec!["train", "--resume", "--out", out_s];
+        args.extend_from_slice(extra);
+        run(asor(&args), T)
+    };
+    let low = resume(&["--att-pretrain", "4", "--att-area-ceiling", "0.02"]);
+    assert!(!low.status.success(), "a ceiling under the floor was taken");
+    ok(
+        &resume(&["--att-pretrain", "4", "--att-area-ceiling", "0.15"]),
+        "more steps with a ceiling",
+    );
+    ok(&resume(&["--att-pretrain", "5"]), "a plain resume");
+    let tj = out.join("checkpoint/trainer.json");
+    let t: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&tj).unwrap()).unwrap();
+    assert_eq!(t["att_step"], serde_json::json!(5));
+    assert_eq!(t["plan"]["att_area_ceiling"], serde_json::json!(0.15));
+    assert_eq!(t["plan"]["att_area_floor"], serde_json::json!(0.03));
+    let metrics = std::fs::read_to_string(out.join("metrics-att.csv")).unwrap();
+    let lines: Vec<&str> = metrics.lines().collect();
+    let heads: Vec<usize> = (0..lines.len())
+        .filter(|&i| lines[i].starts_with("att_step,"))
+        .collect();
+    assert_eq!(heads.len(), 2, "{metrics}");
+    assert!(!lines[heads[0]].contains("att_ceiling"), "{metrics}");
+    assert!(lines[heads[1]].contains(",att_ceiling,"), "{metrics}");
+    let width = |l: &str| l.split(',').count();
+    for (i, l) in lines.iter().enumerate() {
+        let head = heads.iter().rev().find(|&&h| h <= i).unwrap();
+        assert_eq!(width(l), width(lines[*head]), "row {i}: {l}");
+    }
+    let steps: Vec<&str> = lines
+        .iter()
+        .filter(|l| !l.starts_with("att_step,"))
+        .map(|l| l.split(',').next().unwrap())
+        .collect();
+    // Rows every 10 steps and at each invocation's last step.
+    assert_eq!(steps, ["0", "1", "3", "4"], "{metrics}");
+}
+
 #[test]
 fn attention_steps_train_only_the_attention_and_resume_exactly() {
     let root = scratch("learn-att-pretrain");

@@ -380,7 +380,8 @@ struct TrainArgs {
     att_area_floor: f64,
     /// A ceiling over each frame's open share of the attention mask, in
     /// (0, 1] and above --att-area-floor: a frame's excess above it costs
-    /// 10× the L1's slope, so the mask cannot open on most of a frame.
+    /// 10× the L1's slope, so the mask cannot open on most of a frame;
+    /// may be set or changed at a --resume.
     #[arg(long)]
     att_area_ceiling: Option<f64>,
 }
@@ -907,6 +908,7 @@ fn train_cmd(a: TrainArgs) -> Result<()> {
                 || a.att_rc_pairs
                 || a.att_rc_weight.is_some()
                 || a.att_freeze_at.is_some()
+                || a.att_area_ceiling.is_some()
                 || a.motor_copies.is_some()) =>
         {
             let mut p = train::stored_plan(&a.out)?;
@@ -919,6 +921,12 @@ fn train_cmd(a: TrainArgs) -> Result<()> {
             }
             if let Some(f) = a.att_freeze_at {
                 p.att_freeze_at = Some(f);
+            }
+            if let Some(c) = a.att_area_ceiling {
+                if !(c > p.att_area_floor && c <= 1.0) {
+                    bail!("--att-area-ceiling must lie in (the run's area floor, 1]");
+                }
+                p.att_area_ceiling = Some(c);
             }
             if let Some(k) = a.att_interleave {
                 p.att_interleave = k;

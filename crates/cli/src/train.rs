@@ -217,6 +217,19 @@ struct AttentionRun {
     seqs: usize,
     seed: u64,
     metrics: fs::File,
+    /// The header line the rows below it follow (the file's last one), so
+    /// a resume that changes the logged terms (an area ceiling set at a
+    /// `--resume`) writes a new one.
+    head: Option<String>,
+}
+
+/// The last header line (`att_step,…`) of a metrics file, if any.
+fn last_header(path: &Path) -> Option<String> {
+    let text = fs::read_to_string(path).ok()?;
+    text.lines()
+        .rev()
+        .find(|l| l.starts_with("att_step,"))
+        .map(str::to_owned)
 }
 
 /// A progress callback: (done, total, message).
@@ -527,6 +540,7 @@ pub fn train(
             same.att_rc_pairs = st.plan.att_rc_pairs;
             same.att_rc_scale = st.plan.att_rc_scale;
             same.att_freeze_at = st.plan.att_freeze_at;
+            same.att_area_ceiling = st.plan.att_area_ceiling;
             // A run keeps the backward it started with (runs from before
             // the split have none), whatever this command line says.
             same.cut_split = st.plan.cut_split;
@@ -571,6 +585,7 @@ pub fn train(
             st.plan.att_rc_pairs = p.att_rc_pairs;
             st.plan.att_rc_scale = p.att_rc_scale;
             st.plan.att_freeze_at = p.att_freeze_at;
+            st.plan.att_area_ceiling = p.att_area_ceiling;
         }
         st.command_lines.push(command_line.to_string());
         (st, Some(ck.clone()))
@@ -738,16 +753,19 @@ pub fn train(
             att_seed,
         )
         .context("setting up the attention batch sampler")?;
+        let path = out.join("metrics-att.csv");
+        let head = last_header(&path);
         let metrics = fs::OpenOptions::new()
             .create(true)
             .append(true)
-            .open(out.join("metrics-att.csv"))
+            .open(&path)
             .context("opening metrics-att.csv")?;
         Some(AttentionRun {
             sampler,
             seqs: att_seqs,
             seed: att_seed,
             metrics,
+            head,
         })
     } else {
         None
@@ -797,9 +815,11 @@ pub fn train(
                 )?;
             }
             let line: Vec<String> = scalars.iter().map(|(_, v)| format!("{v:.6}")).collect();
-            if k == 0 {
-                let head: Vec<&str> = scalars.iter().map(|(n, _)| *n).collect();
-                writeln!(run.metrics, "att_step,total,{}", head.join(","))?;
+            let names: Vec<&str> = scalars.iter().map(|(n, _)| *n).collect();
+            let head = format!("att_step,total,{}", names.join(","));
+            if run.head.as_deref() != Some(head.as_str()) {
+                writeln!(run.metrics, "{head}")?;
+                run.head = Some(head);
             }
             writeln!(run.metrics, "{k},{net:.6},{}", line.join(","))?;
         }

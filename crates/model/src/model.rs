@@ -468,28 +468,16 @@ impl AsorModel {
         noise: &Tensor,
         mode: Mode,
     ) -> Result<Vision> {
-        self.vision_with(x, task13, noise, mode, MaskGrad::Exact, false)
-    }
-
-    /// `frozen`: the attention runs as at run time (running statistics)
-    /// and its masked frames are detached, behind a frozen network.
-    fn vision_with(
-        &self,
-        x: &Tensor,
-        task13: &Tensor,
-        noise: &Tensor,
-        mode: Mode,
-        grad: MaskGrad,
-        frozen: bool,
-    ) -> Result<Vision> {
         Ok(self
-            .vision_parts(x, task13, noise, mode, grad, frozen, false)?
+            .vision_parts(x, task13, noise, mode, MaskGrad::Exact, false, false)?
             .0)
     }
 
-    /// [`AsorModel::vision_with`]; with `leaf` (and explicit attention, not
-    /// frozen) the encoder reads a copy of the masked frames with no graph
-    /// behind it, returned beside the vision ([`CutSplit::leaf`]).
+    /// `frozen`: the attention runs as at run time (running statistics)
+    /// and its masked frames are detached, behind a frozen network. With
+    /// `leaf` (and explicit attention, not frozen) the encoder reads a copy
+    /// of the masked frames with no graph behind it, returned beside the
+    /// vision ([`CutSplit::leaf`]).
     #[allow(clippy::too_many_arguments)]
     fn vision_parts(
         &self,

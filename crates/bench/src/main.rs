@@ -455,6 +455,12 @@ fn print_profile(steps: usize) {
 ///   the kernel and page-faults them in again on the next step (~10% of the
 ///   CPU time of a step).
 ///
+/// * `RAYON_NUM_THREADS` set to `--threads`: unset, candle-core 0.11 counts
+///   the physical cores by parsing `/proc/cpuinfo` for every matmul (not
+///   cached; ~100 reads a no-attention step), which `asor train` avoids
+///   the same way (`asor_cli::policy::cache_candle_thread_count`). The
+///   rayon pool is `--threads` either way.
+///
 /// It is read once at start-up, so the benchmark re-runs itself with it.
 ///
 /// `CANDLE_NUM_THREADS` is left to the caller. Unset, candle's element-wise
@@ -464,7 +470,7 @@ fn print_profile(steps: usize) {
 /// candle is mostly autograd's gradient sums, and those are faster split:
 /// in 8 paired runs (5 VAE, 3 EA) ours was 1–10 % faster per step with 2
 /// than with 1 in seven, and 1 % slower in one.)
-fn reexec_with_settings() -> Option<std::process::ExitCode> {
+fn reexec_with_settings(threads: usize) -> Option<std::process::ExitCode> {
     if std::env::var_os("ASOR_BENCH_CHILD").is_some() {
         return None;
     }
@@ -478,6 +484,9 @@ fn reexec_with_settings() -> Option<std::process::ExitCode> {
             "glibc.malloc.mmap_threshold=33554432:glibc.malloc.trim_threshold=2147483648:glibc.malloc.top_pad=67108864",
         );
     }
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        cmd.env("RAYON_NUM_THREADS", threads.to_string());
+    }
     let status = cmd.status().ok()?;
     Some(std::process::ExitCode::from(
         status.code().unwrap_or(1).clamp(0, 255) as u8,
@@ -485,9 +494,6 @@ fn reexec_with_settings() -> Option<std::process::ExitCode> {
 }
 
 fn main() -> std::process::ExitCode {
-    if let Some(code) = reexec_with_settings() {
-        return code;
-    }
     let a = match parse_args() {
         Ok(a) => a,
         Err(e) => {
@@ -495,6 +501,9 @@ fn main() -> std::process::ExitCode {
             return std::process::ExitCode::from(2);
         }
     };
+    if let Some(code) = reexec_with_settings(a.threads) {
+        return code;
+    }
     if let Err(e) = rayon::ThreadPoolBuilder::new()
         .num_threads(a.threads)
         .build_global()

@@ -122,6 +122,47 @@ pub fn candle_inline() -> Vec<&'static str> {
     set
 }
 
+/// Training's counterpart of [`candle_inline`]: keeps every pool at the
+/// size it would have had, and only takes the `/proc/cpuinfo` parse out of
+/// candle's matmuls. With `RAYON_NUM_THREADS` unset, candle-core 0.11 asks
+/// `num_cpus::get_physical` (it opens and parses `/proc/cpuinfo`, not
+/// cached) for every matmul's thread count: ~100 times a no-attention
+/// training step and ~200 times an ASOR-EA step (counted with `strace -e
+/// openat` on the benchmark), at ~0.1 ms a read on a 2-core machine.
+///
+/// Where `RAYON_NUM_THREADS` is unset, this sets it to candle's own answer
+/// (computed once), and builds rayon's global pool at the size rayon would
+/// have picked without the variable (`available_parallelism`), so
+/// asor-kernels' convolutions keep their thread count and candle's matmuls
+/// and element-wise pool keep theirs: nothing changes but the parse.
+/// Returns the value it set, or `None` where the caller had set the
+/// variable (then nothing is touched).
+///
+/// Must run before the process starts any other thread (first thing in
+/// `asor train`), as [`candle_inline`].
+pub fn cache_candle_thread_count() -> Option<usize> {
+    // (`RAYON_RS_NUM_CPUS`: rayon's deprecated spelling, which its pool
+    // would follow.)
+    if std::env::var_os("RAYON_NUM_THREADS").is_some()
+        || std::env::var_os("RAYON_RS_NUM_CPUS").is_some()
+    {
+        return None;
+    }
+    let candle = candle_core::utils::get_num_threads();
+    let rayon_default = std::thread::available_parallelism().map_or(1, |n| n.get());
+    // SAFETY: as in `candle_inline`: no other thread exists yet (`asor
+    // train` calls this on its main thread before it starts any).
+    #[allow(unsafe_code)]
+    unsafe {
+        std::env::set_var("RAYON_NUM_THREADS", candle.to_string());
+    }
+    // Already built (a library caller's pool): its size stands.
+    let _ = rayon::ThreadPoolBuilder::new()
+        .num_threads(rayon_default)
+        .build_global();
+    Some(candle)
+}
+
 /// Length of the task code the motor network reads (action, shape, colour).
 const TASK17: usize = 17;
 /// Length of the shape + colour code the attention network and encoder read.
@@ -760,6 +801,74 @@ mod tests {
         .unwrap();
         same_trials(&one.trials, &many.trials);
         eprintln!("{}", one.markdown());
+    }
+
+    /// Set by [`caching_candles_thread_count_keeps_every_pool`] for its
+    /// child: `unset` (the child checks the caching) or the value the
+    /// parent gave `RAYON_NUM_THREADS` (the child checks nothing changes).
+    const CACHE_CHILD: &str = "ASOR_CACHE_THREADS_CHILD";
+
+    #[test]
+    #[ignore = "the child process of caching_candles_thread_count_keeps_every_pool"]
+    fn cache_candle_thread_count_child() {
+        let Ok(mode) = std::env::var(CACHE_CHILD) else {
+            return;
+        };
+        let logical = std::thread::available_parallelism().unwrap().get();
+        if mode == "unset" {
+            assert!(std::env::var_os("RAYON_NUM_THREADS").is_none());
+            let candle = candle_core::utils::get_num_threads();
+            assert_eq!(cache_candle_thread_count(), Some(candle));
+            assert_eq!(
+                std::env::var("RAYON_NUM_THREADS").as_deref(),
+                Ok(candle.to_string().as_str())
+            );
+            assert_eq!(candle_core::utils::get_num_threads(), candle);
+            // The pool is the size rayon picks with the variable unset.
+            assert_eq!(rayon::current_num_threads(), logical);
+            // Set now: a second call touches nothing.
+            assert_eq!(cache_candle_thread_count(), None);
+        } else {
+            assert_eq!(cache_candle_thread_count(), None);
+            assert_eq!(
+                std::env::var("RAYON_NUM_THREADS").as_deref(),
+                Ok(mode.as_str())
+            );
+            assert_eq!(rayon::current_num_threads(), mode.parse::<usize>().unwrap());
+        }
+    }
+
+    /// `asor train`'s thread setup, in child processes of this test binary
+    /// (a test cannot set the environment): with `RAYON_NUM_THREADS` unset it
+    /// is set to candle's own count and rayon's pool keeps its default size;
+    /// with it set, nothing changes.
+    #[test]
+    fn caching_candles_thread_count_keeps_every_pool() {
+        for mode in ["unset", "3"] {
+            let mut child = std::process::Command::new(std::env::current_exe().unwrap());
+            child
+                .args([
+                    "--ignored",
+                    "--exact",
+                    "--test-threads=1",
+                    "policy::tests::cache_candle_thread_count_child",
+                ])
+                .env(CACHE_CHILD, mode)
+                .env_remove("RAYON_RS_NUM_CPUS");
+            if mode == "unset" {
+                child.env_remove("RAYON_NUM_THREADS");
+            } else {
+                child.env("RAYON_NUM_THREADS", mode);
+            }
+            let run = child.output().unwrap();
+            let out = String::from_utf8_lossy(&run.stdout);
+            assert!(
+                run.status.success() && out.contains("1 passed"),
+                "child ({mode}): {}\n{out}{}",
+                run.status,
+                String::from_utf8_lossy(&run.stderr)
+            );
+        }
     }
 
     /// Where [`asor_eval_path_child`] writes its trials (set by the parent test).

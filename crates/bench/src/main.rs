@@ -455,21 +455,21 @@ fn print_profile(steps: usize) {
 ///   the kernel and page-faults them in again on the next step (~10% of the
 ///   CPU time of a step).
 ///
-/// * `RAYON_NUM_THREADS` set to `--threads`: unset, candle-core 0.11 counts
-///   the physical cores by parsing `/proc/cpuinfo` for every matmul (not
-///   cached; ~100 reads a no-attention step), which `asor train` avoids
-///   the same way (`asor_cli::policy::cache_candle_thread_count`). The
-///   rayon pool is `--threads` either way.
+/// * `RAYON_NUM_THREADS` set to `--threads` and `CANDLE_NUM_THREADS` to 1,
+///   as `asor train` sets them (`asor_cli::policy::train_threads`): unset,
+///   candle-core 0.11 counts the physical cores by parsing `/proc/cpuinfo`
+///   for every matmul (not cached; ~100 reads a no-attention step), and
+///   runs element-wise ops on a pool that spins between ops on the cores
+///   rayon's workers need. The rayon pool is `--threads` either way.
 ///
 /// It is read once at start-up, so the benchmark re-runs itself with it.
 ///
-/// `CANDLE_NUM_THREADS` is left to the caller. Unset, candle's element-wise
-/// ops use a pool of all cores, as in `asor train`. (This benchmark used to
-/// force 1: candle's spinning pool fought rayon for the two cores. Since the
-/// networks' element-wise work moved into this crate's ops, what is left in
-/// candle is mostly autograd's gradient sums, and those are faster split:
-/// in 8 paired runs (5 VAE, 3 EA) ours was 1–10 % faster per step with 2
-/// than with 1 in seven, and 1 % slower in one.)
+/// A caller's `CANDLE_NUM_THREADS` or `RAYON_NUM_THREADS` is kept. (The
+/// benchmark forced `CANDLE_NUM_THREADS=1` until the second session of
+/// 2026-12-15, then left it unset, when 8 paired runs found the pool 1–10 %
+/// faster in seven; since the thirteenth and fourteenth sessions of
+/// 2026-12-22 measured the opposite on both machines, `asor train` and this
+/// benchmark set it to 1: crates/kernels/README.md.)
 fn reexec_with_settings(threads: usize) -> Option<std::process::ExitCode> {
     if std::env::var_os("ASOR_BENCH_CHILD").is_some() {
         return None;
@@ -486,6 +486,9 @@ fn reexec_with_settings(threads: usize) -> Option<std::process::ExitCode> {
     }
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         cmd.env("RAYON_NUM_THREADS", threads.to_string());
+    }
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        cmd.env("CANDLE_NUM_THREADS", "1");
     }
     let status = cmd.status().ok()?;
     Some(std::process::ExitCode::from(

@@ -840,10 +840,9 @@ fn certs_cmd(c: CertsCommand) -> Result<()> {
 }
 
 fn train_cmd(a: TrainArgs) -> Result<()> {
-    // Before any thread exists: candle's matmul thread count, read once.
-    if let Some(n) = policy::cache_candle_thread_count() {
-        tracing::debug!("set RAYON_NUM_THREADS to candle's {n} (read once, not per matmul)");
-    }
+    // Before any thread exists (policy::train_threads).
+    let set = policy::train_threads();
+    tracing::debug!("thread variables set: {set:?}");
     let cl = command_line();
     let plan = match &a.data {
         Some(data) => {

@@ -122,45 +122,80 @@ pub fn candle_inline() -> Vec<&'static str> {
     set
 }
 
-/// Training's counterpart of [`candle_inline`]: keeps every pool at the
-/// size it would have had, and only takes the `/proc/cpuinfo` parse out of
-/// candle's matmuls. With `RAYON_NUM_THREADS` unset, candle-core 0.11 asks
-/// `num_cpus::get_physical` (it opens and parses `/proc/cpuinfo`, not
-/// cached) for every matmul's thread count: ~100 times a no-attention
-/// training step and ~200 times an ASOR-EA step (counted with `strace -e
-/// openat` on the benchmark), at ~0.1 ms a read on a 2-core machine.
+/// What [`train_threads`] set: each field is `None` where the caller had
+/// set the variable (then it was left alone).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TrainThreads {
+    /// `RAYON_NUM_THREADS`, set to candle's own count of the cores.
+    pub rayon_num_threads: Option<usize>,
+    /// `CANDLE_NUM_THREADS`, set to 1.
+    pub candle_num_threads: Option<usize>,
+}
+
+/// `asor train`'s thread setup, the counterpart of [`candle_inline`]: the
+/// convolutions (asor-kernels, on rayon's global pool) and candle's matmuls
+/// keep every core; two costs of candle-core 0.11 go.
 ///
-/// Where `RAYON_NUM_THREADS` is unset, this sets it to candle's own answer
-/// (computed once), and builds rayon's global pool at the size rayon would
-/// have picked without the variable (`available_parallelism`), so
-/// asor-kernels' convolutions keep their thread count and candle's matmuls
-/// and element-wise pool keep theirs: nothing changes but the parse.
-/// Returns the value it set, or `None` where the caller had set the
-/// variable (then nothing is touched).
+/// * **The `/proc/cpuinfo` parse in every matmul.** With
+///   `RAYON_NUM_THREADS` unset, candle asks `num_cpus::get_physical` (it
+///   opens and parses `/proc/cpuinfo`, not cached) for each matmul's thread
+///   count: ~100 times a no-attention training step and ~200 times an
+///   ASOR-EA step (`strace -e openat` on the benchmark), ~0.1 ms a read on a
+///   2-core machine. `RAYON_NUM_THREADS` is set to candle's own answer,
+///   computed once, and rayon's global pool is built at the size rayon picks
+///   without the variable (`available_parallelism`), so neither pool's size
+///   changes.
+/// * **Candle's spinning element-wise pool.** Element-wise ops over 64 Ki
+///   elements (in a training step mostly autograd's gradient sums) go to a
+///   pool of `CANDLE_NUM_THREADS` − 1 threads that spin at a barrier between
+///   ops, on the cores rayon's workers need for the convolutions (a quarter
+///   of the CPU samples of a no-attention step under load, in
+///   `BarrierGuard::drop`). `CANDLE_NUM_THREADS=1` runs those ops on the
+///   calling thread. Measured side by side (`asor-kernels-bench`,
+///   crates/kernels/README.md, fourteenth session): the no-attention step
+///   0.78× and the ASOR-EA step 0.90× the time with the pool.
+///
+/// Neither changes a result: element-wise ops and the matmuls' split are per
+/// output element, the same bits on any number of threads.
 ///
 /// Must run before the process starts any other thread (first thing in
 /// `asor train`), as [`candle_inline`].
-pub fn cache_candle_thread_count() -> Option<usize> {
+pub fn train_threads() -> TrainThreads {
     // (`RAYON_RS_NUM_CPUS`: rayon's deprecated spelling, which its pool
     // would follow.)
-    if std::env::var_os("RAYON_NUM_THREADS").is_some()
+    let rayon_num_threads = if std::env::var_os("RAYON_NUM_THREADS").is_some()
         || std::env::var_os("RAYON_RS_NUM_CPUS").is_some()
     {
-        return None;
+        None
+    } else {
+        let candle = candle_core::utils::get_num_threads();
+        let rayon_default = std::thread::available_parallelism().map_or(1, |n| n.get());
+        // SAFETY: as in `candle_inline`: no other thread exists yet (`asor
+        // train` calls this on its main thread before it starts any).
+        #[allow(unsafe_code)]
+        unsafe {
+            std::env::set_var("RAYON_NUM_THREADS", candle.to_string());
+        }
+        // Already built (a library caller's pool): its size stands.
+        let _ = rayon::ThreadPoolBuilder::new()
+            .num_threads(rayon_default)
+            .build_global();
+        Some(candle)
+    };
+    let candle_num_threads = if std::env::var_os("CANDLE_NUM_THREADS").is_some() {
+        None
+    } else {
+        // SAFETY: as above.
+        #[allow(unsafe_code)]
+        unsafe {
+            std::env::set_var("CANDLE_NUM_THREADS", "1");
+        }
+        Some(1)
+    };
+    TrainThreads {
+        rayon_num_threads,
+        candle_num_threads,
     }
-    let candle = candle_core::utils::get_num_threads();
-    let rayon_default = std::thread::available_parallelism().map_or(1, |n| n.get());
-    // SAFETY: as in `candle_inline`: no other thread exists yet (`asor
-    // train` calls this on its main thread before it starts any).
-    #[allow(unsafe_code)]
-    unsafe {
-        std::env::set_var("RAYON_NUM_THREADS", candle.to_string());
-    }
-    // Already built (a library caller's pool): its size stands.
-    let _ = rayon::ThreadPoolBuilder::new()
-        .num_threads(rayon_default)
-        .build_global();
-    Some(candle)
 }
 
 /// Length of the task code the motor network reads (action, shape, colour).
@@ -803,35 +838,52 @@ mod tests {
         eprintln!("{}", one.markdown());
     }
 
-    /// Set by [`caching_candles_thread_count_keeps_every_pool`] for its
-    /// child: `unset` (the child checks the caching) or the value the
-    /// parent gave `RAYON_NUM_THREADS` (the child checks nothing changes).
-    const CACHE_CHILD: &str = "ASOR_CACHE_THREADS_CHILD";
+    /// Set by [`train_threads_keep_every_pool`] for its child: `unset`
+    /// (the child checks what is set) or the value the parent gave both
+    /// variables (the child checks nothing changes).
+    const THREADS_CHILD: &str = "ASOR_TRAIN_THREADS_CHILD";
 
     #[test]
-    #[ignore = "the child process of caching_candles_thread_count_keeps_every_pool"]
-    fn cache_candle_thread_count_child() {
-        let Ok(mode) = std::env::var(CACHE_CHILD) else {
+    #[ignore = "the child process of train_threads_keep_every_pool"]
+    fn train_threads_child() {
+        let Ok(mode) = std::env::var(THREADS_CHILD) else {
             return;
         };
         let logical = std::thread::available_parallelism().unwrap().get();
+        let nothing = TrainThreads {
+            rayon_num_threads: None,
+            candle_num_threads: None,
+        };
         if mode == "unset" {
             assert!(std::env::var_os("RAYON_NUM_THREADS").is_none());
+            assert!(std::env::var_os("CANDLE_NUM_THREADS").is_none());
             let candle = candle_core::utils::get_num_threads();
-            assert_eq!(cache_candle_thread_count(), Some(candle));
+            assert_eq!(
+                train_threads(),
+                TrainThreads {
+                    rayon_num_threads: Some(candle),
+                    candle_num_threads: Some(1),
+                }
+            );
             assert_eq!(
                 std::env::var("RAYON_NUM_THREADS").as_deref(),
                 Ok(candle.to_string().as_str())
             );
+            assert_eq!(std::env::var("CANDLE_NUM_THREADS").as_deref(), Ok("1"));
+            // candle's matmuls keep their count, rayon's pool the size it
+            // picks with the variable unset.
             assert_eq!(candle_core::utils::get_num_threads(), candle);
-            // The pool is the size rayon picks with the variable unset.
             assert_eq!(rayon::current_num_threads(), logical);
             // Set now: a second call touches nothing.
-            assert_eq!(cache_candle_thread_count(), None);
+            assert_eq!(train_threads(), nothing);
         } else {
-            assert_eq!(cache_candle_thread_count(), None);
+            assert_eq!(train_threads(), nothing);
             assert_eq!(
                 std::env::var("RAYON_NUM_THREADS").as_deref(),
+                Ok(mode.as_str())
+            );
+            assert_eq!(
+                std::env::var("CANDLE_NUM_THREADS").as_deref(),
                 Ok(mode.as_str())
             );
             assert_eq!(rayon::current_num_threads(), mode.parse::<usize>().unwrap());
@@ -839,11 +891,11 @@ mod tests {
     }
 
     /// `asor train`'s thread setup, in child processes of this test binary
-    /// (a test cannot set the environment): with `RAYON_NUM_THREADS` unset it
-    /// is set to candle's own count and rayon's pool keeps its default size;
-    /// with it set, nothing changes.
+    /// (a test cannot set the environment): with the variables unset they
+    /// are set and rayon's pool keeps its default size; with them set,
+    /// nothing changes.
     #[test]
-    fn caching_candles_thread_count_keeps_every_pool() {
+    fn train_threads_keep_every_pool() {
         for mode in ["unset", "3"] {
             let mut child = std::process::Command::new(std::env::current_exe().unwrap());
             child
@@ -851,14 +903,16 @@ mod tests {
                     "--ignored",
                     "--exact",
                     "--test-threads=1",
-                    "policy::tests::cache_candle_thread_count_child",
+                    "policy::tests::train_threads_child",
                 ])
-                .env(CACHE_CHILD, mode)
+                .env(THREADS_CHILD, mode)
                 .env_remove("RAYON_RS_NUM_CPUS");
-            if mode == "unset" {
-                child.env_remove("RAYON_NUM_THREADS");
-            } else {
-                child.env("RAYON_NUM_THREADS", mode);
+            for var in CANDLE_THREAD_VARS {
+                if mode == "unset" {
+                    child.env_remove(var);
+                } else {
+                    child.env(var, mode);
+                }
             }
             let run = child.output().unwrap();
             let out = String::from_utf8_lossy(&run.stdout);

@@ -77,7 +77,7 @@ const UNSAFE_ALLOWED: [(&str, &str); 2] = [
     ),
     (
         "crates/cli/src/policy.rs",
-        "`std::env::set_var` (unsafe since edition 2024) before `asor eval` starts a thread",
+        "`std::env::set_var` (unsafe since edition 2024) before `asor eval` or `asor train` starts a thread",
     ),
 ];
 

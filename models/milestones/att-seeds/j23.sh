@@ -8,7 +8,8 @@
 # (f300-joint.sh's sources) with J22's first 600 joint steps. The joint state
 # at the end of the joint steps, before the motor fine-tuning, is kept as
 # /work/runs/snap-J23-s<SEED>-<STEPS>, so that a later run can go on with
-# more joint steps. docs/experiments.md, "Fourteenth session". Resumable:
+# more joint steps; committed as models/milestones/J23-s<SEED>-<STEPS>, it is
+# where a later session starts. docs/experiments.md, "Fourteenth session". Resumable:
 # rerun it.
 set -euo pipefail
 SEED=${1:?usage: j23.sh SEED [STEPS]}
@@ -22,7 +23,12 @@ field() { python3 -c "import json;t=json.load(open('$R/checkpoint/trainer.json')
 snap() { [ -d "$1" ] || { mkdir -p "$1" && cp -r $R/checkpoint $R/metrics.csv $R/metrics-att.csv "$1"/; log "kept $1"; }; }
 if [ ! -f $R/checkpoint/trainer.json ]; then
   S=/work/runs/snap-J22-s$SEED-600
-  if [ -f $S/checkpoint/trainer.json ]; then
+  M="$HERE/../J23-s$SEED-$STEPS"
+  if [ -f "$M/checkpoint/trainer.json" ]; then
+    # A committed joint state at STEPS (before the motor fine-tuning).
+    mkdir -p $R && cp -r "$M"/checkpoint "$M"/metrics.csv "$M"/metrics-att.csv $R/
+    log "copied the committed milestone J23-s$SEED-$STEPS"
+  elif [ -f $S/checkpoint/trainer.json ]; then
     mkdir -p $R && cp -r $S/checkpoint $S/metrics.csv $S/metrics-att.csv $R/
     log "copied J22-s$SEED's 600-step joint state"
   else

@@ -105,21 +105,27 @@ pub const CANDLE_THREAD_VARS: [&str; 2] = ["RAYON_NUM_THREADS", "CANDLE_NUM_THRE
 /// Must run before the process starts any other thread (first thing in
 /// `asor eval`): `std::env::set_var` is only sound then.
 pub fn candle_inline() -> Vec<&'static str> {
-    let mut set = Vec::new();
-    for var in CANDLE_THREAD_VARS {
-        if std::env::var_os(var).is_none() {
-            // SAFETY: setting the environment races only with a concurrent
-            // read or write of it on another thread; `asor eval` calls this
-            // on its main thread before it starts any thread (no progress
-            // bar ticker, no worker, no Rerun sink yet).
-            #[allow(unsafe_code)]
-            unsafe {
-                std::env::set_var(var, "1");
-            }
-            set.push(var);
-        }
+    CANDLE_THREAD_VARS
+        .into_iter()
+        .filter(|var| set_if_unset(var, "1"))
+        .collect()
+}
+
+/// Sets `var` to `value` unless it is set; says whether it did. Only for
+/// [`candle_inline`] and [`train_threads`], before any thread exists.
+fn set_if_unset(var: &str, value: &str) -> bool {
+    if std::env::var_os(var).is_some() {
+        return false;
     }
-    set
+    // SAFETY: setting the environment races only with a concurrent read or
+    // write of it on another thread; `asor eval` and `asor train` call this
+    // on their main thread before they start any thread (no progress bar
+    // ticker, no worker, no Rerun sink, no rayon pool yet).
+    #[allow(unsafe_code)]
+    unsafe {
+        std::env::set_var(var, value);
+    }
+    true
 }
 
 /// What [`train_threads`] set: each field is `None` where the caller had
@@ -163,35 +169,21 @@ pub struct TrainThreads {
 pub fn train_threads() -> TrainThreads {
     // (`RAYON_RS_NUM_CPUS`: rayon's deprecated spelling, which its pool
     // would follow.)
-    let rayon_num_threads = if std::env::var_os("RAYON_NUM_THREADS").is_some()
-        || std::env::var_os("RAYON_RS_NUM_CPUS").is_some()
-    {
+    let rayon_num_threads = if std::env::var_os("RAYON_RS_NUM_CPUS").is_some() {
         None
     } else {
         let candle = candle_core::utils::get_num_threads();
-        let rayon_default = std::thread::available_parallelism().map_or(1, |n| n.get());
-        // SAFETY: as in `candle_inline`: no other thread exists yet (`asor
-        // train` calls this on its main thread before it starts any).
-        #[allow(unsafe_code)]
-        unsafe {
-            std::env::set_var("RAYON_NUM_THREADS", candle.to_string());
-        }
-        // Already built (a library caller's pool): its size stands.
-        let _ = rayon::ThreadPoolBuilder::new()
-            .num_threads(rayon_default)
-            .build_global();
-        Some(candle)
+        set_if_unset("RAYON_NUM_THREADS", &candle.to_string()).then(|| {
+            // At the size rayon picks without the variable; already built
+            // (a library caller's pool), its size stands.
+            let rayon_default = std::thread::available_parallelism().map_or(1, |n| n.get());
+            let _ = rayon::ThreadPoolBuilder::new()
+                .num_threads(rayon_default)
+                .build_global();
+            candle
+        })
     };
-    let candle_num_threads = if std::env::var_os("CANDLE_NUM_THREADS").is_some() {
-        None
-    } else {
-        // SAFETY: as above.
-        #[allow(unsafe_code)]
-        unsafe {
-            std::env::set_var("CANDLE_NUM_THREADS", "1");
-        }
-        Some(1)
-    };
+    let candle_num_threads = set_if_unset("CANDLE_NUM_THREADS", "1").then_some(1);
     TrainThreads {
         rayon_num_threads,
         candle_num_threads,

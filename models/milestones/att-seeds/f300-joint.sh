@@ -10,12 +10,5 @@
 set -euo pipefail
 SEED=${1:?usage: f300-joint.sh SEED}
 HERE="$(cd "$(dirname "$0")" && pwd)"
-P=/work/runs/F300-s$SEED
-if [ ! -f $P/checkpoint/trainer.json ]; then
-  if [ -f "$HERE/../F300-s$SEED/checkpoint/trainer.json" ]; then
-    mkdir -p $P && cp -r "$HERE/../F300-s$SEED/checkpoint" "$HERE/../F300-s$SEED/metrics-att.csv" $P/
-  else
-    bash "$HERE/att-more.sh" F F300 "$SEED" 1800
-  fi
-fi
+bash "$HERE/f300-state.sh" "$SEED"
 exec bash "$HERE/att-joint.sh" F300 J22 "$SEED" /work/data/d1

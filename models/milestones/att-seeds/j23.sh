@@ -33,13 +33,7 @@ if [ ! -f $R/checkpoint/trainer.json ]; then
     log "copied J22-s$SEED's 600-step joint state"
   else
     P=/work/runs/F300-s$SEED
-    if [ ! -f $P/checkpoint/trainer.json ]; then
-      if [ -f "$HERE/../F300-s$SEED/checkpoint/trainer.json" ]; then
-        mkdir -p $P && cp -r "$HERE/../F300-s$SEED/checkpoint" "$HERE/../F300-s$SEED/metrics-att.csv" $P/
-      else
-        bash "$HERE/att-more.sh" F F300 "$SEED" 1800
-      fi
-    fi
+    bash "$HERE/f300-state.sh" "$SEED"
     mkdir -p $R && cp -r $P/checkpoint $P/metrics-att.csv $R/
     log "copied F300-s$SEED's pretraining"
   fi
